@@ -1,0 +1,686 @@
+"""The single-scattering photograph of the lit tank (Narasimhan et al. 2006, §3–4).
+
+A camera ray enters the water at the front wall and runs a distance s to the black
+walls or the bulb. Light of the bulb that scattered once toward the camera reaches it
+with radiance (in the water, just inside the wall)
+
+    L_glow = ∫₀^{t_end} σs e^{−σt t} ∫_cap L e^{−σt ℓ(ω)} p(ω · u) dω dt,
+
+where the inner integral runs over the cap of the emitting sphere (centre at distance
+d, radius r, half-angle α = asin(r/d)) visible from the point, ℓ(ω) is the distance
+from the point to the sphere's surface along ω, u the ray direction and p the phase
+function (an HG mixture). Far from the bulb the inner integral tends to the point form
+π r² L p(cos ψ) e^{−σt(d−r)} / d²; near it, it does not, because the cap is as wide as
+the HG lobe. The bulb itself contributes L e^{−σt t_hit} to the rays that hit it. Light
+of the bulb that the front wall reflects back into the tank (its Fresnel image, with
+total internal reflection beyond 48.6° at a glass/air face) adds a small glow of its
+own, computed in the point form about the mirror image of the bulb. Everything is
+finally multiplied by T_wall / n_water² (``model.optics``).
+
+Quadrature (all of it Gauss–Legendre, the sizes tested against brute force in
+``tests/test_render.py``):
+
+- The cap: ∫₀^{2π} p dφ in closed form (``phase.hg_azimuthal_integral``), leaving an
+  integral over the polar angle β about the axis to the centre. It is split at the peak
+  β* = min(ψ, α) of the lobe and graded toward it by β = β* ± w sinh(s), w the lobe
+  width, which turns the Lorentzian-like peak into a smooth function of s.
+- Along a ray, with τ = t − t0 measured from the closest approach (impact parameter b):
+  τ = s_e tan χ, s_e = √(b² + r²), i.e. the angle seen from the source, which flattens
+  the 1/d² peak. Rays that pass within 2r of the centre (or hit the bulb) are integrated
+  directly with 32 nodes.
+- All other rays use a table per channel: with t + d − r = (t0 − r) + (τ + √(b² + τ²))
+  the attenuation factorises, so the glow is σs L e^{−σt(t0−r)} [K(b, χ₁) − K(b, χ₀)]
+  for a cumulative integral K tabulated over (log b, v) with χ = −π/2 + w₀ sinh v
+  (dense toward the forward lobe) and referenced to the closest approach, so that no
+  ray's value is a small difference of large ones. K is interpolated by cubic Hermite
+  polynomials in v, with its exact derivative, and Catmull–Rom in log b.
+
+Sub-pixel coverage: pixels on the rim of the bulb's image are supersampled (the bulb
+with an antialiased edge on 16 × 16 samples, the glow on 3 × 3), so that the bulb's
+flux is right even when it spans a few pixels. Elsewhere a pixel is its centre ray.
+
+The geometry of every ray and node is fixed by the setup and computed once, in
+float64, by :func:`prepare_render`; :func:`render` is then a pure jitted function of
+the medium and the source radiance, float32 by default (tested against float64).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._fastmath import cos_bounded, sin_bounded
+from .medium import Medium
+from .optics import (
+    enter_water,
+    exit_distance,
+    front_wall_reflectance,
+    intersect_sphere,
+    pixel_directions,
+)
+from .phase import hg_azimuthal_integral, hg_lobe_width, phase_hg
+from .scene import Scene
+
+__all__ = [
+    "RenderSettings",
+    "RenderGeometry",
+    "prepare_render",
+    "prepare_points",
+    "render",
+    "render_components",
+    "cap_integral",
+    "glow_along_rays",
+]
+
+
+class RenderSettings(eqx.Module):
+    """Quadrature sizes. The defaults are what the accuracy tests were run with."""
+
+    cap_nodes: int = 8  # per side of the lobe peak
+    ray_nodes: int = 32  # along near rays
+    mirror_nodes: int = 8  # along every ray, for the wall-reflected source
+    near_radius: float = 2.0  # rays within this many bulb radii are integrated directly
+    table_rows: int = 64  # log-spaced impact parameters
+    table_dv: float = 0.04  # spacing of the table's v axis
+    table_w0: float = 0.005  # rad, grading scale of χ near the forward direction
+    glow_subsamples: int = 3  # per axis, on the rim of the bulb's image
+    bulb_subsamples: int = 16  # per axis, on the rim of the bulb's image
+    wall_reflection: bool = True
+
+
+@functools.cache
+def _gauss(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss–Legendre nodes and weights on [0, 1]."""
+    x, w = np.polynomial.legendre.leggauss(n)
+    return 0.5 * (x + 1.0), 0.5 * w
+
+
+# ---------------------------------------------------------------------------------------
+# The cap integral (traced)
+# ---------------------------------------------------------------------------------------
+
+
+def _phase_width(lobe_weights: Array, lobe_g: Array) -> Array:
+    """Grading width for a channel: the narrowest forward lobe that carries weight."""
+    w = hg_lobe_width(lobe_g)
+    significant = (lobe_weights > 1e-3) & (lobe_g > 0)
+    return jnp.min(jnp.where(significant, w, 1.0))
+
+
+def cap_integral(
+    d: ArrayLike,
+    psi: ArrayLike,
+    alpha: ArrayLike,
+    sigma_t: ArrayLike,
+    radius: float,
+    lobe_weights: ArrayLike,
+    lobe_g: ArrayLike,
+    n_nodes: int = 8,
+) -> Float[Array, "..."]:
+    """∫_cap e^{−σt (ℓ(ω) − (d − r))} p(ω · u) dω over the cap of a sphere.
+
+    Parameters
+    ----------
+    d : array_like
+        Distance from the point to the sphere's centre, mm (≥ r).
+    psi : array_like
+        Angle (rad, 0…π) between the outgoing direction u and the direction to the centre.
+    alpha : array_like
+        Half-angle of the cap, asin(r/d), rad.
+    sigma_t : scalar
+        Extinction, 1/mm; only the attenuation relative to the nearest point of the
+        sphere is included (multiply by e^{−σt (d − r)} for the absolute value).
+    radius : float
+        Sphere radius r, mm.
+    lobe_weights, lobe_g : (K,) arrays
+        The HG mixture.
+    n_nodes : int
+        Gauss nodes on each side of the lobe's peak.
+
+    Returns
+    -------
+    Array
+        The phase-weighted solid angle of the cap (dimensionless), shape of ``d``.
+    """
+    d = jnp.asarray(d)
+    psi = jnp.asarray(psi)
+    alpha = jnp.asarray(alpha)
+    dtype = d.dtype
+    x, w = (jnp.asarray(a, dtype) for a in _gauss(n_nodes))
+    width = _phase_width(jnp.asarray(lobe_weights), jnp.asarray(lobe_g)).astype(dtype)
+    beta_peak = jnp.minimum(psi, alpha)
+    w_eff = jnp.sqrt(width * width + (psi - beta_peak) ** 2)
+    total = jnp.zeros_like(d)
+    for side, length in ((-1.0, beta_peak), (1.0, alpha - beta_peak)):
+        big_s = jnp.arcsinh(length / w_eff)[..., None]
+        s = big_s * x
+        em1 = jnp.expm1(s)
+        sinh = em1 * (em1 + 2.0) / (2.0 * (em1 + 1.0))
+        cosh = sinh + 1.0 / (em1 + 1.0)
+        delta = w_eff[..., None] * sinh
+        weight = w_eff[..., None] * cosh * big_s * w
+        beta = jnp.clip(beta_peak[..., None] + side * delta, 0.0, alpha[..., None])
+        sb, cb = sin_bounded(beta), cos_bounded(beta)
+        dd = d[..., None]
+        ell_rel = dd * cb - jnp.sqrt(jnp.maximum(radius * radius - (dd * sb) ** 2, 0.0)) - (dd - radius)
+        att = jnp.exp(-sigma_t * ell_rel)
+        phase = jnp.zeros_like(beta)
+        for k in range(jnp.shape(lobe_g)[-1]):
+            phase = phase + lobe_weights[k] * hg_azimuthal_integral(beta, psi[..., None], lobe_g[k])
+        total = total + jnp.sum(weight * att * sb * phase, axis=-1)
+    return total
+
+
+# ---------------------------------------------------------------------------------------
+# Static geometry (NumPy, float64)
+# ---------------------------------------------------------------------------------------
+
+
+class _NearRays(eqx.Module):
+    """Rays integrated directly: per ray and node, distances and angles to the bulb."""
+
+    index: Array  # (R,) flat pixel index
+    weight: Array  # (R,) share of the pixel (1 or 1/S²) times T_wall/n²
+    t: Array  # (R, N) distance from the front wall
+    dt: Array  # (R, N) quadrature weight, mm
+    d: Array  # (R, N) distance to the bulb's centre
+    psi: Array  # (R, N)
+    alpha: Array  # (R, N)
+
+
+class _FarRays(eqx.Module):
+    """Rays read from the table: taps and weights of the interpolation, per ray."""
+
+    index: Array  # (R,)
+    weight: Array  # (R,)
+    t0_minus_r: Array  # (R,)
+    taps: Array  # (R, 32) int32 into the flattened [K, K'] table
+    tap_weights: Array  # (R, 32)
+
+
+class _Table(eqx.Module):
+    """Nodes of the cumulative-glow table: rows of impact parameter, columns in v."""
+
+    b: Array  # (NB,)
+    d: Array  # (NB, 2NV−1) grid nodes interleaved with midpoints
+    psi: Array
+    alpha: Array
+    tau_plus_d: Array
+    dtau_dv: Array
+    dv: float = eqx.field(static=True)
+    j0: int = eqx.field(static=True)  # column of χ = 0
+
+
+class _Mirror(eqx.Module):
+    """Point-form glow of the bulb's image in the front wall, per ray and node."""
+
+    index: Array  # (R,)
+    weight: Array  # (R,)
+    geometric: Array  # (R, N) dt · Ω · R_wall
+    path: Array  # (R, N) total path in water, t + d' − r
+    cos_theta: Array  # (R, N) scattering angle cosine
+
+
+class _Bulb(eqx.Module):
+    """Samples of the bulb seen directly: pixel, weight (coverage × T/n²), path length."""
+
+    index: Array
+    weight: Array
+    path: Array
+
+
+class RenderGeometry(eqx.Module):
+    """Everything about the setup that the parameters do not change."""
+
+    shape: tuple[int, int] = eqx.field(static=True)  # (height, width)
+    radius: float = eqx.field(static=True)
+    settings: RenderSettings = eqx.field(static=True)
+    near: _NearRays
+    far: _FarRays
+    table: _Table
+    mirror: _Mirror | None
+    bulb: _Bulb
+    bulb_coverage: Array  # (H, W) fraction of each pixel covered by the bulb
+    bulb_path: Array  # (H, W) coverage-weighted mean path in water to the bulb, mm
+    radiance_factor: Array  # (H, W) T_wall / n² of the centre ray (0 outside the tank)
+
+
+def _np(x) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64)
+
+
+@eqx.filter_jit
+def _trace_jit(scene: Scene, rows: Array, cols: Array) -> dict[str, Array]:
+    cam = scene.camera
+    dirs = pixel_directions(cam, rows, cols)
+    wr = enter_water(cam.position, dirs, scene.tank, scene.medium_ior)
+    t_exit = exit_distance(wr.origin, wr.direction, scene.tank)
+    t0, b, t_hit, hit = intersect_sphere(wr.origin, wr.direction, scene.source.position, scene.source.radius)
+    return dict(origin=wr.origin, direction=wr.direction, factor=wr.radiance_factor, valid=wr.valid,
+                t_exit=t_exit, t0=t0, b=b, hit=hit, t_hit=t_hit)
+
+
+def _trace(scene: Scene, rows: np.ndarray, cols: np.ndarray) -> dict[str, np.ndarray]:
+    """Rays through image points (pixel coordinates), refracted into the water (float64)."""
+    rows = jnp.asarray(rows, jnp.float64)
+    cols = jnp.asarray(cols, jnp.float64)
+    out = {k: np.asarray(v) for k, v in _trace_jit(scene, rows, cols).items()}
+    out["t_end"] = np.where(out["hit"], out["t_hit"], out["t_exit"])
+    return out
+
+
+def _chi_nodes(t0, b, t_end, s_e, n):
+    """Gauss nodes in χ on each ray: returns t (R, n) and the weights dt (R, n)."""
+    x, w = _gauss(n)
+    chi_a = np.arctan2(-t0, s_e)
+    chi_b = np.arctan2(t_end - t0, s_e)
+    chi = chi_a[:, None] + (chi_b - chi_a)[:, None] * x
+    tau = s_e[:, None] * np.tan(chi)
+    dt = s_e[:, None] / np.cos(chi) ** 2 * ((chi_b - chi_a)[:, None] * w)
+    return t0[:, None] + tau, tau, dt
+
+
+def _near_nodes(t0, b, t_end, r, n):
+    """Nodes along rays that pass near or hit the sphere, in the tangent-length variable.
+
+    The solid angle of the sphere has a square-root singularity where the distance d to
+    its centre reaches r; with τ = t − t0, ℓ = √(d² − r²) = √(τ² + b² − r²) is the
+    smooth variable. Passing rays (b ≥ r, c = √(b² − r²)): τ = c sinh s, split at the
+    closest approach; rays that meet the sphere's extension (b < r, h = √(r² − b²)):
+    |τ| = h cosh s from the surface. Both also flatten the 1/d² peak (ℓ grows like e^s).
+    Returns t (R, n) and the weights dt (R, n).
+    """
+    x, w = _gauss(n // 2)
+    tau_a, tau_b = -t0, t_end - t0
+    c = np.sqrt(np.maximum(b * b - r * r, 0.0))
+    h = np.sqrt(np.maximum(r * r - b * b, 0.0))
+    passing = b >= r
+    cs = np.maximum(c, 1e-12)
+    hs = np.maximum(h, 1e-12)
+    # Passing rays: two pieces, τ ≤ 0 and τ ≥ 0, each in s = asinh(τ/c).
+    pieces = [(np.arcsinh(tau_a / cs), np.arcsinh(np.minimum(tau_b, 0.0) / cs)),
+              (np.arcsinh(np.maximum(tau_a, 0.0) / cs), np.arcsinh(tau_b / cs))]
+    # Other rays: all of the ray lies on one side of the sphere, |τ| ≥ h.
+    side = np.where(tau_b <= 0, -1.0, 1.0)
+    far_end = np.where(side < 0, -tau_a, tau_b) / hs
+    near_end = np.where(side < 0, -tau_b, tau_a) / hs
+    s_lo = np.arccosh(np.maximum(near_end, 1.0))
+    s_hi = np.arccosh(np.maximum(far_end, 1.0))
+    mid = 0.5 * (s_lo + s_hi)
+    t_parts, dt_parts = [], []
+    for k, (lo, hi) in enumerate(pieces):
+        # For b < r the two pieces are the two halves of [s_lo, s_hi].
+        lo_o, hi_o = (s_lo, mid) if k == 0 else (mid, s_hi)
+        s = np.where(passing, lo, lo_o)[:, None] + np.where(passing, hi - lo, hi_o - lo_o)[:, None] * x
+        ws = np.where(passing, hi - lo, hi_o - lo_o)[:, None] * w
+        tau_p, dtau_p = cs[:, None] * np.sinh(s), cs[:, None] * np.cosh(s)
+        tau_o, dtau_o = side[:, None] * hs[:, None] * np.cosh(s), hs[:, None] * np.sinh(s)
+        tau = np.where(passing[:, None], tau_p, tau_o)
+        dtau = np.where(passing[:, None], dtau_p, dtau_o)
+        t_parts.append(t0[:, None] + tau)
+        dt_parts.append(dtau * ws)
+    return np.concatenate(t_parts, axis=1), np.concatenate(dt_parts, axis=1)
+
+
+def _near_rays(rays, index, weight, r, settings) -> _NearRays:
+    t0, b, t_end = rays["t0"], rays["b"], rays["t_end"]
+    t, dt = _near_nodes(t0, b, t_end, r, settings.ray_nodes)
+    tau = t - t0[:, None]
+    d = np.maximum(np.hypot(b[:, None], tau), r * (1 + 1e-12))
+    psi = np.arctan2(np.broadcast_to(b[:, None], tau.shape), -tau)
+    alpha = np.arcsin(np.minimum(r / d, 1.0))
+    return _NearRays(index=index, weight=weight, t=t, dt=dt, d=d, psi=psi, alpha=alpha)
+
+
+def _table_axes(b_min: float, b_max: float, t_max: float, r: float, settings):
+    """Rows (impact parameters) and the v axis of the cumulative table."""
+    nb = settings.table_rows
+    # Catmull–Rom needs one row below and two above every query.
+    lo, hi = math.log(b_min), math.log(max(b_max, b_min * 1.0001))
+    step = (hi - lo) / max(nb - 4, 1)
+    log_b = lo - step + step * np.arange(nb)
+    w0 = settings.table_w0
+    v_zero = math.asinh(0.5 * math.pi / w0)
+    j0 = int(math.ceil(v_zero / settings.table_dv))
+    dv = v_zero / j0
+    nv = int(math.ceil(math.asinh(math.pi / w0) / dv)) + 1
+    v = dv * np.arange(2 * nv - 1) / 2.0  # nodes and midpoints
+    b = np.exp(log_b)
+    chi = -0.5 * math.pi + w0 * np.sinh(v)
+    chi_max = np.arctan(t_max / b)[:, None]
+    inside = np.abs(chi)[None, :] < chi_max
+    chi_c = np.clip(chi[None, :], -chi_max, chi_max)
+    tau = b[:, None] * np.tan(chi_c)
+    dtau_dv = np.where(inside, b[:, None] / np.cos(chi_c) ** 2 * w0 * np.cosh(v)[None, :], 0.0)
+    d = np.hypot(b[:, None], tau)
+    psi = 0.5 * math.pi + chi_c
+    alpha = np.arcsin(r / d)
+    return dict(log_b=log_b, step=step, b=b, d=d, psi=psi, alpha=alpha, tau_plus_d=tau + d,
+                dtau_dv=dtau_dv, dv=dv, nv=nv, j0=j0, w0=w0)
+
+
+def _far_taps(rays, axes):
+    """Interpolation taps for K(b, χ₁) − K(b, χ₀): Catmull–Rom rows × Hermite columns."""
+    b, t0, t_end = rays["b"], rays["t0"], rays["t_end"]
+    nb, nv, dv, w0 = len(axes["b"]), axes["nv"], axes["dv"], axes["w0"]
+    x = (np.log(b) - axes["log_b"][0]) / axes["step"]
+    i = np.clip(np.floor(x).astype(np.int64), 1, nb - 3)
+    s = x - i
+    row_w = np.stack([(-s**3 + 2 * s**2 - s) / 2, (3 * s**3 - 5 * s**2 + 2) / 2,
+                      (-3 * s**3 + 4 * s**2 + s) / 2, (s**3 - s**2) / 2], axis=-1)
+    rows = i[:, None] + np.arange(-1, 3)[None, :]
+    taps, weights = [], []
+    for tau, sign in ((t_end - t0, 1.0), (-t0, -1.0)):
+        chi = np.arctan2(tau, b)
+        y = np.arcsinh((chi + 0.5 * np.pi) / w0) / dv
+        j = np.clip(np.floor(y).astype(np.int64), 0, nv - 2)
+        u = y - j
+        h = np.stack([2 * u**3 - 3 * u**2 + 1, dv * (u**3 - 2 * u**2 + u),
+                      -2 * u**3 + 3 * u**2, dv * (u**3 - u**2)], axis=-1)
+        cols = np.stack([j, j, j + 1, j + 1], axis=-1)
+        is_deriv = np.array([0, 1, 0, 1])
+        flat = (is_deriv[None, None, :] * nb * nv + rows[:, :, None] * nv + cols[:, None, :])
+        wts = sign * row_w[:, :, None] * h[:, None, :] / b[:, None, None]
+        taps.append(flat.reshape(len(b), 16))
+        weights.append(wts.reshape(len(b), 16))
+    return np.concatenate(taps, axis=1), np.concatenate(weights, axis=1)
+
+
+@eqx.filter_jit
+def _wall_reflectance_jit(cos_wall, scene):
+    return front_wall_reflectance(cos_wall, scene.tank, scene.medium_ior)
+
+
+def _mirror_nodes(rays, scene: Scene, settings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Point-form nodes for the bulb's image in the front wall (reflected about z = 0)."""
+    c = np.asarray(scene.source.position, float)
+    r = float(scene.source.radius)
+    c_img = np.array([c[0], c[1], -c[2]])
+    o, u, t_end = rays["origin"], rays["direction"], rays["t_end"]
+    oc = o - c_img
+    t0 = -np.sum(oc * u, axis=-1)
+    b = np.sqrt(np.maximum(np.sum(oc * oc, axis=-1) - t0**2, 0.0))
+    s_e = np.hypot(b, r)
+    t, tau, dt = _chi_nodes(t0, b, t_end, s_e, settings.mirror_nodes)
+    d = np.hypot(b[:, None], tau)
+    solid = 2 * np.pi * (1 - np.sqrt(np.clip(1 - (r / d) ** 2, 0, 1)))
+    x_z = o[:, 2:3] + t * u[:, 2:3]
+    cos_wall = np.clip((c_img[2] - x_z) / d, 0.0, 1.0)
+    refl = _np(_wall_reflectance_jit(jnp.asarray(cos_wall), scene))
+    return dt * solid * refl, t + d - r, -tau / d
+
+
+def _pixel_grid(height, width):
+    ii, jj = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    return ii.ravel(), jj.ravel()
+
+
+def _subsample(ii, jj, n):
+    """Sub-pixel sample positions (rows, cols) and owning pixel for each pixel (i, j)."""
+    off = (np.arange(n) + 0.5) / n
+    oy, ox = np.meshgrid(off, off, indexing="ij")
+    rows = (ii[:, None] + oy.ravel()[None, :]).ravel()
+    cols = (jj[:, None] + ox.ravel()[None, :]).ravel()
+    owner = np.repeat(np.arange(len(ii)), n * n)
+    return rows, cols, owner
+
+
+def _footprint(points: np.ndarray) -> np.ndarray:
+    """Distance between neighbouring pixels' points (H, W, 3) → (H, W), the larger axis."""
+    gy = np.gradient(points, axis=0)
+    gx = np.gradient(points, axis=1)
+    return np.maximum(np.linalg.norm(gy, axis=-1), np.linalg.norm(gx, axis=-1))
+
+
+def _select(rays: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: v[mask] for k, v in rays.items()}
+
+
+def _glow_parts(scene: Scene, glow, glow_index, glow_weight, t_exits, st: RenderSettings):
+    """Split glow rays into near (direct quadrature) and far (table) and build both."""
+    r = float(scene.source.radius)
+
+    near_mask = glow["hit"] | (glow["b"] < st.near_radius * r)
+    near = _near_rays(_select(glow, near_mask), glow_index[near_mask], glow_weight[near_mask], r, st)
+    far_rays = _select(glow, ~near_mask)
+    t_max = 1.5 * float(np.max(t_exits, initial=1.0))
+    b_far = far_rays["b"] if len(far_rays["b"]) else np.array([st.near_radius * r])
+    axes = _table_axes(float(np.min(b_far)), float(np.max(b_far)), t_max, r, st)
+    taps, tap_w = _far_taps(far_rays, axes)
+    far = _FarRays(index=glow_index[~near_mask], weight=glow_weight[~near_mask],
+                   t0_minus_r=far_rays["t0"] - r, taps=taps, tap_weights=tap_w)
+    table = _Table(b=axes["b"], d=axes["d"], psi=axes["psi"], alpha=axes["alpha"],
+                   tau_plus_d=axes["tau_plus_d"], dtau_dv=axes["dtau_dv"], dv=axes["dv"], j0=axes["j0"])
+    mirror = None
+    if st.wall_reflection:
+        geo, path, cos_t = _mirror_nodes(glow, scene, st)
+        mirror = _Mirror(index=glow_index, weight=glow_weight, geometric=geo, path=path, cos_theta=cos_t)
+    return near, far, table, mirror
+
+
+def _cast(tree, dtype):
+    return jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, jnp.int32 if np.issubdtype(np.asarray(a).dtype, np.integer) else dtype)
+        if isinstance(a, np.ndarray) else a,
+        tree,
+    )
+
+
+def prepare_points(
+    scene: Scene, rows: ArrayLike, cols: ArrayLike, settings: RenderSettings | None = None, dtype=jnp.float64
+) -> RenderGeometry:
+    """Geometry for single rays through image points (pixel coordinates), no pixel filter.
+
+    The result renders to an image of shape (1, n): one value per point, the ray's own
+    glow and (if it hits the bulb) the bulb. For comparisons with other renderers.
+    """
+    st = settings or RenderSettings()
+    rows = np.atleast_1d(np.asarray(rows, float)).ravel()
+    cols = np.atleast_1d(np.asarray(cols, float)).ravel()
+    rays = _trace(scene, rows, cols)
+    ok = rays["valid"]
+    idx = np.flatnonzero(ok)
+    glow = _select(rays, ok)
+    near, far, table, mirror = _glow_parts(scene, glow, idx, glow["factor"], glow["t_exit"], st)
+    hit = ok & rays["hit"]
+    n = len(rows)
+    bulb = _Bulb(index=np.flatnonzero(hit), weight=rays["factor"][hit], path=rays["t_hit"][hit])
+    return RenderGeometry(
+        shape=(1, n), radius=float(scene.source.radius), settings=st,
+        near=_cast(near, dtype), far=_cast(far, dtype), table=_cast(table, dtype),
+        mirror=_cast(mirror, dtype) if mirror is not None else None, bulb=_cast(bulb, dtype),
+        bulb_coverage=jnp.asarray(hit[None, :], dtype),
+        bulb_path=jnp.asarray(np.where(hit, rays["t_hit"], 0.0)[None, :], dtype),
+        radiance_factor=jnp.asarray(rays["factor"][None, :], dtype),
+    )
+
+
+def prepare_render(
+    scene: Scene, settings: RenderSettings | None = None, dtype=jnp.float32
+) -> RenderGeometry:
+    """Precompute the static geometry of the single-scattering image of ``scene``.
+
+    Parameters
+    ----------
+    scene : Scene
+    settings : RenderSettings, optional
+        Quadrature sizes; the defaults are the tested ones.
+    dtype : float32 or float64
+        Precision of the traced computation (the geometry itself is computed in float64).
+    """
+    return _prepare(scene, settings or RenderSettings(), dtype)
+
+
+def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
+    nx, ny = scene.camera.resolution
+    r = float(scene.source.radius)
+    ii, jj = _pixel_grid(ny, nx)
+    centre = _trace(scene, ii + 0.5, jj + 0.5)
+    valid = centre["valid"]
+    closest = centre["origin"] + centre["t0"][:, None] * centre["direction"]
+    fp = _footprint(closest.reshape(ny, nx, 3)).ravel()
+    rim = valid & (np.abs(centre["b"] - r) < fp)
+    plain = valid & ~rim
+
+    # Glow rays: centre rays of plain pixels, sub-rays of rim pixels.
+    pix = np.flatnonzero(plain)
+    glow = _select(centre, plain)
+    glow_index, glow_weight = pix, glow["factor"]
+    rim_pix = np.flatnonzero(rim)
+    if len(rim_pix):
+        n = st.glow_subsamples
+        rows, cols, owner = _subsample(ii[rim_pix], jj[rim_pix], n)
+        sub = _trace(scene, rows, cols)
+        ok = sub["valid"]
+        sub = _select(sub, ok)
+        glow = {k: np.concatenate([glow[k], sub[k]]) for k in glow}
+        glow_index = np.concatenate([glow_index, rim_pix[owner[ok]]])
+        glow_weight = np.concatenate([glow_weight, sub["factor"] / n**2])
+
+    near, far, table, mirror = _glow_parts(scene, glow, glow_index, glow_weight, centre["t_exit"][valid], st)
+
+    # The bulb seen directly.
+    cover = np.zeros(nx * ny)
+    path_sum = np.zeros(nx * ny)
+    b_idx, b_w, b_path = [], [], []
+    inner = plain & centre["hit"]
+    b_idx.append(np.flatnonzero(inner))
+    b_w.append(centre["factor"][inner])
+    b_path.append(centre["t_hit"][inner])
+    cover[inner] = 1.0
+    path_sum[inner] = centre["t_hit"][inner]
+    if len(rim_pix):
+        n = st.bulb_subsamples
+        rows, cols, owner = _subsample(ii[rim_pix], jj[rim_pix], n)
+        sub = _trace(scene, rows, cols)
+        ramp = fp[rim_pix][owner] / n  # change of b across one sub-sample
+        cov = np.clip(0.5 + (r - sub["b"]) / ramp, 0.0, 1.0) * sub["valid"] * (sub["t0"] > 0)
+        keep = cov > 0
+        path = np.where(sub["hit"], sub["t_hit"], sub["t0"])
+        owner_pix = rim_pix[owner]
+        b_idx.append(owner_pix[keep])
+        b_w.append((cov * sub["factor"])[keep] / n**2)
+        b_path.append(path[keep])
+        np.add.at(cover, owner_pix, cov / n**2)
+        np.add.at(path_sum, owner_pix, cov * path / n**2)
+    bulb = _Bulb(index=np.concatenate(b_idx), weight=np.concatenate(b_w), path=np.concatenate(b_path))
+    bulb_path = np.where(cover > 0, path_sum / np.maximum(cover, 1e-300), 0.0)
+
+    cast = functools.partial(_cast, dtype=dtype)
+
+    return RenderGeometry(
+        shape=(ny, nx),
+        radius=r,
+        settings=st,
+        near=cast(near),
+        far=cast(far),
+        table=cast(table),
+        mirror=cast(mirror) if mirror is not None else None,
+        bulb=cast(bulb),
+        bulb_coverage=jnp.asarray(cover.reshape(ny, nx), dtype),
+        bulb_path=jnp.asarray(bulb_path.reshape(ny, nx), dtype),
+        radiance_factor=jnp.asarray(centre["factor"].reshape(ny, nx), dtype),
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# The traced render
+# ---------------------------------------------------------------------------------------
+
+
+def _glow_table(table: _Table, sigma_t, lobe_w, lobe_g, radius, n_cap):
+    """Cumulative glow K and its v-derivative on the table grid, both (NB, NV), times b."""
+    cap = cap_integral(table.d, table.psi, table.alpha, sigma_t, radius, lobe_w, lobe_g, n_cap)
+    f = table.dtau_dv * jnp.exp(-sigma_t * table.tau_plus_d) * cap  # dK/dv at nodes+midpoints
+    f_nodes = f[:, ::2]
+    inc = table.dv / 6.0 * (f_nodes[:, :-1] + 4.0 * f[:, 1::2] + f_nodes[:, 1:])
+    k = jnp.concatenate([jnp.zeros_like(inc[:, :1]), jnp.cumsum(inc, axis=1)], axis=1)
+    k = k - k[:, table.j0 : table.j0 + 1]
+    b = table.b[:, None]
+    return jnp.concatenate([(b * k).ravel(), (b * f_nodes).ravel()])
+
+
+def glow_along_rays(geom: RenderGeometry, sigma_t, lobe_w, lobe_g):
+    """Single-scattered radiance per glow ray for one channel, per unit σs·L.
+
+    Returns (near, far, mirror): values in the water for the near rays, the far rays
+    and (if enabled) the wall-reflected glow of every glow ray.
+    """
+    st = geom.settings
+    r = geom.radius
+    near = geom.near
+    cap = cap_integral(near.d, near.psi, near.alpha, sigma_t, r, lobe_w, lobe_g, st.cap_nodes)
+    near_val = jnp.sum(near.dt * jnp.exp(-sigma_t * (near.t + near.d - r)) * cap, axis=-1)
+    table = _glow_table(geom.table, sigma_t, lobe_w, lobe_g, r, st.cap_nodes)
+    far = geom.far
+    far_val = jnp.exp(-sigma_t * far.t0_minus_r) * jnp.sum(far.tap_weights * table[far.taps], axis=-1)
+    mirror_val = None
+    if geom.mirror is not None:
+        m = geom.mirror
+        p = jnp.zeros_like(m.cos_theta)
+        for k in range(lobe_g.shape[-1]):
+            p = p + lobe_w[k] * phase_hg(m.cos_theta, lobe_g[k])
+        mirror_val = jnp.sum(m.geometric * jnp.exp(-sigma_t * m.path) * p, axis=-1)
+    return near_val, far_val, mirror_val
+
+
+def _channel_images(geom: RenderGeometry, sigma_a, sigma_s, lobe_w, lobe_g, radiance):
+    """(glow, bulb) flat images of one channel."""
+    n_pix = geom.shape[0] * geom.shape[1]
+    sigma_t = sigma_a + sigma_s
+    near_val, far_val, mirror_val = glow_along_rays(geom, sigma_t, lobe_w, lobe_g)
+    glow = jnp.zeros(n_pix, near_val.dtype)
+    glow = glow.at[geom.near.index].add(geom.near.weight * near_val)
+    glow = glow.at[geom.far.index].add(geom.far.weight * far_val)
+    if mirror_val is not None:
+        glow = glow.at[geom.mirror.index].add(geom.mirror.weight * mirror_val)
+    glow = sigma_s * radiance * glow
+    bulb = jnp.zeros(n_pix, near_val.dtype)
+    bulb = bulb.at[geom.bulb.index].add(geom.bulb.weight * jnp.exp(-sigma_t * geom.bulb.path))
+    return glow, radiance * bulb
+
+
+@eqx.filter_jit
+def render_components(
+    geom: RenderGeometry, medium: Medium, source_radiance: ArrayLike = 1.0
+) -> tuple[Float[Array, "H W C"], Float[Array, "H W C"]]:
+    """The single-scattered glow and the directly seen bulb, separately, in air.
+
+    Parameters
+    ----------
+    geom : RenderGeometry
+        From :func:`prepare_render`.
+    medium : Medium
+        σa, σs (1/mm) and HG lobes per channel.
+    source_radiance : scalar or (C,)
+        Radiance of the bulb's surface inside the water (camera units).
+
+    Returns
+    -------
+    glow, bulb : (H, W, C) arrays, radiance at the camera.
+    """
+    dtype = geom.radiance_factor.dtype
+    c = medium.sigma_s.shape[0]
+    radiance = jnp.broadcast_to(jnp.asarray(source_radiance, dtype), (c,))
+    glow, bulb = jax.vmap(_channel_images, in_axes=(None, 0, 0, 0, 0, 0))(
+        geom,
+        medium.sigma_a.astype(dtype),
+        medium.sigma_s.astype(dtype),
+        medium.lobe_weights.astype(dtype),
+        medium.lobe_g.astype(dtype),
+        radiance,
+    )
+    h, w = geom.shape
+    return glow.T.reshape(h, w, c), bulb.T.reshape(h, w, c)
+
+
+def render(geom: RenderGeometry, medium: Medium, source_radiance: ArrayLike = 1.0) -> Float[Array, "H W C"]:
+    """The model's noiseless photograph: single-scattered glow plus the bulb, (H, W, C)."""
+    glow, bulb = render_components(geom, medium, source_radiance)
+    return glow + bulb
