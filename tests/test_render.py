@@ -1,0 +1,251 @@
+"""The single-scattering image: quadrature against brute force, limits, symmetry,
+Beer–Lambert, gradients, sub-pixel bulb flux, float32 against float64."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import quad
+
+from data_synthetic.brute_force import single_scatter_ray
+from model import Medium, prepare_render, render, render_components
+from model.optics import front_wall_reflectance
+from model.render import RenderSettings, prepare_points, trace_points
+from tests.conftest import make_scene, rays_at_impact
+
+NO_MIRROR = RenderSettings(wall_reflection=False)
+
+
+def _glow_at(scene, rows, cols, medium, settings=NO_MIRROR, dtype=jnp.float64):
+    geom = prepare_points(scene, rows, cols, settings, dtype=dtype)
+    glow, bulb = render_components(geom, medium, 1.0)
+    return np.asarray(glow)[0], np.asarray(bulb)[0]
+
+
+@pytest.fixture(scope="module")
+def default_scene_512():
+    return make_scene()
+
+
+# Rays by impact parameter b/r: on-axis, inside and outside grazing, near, table, far.
+CASES = {"on-axis": 0.0, "grazing-inside": 0.99, "grazing-outside": 1.01, "near": 1.5, "table": 3.0, "far": 10.0}
+
+
+@pytest.mark.parametrize("g", [0.0, 0.5, 0.9, 0.95])
+def test_quadrature_matches_brute_force(default_scene_512, g):
+    scene = default_scene_512
+    r = scene.source.radius
+    rows, cols = rays_at_impact(scene, [f * r for f in CASES.values()])
+    tr = trace_points(scene, rows, cols)
+    sigma_a, sigma_s = 2e-5, 0.004
+    glow, _ = _glow_at(scene, rows, cols, Medium.hg([sigma_a], [sigma_s], [g]))
+    for k, name in enumerate(CASES):
+        ref = tr["factor"][k] * single_scatter_ray(
+            tr["origin"][k], tr["direction"][k], tr["t_end"][k], scene.source.position, r,
+            sigma_s, sigma_a + sigma_s, [(1.0, g)], n_per_panel=8, epsrel=1e-6)
+        assert glow[k, 0] == pytest.approx(ref, rel=2e-3), f"{name}: b = {tr['b'][k]:.3f} mm"
+
+
+def test_quadrature_oblique_camera_and_mixture(oblique_scene):
+    """An oblique view of an off-centre bulb with a two-lobe mixture (forward + backward)."""
+    scene = oblique_scene
+    r = scene.source.radius
+    rows, cols = rays_at_impact(scene, [1.2 * r, 2.5 * r, 8 * r], row=38.0)
+    tr = trace_points(scene, rows, cols)
+    medium = Medium(jnp.array([1e-4]), jnp.array([0.006]), jnp.array([[0.8, 0.2]]), jnp.array([[0.92, -0.3]]))
+    glow, _ = _glow_at(scene, rows, cols, medium)
+    for k in range(len(rows)):
+        ref = tr["factor"][k] * single_scatter_ray(
+            tr["origin"][k], tr["direction"][k], tr["t_end"][k], scene.source.position, r,
+            0.006, 0.0061, [(0.8, 0.92), (0.2, -0.3)], n_per_panel=8, epsrel=1e-6)
+        assert glow[k, 0] == pytest.approx(ref, rel=2e-3), f"b = {tr['b'][k]:.3f} mm"
+
+
+def test_isotropic_glow_closed_form_in_the_limit_of_no_extinction(default_scene_512):
+    """g = 0, σt → 0: the glow is σs L/(4π) ∫ Ω(t) dt with Ω = 2π(1 − √(1 − r²/d²))."""
+    scene = default_scene_512
+    r = scene.source.radius
+    depth = -float(scene.source.position[2])
+    sigma_s = 1e-9
+    rows, cols = rays_at_impact(scene, [0.0, 4.0 * r])
+    tr = trace_points(scene, rows, cols)
+    glow, _ = _glow_at(scene, rows, cols, Medium.hg([0.0], [sigma_s], [0.0]))
+    glow = glow[:, 0] / sigma_s
+
+    def antiderivative(d):
+        return d - np.sqrt(d * d - r * r) + r * np.arccos(r / d)
+
+    # Through the centre at normal incidence: d runs from the front wall (depth) down to r.
+    assert tr["b"][0] < 1e-9 and tr["t_hit"][0] == pytest.approx(depth - r)
+    exact = 0.5 * (antiderivative(depth) - antiderivative(r)) * tr["factor"][0]
+    assert glow[0] == pytest.approx(exact, rel=1e-5)
+    b, t0, t_end = tr["b"][1], tr["t0"][1], tr["t_end"][1]
+    solid = lambda t: 2 * np.pi * (1 - np.sqrt(1 - r * r / (b * b + (t - t0) ** 2)))  # noqa: E731
+    exact = quad(solid, 0, t_end, points=[t0], epsrel=1e-12, limit=200)[0] / (4 * np.pi) * tr["factor"][1]
+    assert glow[1] == pytest.approx(exact, rel=1e-5)
+
+
+def test_point_source_form_is_low_near_the_bulb(default_scene_512):
+    """For g = 0.93 the point form π r² L p(cos ψ)/d² underestimates the glow near the bulb."""
+    scene = default_scene_512
+    r = scene.source.radius
+    g, sigma_s = 0.93, 1e-4
+    rows, cols = rays_at_impact(scene, [4 * r, 10 * r, 30 * r])
+    tr = trace_points(scene, rows, cols)
+    glow, _ = _glow_at(scene, rows, cols, Medium.hg([0.0], [sigma_s], [g]))
+    deficit = []
+    for k in range(3):
+        b, t0 = tr["b"][k], tr["t0"][k]
+
+        def point_form(t):
+            d = np.hypot(b, t - t0)
+            mu = (t0 - t) / d
+            p = (1 - g * g) / (4 * np.pi * (1 + g * g - 2 * g * mu) ** 1.5)
+            return sigma_s * np.exp(-sigma_s * (t + d - r)) * np.pi * r * r * p / d**2
+
+        pf = quad(point_form, 0, tr["t_end"][k], points=[t0], epsrel=1e-11, limit=300)[0] * tr["factor"][k]
+        deficit.append(1 - pf / glow[k, 0])
+    assert 0.03 < deficit[0] < 0.07  # measured 5.3 % at 4 bulb radii
+    assert 0.005 < deficit[1] < 0.02  # 0.95 % at 10
+    assert 0 < deficit[2] < 0.002  # and it vanishes far away
+
+
+def test_wall_reflection_term(default_scene_512):
+    """The glow of the bulb's Fresnel image in the front wall, against a direct 1-D integral."""
+    scene = default_scene_512
+    r = scene.source.radius
+    c = np.asarray(scene.source.position)
+    rows, cols = rays_at_impact(scene, [0.0, 20.0])
+    tr = trace_points(scene, rows, cols)
+    sigma_s = 0.002
+    for g in (0.0, 0.9):
+        medium = Medium.hg([0.0], [sigma_s], [g])
+        with_m, _ = _glow_at(scene, rows, cols, medium, RenderSettings())
+        without, _ = _glow_at(scene, rows, cols, medium, NO_MIRROR)
+        mirror = with_m[:, 0] - without[:, 0]
+        c_img = np.array([c[0], c[1], -c[2]])
+        for k in range(2):
+            o, u = tr["origin"][k], tr["direction"][k]
+
+            def f(t):
+                x = o + t * u
+                v = x - c_img
+                d = np.linalg.norm(v)
+                cos_scatter = -(v / d) @ u
+                p = (1 - g * g) / (4 * np.pi * (1 + g * g - 2 * g * cos_scatter) ** 1.5)
+                refl = float(front_wall_reflectance(-v[2] / d, scene.tank, scene.medium_ior))
+                solid = 2 * np.pi * (1 - np.sqrt(1 - (r / d) ** 2))
+                return sigma_s * np.exp(-sigma_s * (t + d - r)) * solid * p * refl
+
+            exact = quad(f, 0, tr["t_end"][k], epsrel=1e-10, limit=200)[0] * tr["factor"][k]
+            assert mirror[k] == pytest.approx(exact, rel=1e-4)
+            # Small: about R ≈ 4.5 % of light that must scatter backwards to reach the camera.
+            assert 0 < mirror[k] / without[k, 0] < (0.03 if g == 0 else 1e-3)
+
+
+def test_image_is_symmetric_for_a_centred_setup(small_scene):
+    img = np.asarray(render(prepare_render(small_scene), Medium.hg([1e-5], [0.003], [0.9])))[..., 0]
+    scale = img.max()
+    np.testing.assert_allclose(img, img[:, ::-1], atol=1e-6 * scale)
+    np.testing.assert_allclose(img, img[::-1, :], atol=1e-6 * scale)
+    np.testing.assert_allclose(img, img.T, atol=1e-6 * scale)
+
+
+def test_no_glow_without_scattering(small_scene):
+    glow, bulb = render_components(prepare_render(small_scene), Medium.hg([0.01], [0.0], [0.9]))
+    assert float(jnp.max(jnp.abs(glow))) == 0.0 and float(jnp.max(bulb)) > 0.0
+
+
+def test_beer_lambert_for_the_bulb(small_scene):
+    depth = -float(small_scene.source.position[2])
+    r = small_scene.source.radius
+    axis = prepare_points(small_scene, [48.0], [48.0])  # the ray through the bulb's centre
+    geom = prepare_render(small_scene, dtype=jnp.float64)
+    clear = Medium.hg([0.0], [0.0], [0.0])
+    _, axis_clear = render_components(axis, clear)
+    _, image_clear = render_components(geom, clear)
+    for sigma_t in (0.001, 0.01, 0.03):
+        medium = Medium.hg([sigma_t / 2], [sigma_t / 2], [0.5])
+        _, bulb = render_components(axis, medium)
+        # The axis meets the bulb's nearest point, depth − r behind the wall.
+        assert float(bulb[0, 0, 0] / axis_clear[0, 0, 0]) == pytest.approx(np.exp(-sigma_t * (depth - r)), rel=1e-9)
+        _, bulb = render_components(geom, medium)
+        flux = float(jnp.sum(bulb) / jnp.sum(image_clear))
+        assert np.exp(-sigma_t * depth) < flux < np.exp(-sigma_t * (depth - r))
+
+
+def test_bulb_flux_without_refraction_matches_the_projected_disk():
+    """Water and glass of index 1: the bulb's image is a disk of radius f·tan(asin(r/D))."""
+    for res in (64, 96, 160):  # bulb radius ≈ 1.2, 1.8, 3.0 pixels
+        scene = make_scene(**{"camera.resolution": [res, res], "medium.ior": 1.0, "tank.wall": 0.0})
+        geom = prepare_render(scene, dtype=jnp.float64)
+        _, bulb = render_components(geom, Medium.hg([0.0], [0.0], [0.0]))
+        pitch = 36.0 / res
+        distance = 1500.0 + 125.0
+        alpha = np.arcsin(5.0 / distance)
+        disk = np.pi * (135.0 * np.tan(alpha)) ** 2
+        assert float(jnp.sum(bulb)) * pitch**2 == pytest.approx(disk, rel=0.01), f"{res} px"
+
+
+def test_bulb_flux_with_refraction_matches_dense_supersampling():
+    """Through glass and water, against the hit fraction of 64 × 64 rays per pixel."""
+    scene = make_scene(**{"camera.resolution": [80, 80]})
+    geom = prepare_render(scene, dtype=jnp.float64)
+    _, bulb = render_components(geom, Medium.hg([0.0], [0.0], [0.0]))
+    rows, cols = np.nonzero(np.asarray(bulb)[..., 0] > 0)
+    i0, i1, j0, j1 = rows.min() - 1, rows.max() + 2, cols.min() - 1, cols.max() + 2
+    n = 64
+    off = (np.arange(n) + 0.5) / n
+    rr, cc = np.meshgrid(np.arange(i0, i1)[:, None] + off[None, :], np.arange(j0, j1)[:, None] + off[None, :],
+                         indexing="ij")
+    tr = trace_points(scene, rr.ravel(), cc.ravel())
+    dense = np.sum(tr["hit"] * tr["factor"]) / n**2
+    assert float(jnp.sum(bulb)) == pytest.approx(dense, rel=0.01)
+    assert int(np.sum(np.asarray(bulb)[..., 0] > 0)) < 40  # it really spans only a few pixels
+
+
+def test_float32_is_accurate(small_scene):
+    medium = Medium.hg([1e-5, 3e-5], [0.001, 0.004], [0.93, 0.5])
+    a = np.asarray(render(prepare_render(small_scene), medium))
+    b = np.asarray(render(prepare_render(small_scene, dtype=jnp.float64), medium))
+    assert a.dtype == np.float32 and b.dtype == np.float64
+    mask = b > 1e-12
+    assert np.max(np.abs(a[mask] / b[mask] - 1)) < 1e-4
+
+
+@pytest.fixture(scope="module")
+def tiny_geometry():
+    scene = make_scene(**{"camera.resolution": [24, 24], "camera.focal_length": 60.0})
+    return prepare_render(scene, dtype=jnp.float64)
+
+
+def _image_of(geom, params):
+    sigma_a, sigma_s, g, radiance = params[0:3], params[3:6], params[6:9], params[9]
+    return render(geom, Medium.hg(sigma_a, sigma_s, g), radiance)
+
+
+# Compiled once per test process, shared by the parametrised cases.
+_jacobian = jax.jit(jax.jacfwd(_image_of, argnums=1))
+_image = jax.jit(_image_of)
+_gradient_of_sum = jax.jit(jax.grad(lambda geom, p: jnp.sum(_image_of(geom, p)), argnums=1))
+
+
+def test_gradients_match_finite_differences(tiny_geometry):
+    params = jnp.array([2e-5, 4e-5, 1e-4, 0.002, 0.003, 0.004, 0.93, 0.6, -0.2, 1.7])
+    rng = np.random.default_rng(0)
+    jac = _jacobian(tiny_geometry, params)
+    assert jac.shape == (24, 24, 3, 10) and bool(jnp.all(jnp.isfinite(jac)))
+    for k in range(10):
+        step = 1e-4 * abs(float(params[k]))
+        e = jnp.zeros(10).at[k].set(step)
+        fd = (_image(tiny_geometry, params + e) - _image(tiny_geometry, params - e)) / (2 * step)
+        w = rng.normal(size=fd.shape)
+        assert float(jnp.sum(w * jac[..., k])) == pytest.approx(float(jnp.sum(w * fd)), rel=1e-5, abs=1e-14)
+
+
+@pytest.mark.parametrize("g", [-0.9, 0.0, 0.5, 0.95, 0.995])
+@pytest.mark.parametrize("sigma_a,sigma_s", [(0.0, 1e-7), (1e-3, 0.05)])
+def test_gradients_are_finite_across_the_valid_range(tiny_geometry, g, sigma_a, sigma_s):
+    params = jnp.array([sigma_a] * 3 + [sigma_s] * 3 + [g] * 3 + [1.0])
+    grad = _gradient_of_sum(tiny_geometry, params)
+    assert bool(jnp.all(jnp.isfinite(grad)))
