@@ -72,6 +72,7 @@ __all__ = [
     "RenderGeometry",
     "prepare_render",
     "prepare_points",
+    "trace_points",
     "render",
     "render_components",
     "cap_integral",
@@ -111,6 +112,12 @@ def _phase_width(lobe_weights: Array, lobe_g: Array) -> Array:
     w = hg_lobe_width(lobe_g)
     significant = (lobe_weights > 1e-3) & (lobe_g > 0)
     return jnp.min(jnp.where(significant, w, 1.0))
+
+
+def _sqrt_nonneg(x: Array) -> Array:
+    """√max(x, 0) with a zero (not NaN) derivative where x ≤ 0."""
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
 
 def cap_integral(
@@ -168,7 +175,7 @@ def cap_integral(
         beta = jnp.clip(beta_peak[..., None] + side * delta, 0.0, alpha[..., None])
         sb, cb = sin_bounded(beta), cos_bounded(beta)
         dd = d[..., None]
-        ell_rel = dd * cb - jnp.sqrt(jnp.maximum(radius * radius - (dd * sb) ** 2, 0.0)) - (dd - radius)
+        ell_rel = dd * cb - _sqrt_nonneg(radius * radius - (dd * sb) ** 2) - (dd - radius)
         att = jnp.exp(-sigma_t * ell_rel)
         phase = jnp.zeros_like(beta)
         for k in range(jnp.shape(lobe_g)[-1]):
@@ -266,8 +273,15 @@ def _trace_jit(scene: Scene, rows: Array, cols: Array) -> dict[str, Array]:
                 t_exit=t_exit, t0=t0, b=b, hit=hit, t_hit=t_hit)
 
 
-def _trace(scene: Scene, rows: np.ndarray, cols: np.ndarray) -> dict[str, np.ndarray]:
-    """Rays through image points (pixel coordinates), refracted into the water (float64)."""
+def trace_points(scene: Scene, rows: ArrayLike, cols: ArrayLike) -> dict[str, np.ndarray]:
+    """Camera rays through image points (pixel coordinates), refracted into the water.
+
+    Returns a dict of float64/bool NumPy arrays, one entry per point: ``origin`` and
+    ``direction`` in the water, ``factor`` (T_wall/n², 0 for rays that miss the
+    tank), ``valid``, ``t_exit`` (to the black walls), ``t0`` and ``b`` (closest
+    approach to the bulb's centre), ``hit``, ``t_hit`` and ``t_end`` (where the ray's
+    glow ends: the bulb or the wall).
+    """
     rows = jnp.asarray(rows, jnp.float64)
     cols = jnp.asarray(cols, jnp.float64)
     out = {k: np.asarray(v) for k, v in _trace_jit(scene, rows, cols).items()}
@@ -338,8 +352,13 @@ def _near_rays(rays, index, weight, r, settings) -> _NearRays:
     return _NearRays(index=index, weight=weight, t=t, dt=dt, d=d, psi=psi, alpha=alpha)
 
 
-def _table_axes(b_min: float, b_max: float, t_max: float, r: float, settings):
-    """Rows (impact parameters) and the v axis of the cumulative table."""
+def _table_axes(b_min: float, b_max: float, r: float, settings):
+    """Rows (impact parameters) and the v axis of the cumulative table.
+
+    The integrand stays finite as χ → ±π/2 (it tends to π r² p(cos ψ)/b), so the v axis
+    runs over the whole ray, clipped only at |τ| ≈ 10⁷ b; a cutoff at the tank's size
+    would put a kink within one cell of some queries.
+    """
     nb = settings.table_rows
     # Catmull–Rom needs one row below and two above every query.
     lo, hi = math.log(b_min), math.log(max(b_max, b_min * 1.0001))
@@ -352,14 +371,14 @@ def _table_axes(b_min: float, b_max: float, t_max: float, r: float, settings):
     nv = int(math.ceil(math.asinh(math.pi / w0) / dv)) + 1
     v = dv * np.arange(2 * nv - 1) / 2.0  # nodes and midpoints
     b = np.exp(log_b)
+    edge = 0.5 * math.pi - 1e-7
     chi = -0.5 * math.pi + w0 * np.sinh(v)
-    chi_max = np.arctan(t_max / b)[:, None]
-    inside = np.abs(chi)[None, :] < chi_max
-    chi_c = np.clip(chi[None, :], -chi_max, chi_max)
+    inside = np.abs(chi) < edge
+    chi_c = np.clip(chi, -edge, edge)[None, :]
     tau = b[:, None] * np.tan(chi_c)
-    dtau_dv = np.where(inside, b[:, None] / np.cos(chi_c) ** 2 * w0 * np.cosh(v)[None, :], 0.0)
+    dtau_dv = np.where(inside[None, :], b[:, None] / np.cos(chi_c) ** 2 * w0 * np.cosh(v)[None, :], 0.0)
     d = np.hypot(b[:, None], tau)
-    psi = 0.5 * math.pi + chi_c
+    psi = np.broadcast_to(0.5 * math.pi + chi_c, d.shape)
     alpha = np.arcsin(r / d)
     return dict(log_b=log_b, step=step, b=b, d=d, psi=psi, alpha=alpha, tau_plus_d=tau + d,
                 dtau_dv=dtau_dv, dv=dv, nv=nv, j0=j0, w0=w0)
@@ -442,16 +461,15 @@ def _select(rays: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarr
     return {k: v[mask] for k, v in rays.items()}
 
 
-def _glow_parts(scene: Scene, glow, glow_index, glow_weight, t_exits, st: RenderSettings):
+def _glow_parts(scene: Scene, glow, glow_index, glow_weight, st: RenderSettings):
     """Split glow rays into near (direct quadrature) and far (table) and build both."""
     r = float(scene.source.radius)
 
     near_mask = glow["hit"] | (glow["b"] < st.near_radius * r)
     near = _near_rays(_select(glow, near_mask), glow_index[near_mask], glow_weight[near_mask], r, st)
     far_rays = _select(glow, ~near_mask)
-    t_max = 1.5 * float(np.max(t_exits, initial=1.0))
     b_far = far_rays["b"] if len(far_rays["b"]) else np.array([st.near_radius * r])
-    axes = _table_axes(float(np.min(b_far)), float(np.max(b_far)), t_max, r, st)
+    axes = _table_axes(float(np.min(b_far)), float(np.max(b_far)), r, st)
     taps, tap_w = _far_taps(far_rays, axes)
     far = _FarRays(index=glow_index[~near_mask], weight=glow_weight[~near_mask],
                    t0_minus_r=far_rays["t0"] - r, taps=taps, tap_weights=tap_w)
@@ -483,11 +501,11 @@ def prepare_points(
     st = settings or RenderSettings()
     rows = np.atleast_1d(np.asarray(rows, float)).ravel()
     cols = np.atleast_1d(np.asarray(cols, float)).ravel()
-    rays = _trace(scene, rows, cols)
+    rays = trace_points(scene, rows, cols)
     ok = rays["valid"]
     idx = np.flatnonzero(ok)
     glow = _select(rays, ok)
-    near, far, table, mirror = _glow_parts(scene, glow, idx, glow["factor"], glow["t_exit"], st)
+    near, far, table, mirror = _glow_parts(scene, glow, idx, glow["factor"], st)
     hit = ok & rays["hit"]
     n = len(rows)
     bulb = _Bulb(index=np.flatnonzero(hit), weight=rays["factor"][hit], path=rays["t_hit"][hit])
@@ -521,7 +539,7 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
     nx, ny = scene.camera.resolution
     r = float(scene.source.radius)
     ii, jj = _pixel_grid(ny, nx)
-    centre = _trace(scene, ii + 0.5, jj + 0.5)
+    centre = trace_points(scene, ii + 0.5, jj + 0.5)
     valid = centre["valid"]
     closest = centre["origin"] + centre["t0"][:, None] * centre["direction"]
     fp = _footprint(closest.reshape(ny, nx, 3)).ravel()
@@ -536,14 +554,14 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
     if len(rim_pix):
         n = st.glow_subsamples
         rows, cols, owner = _subsample(ii[rim_pix], jj[rim_pix], n)
-        sub = _trace(scene, rows, cols)
+        sub = trace_points(scene, rows, cols)
         ok = sub["valid"]
         sub = _select(sub, ok)
         glow = {k: np.concatenate([glow[k], sub[k]]) for k in glow}
         glow_index = np.concatenate([glow_index, rim_pix[owner[ok]]])
         glow_weight = np.concatenate([glow_weight, sub["factor"] / n**2])
 
-    near, far, table, mirror = _glow_parts(scene, glow, glow_index, glow_weight, centre["t_exit"][valid], st)
+    near, far, table, mirror = _glow_parts(scene, glow, glow_index, glow_weight, st)
 
     # The bulb seen directly.
     cover = np.zeros(nx * ny)
@@ -558,7 +576,7 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
     if len(rim_pix):
         n = st.bulb_subsamples
         rows, cols, owner = _subsample(ii[rim_pix], jj[rim_pix], n)
-        sub = _trace(scene, rows, cols)
+        sub = trace_points(scene, rows, cols)
         ramp = fp[rim_pix][owner] / n  # change of b across one sub-sample
         cov = np.clip(0.5 + (r - sub["b"]) / ramp, 0.0, 1.0) * sub["valid"] * (sub["t0"] > 0)
         keep = cov > 0
