@@ -20,7 +20,7 @@ G_VALUES = [-0.9, -0.5, 0.0, 0.3, 0.7, 0.9, 0.95, 0.99]
 def _sphere_moment(f, power):
     # ∫ f(μ) μ^k dω = 2π ∫_{-1}^{1} f(μ) μ^k dμ, split where a sharp lobe sits.
     val, _ = quad(lambda mu: 2 * np.pi * float(f(mu)) * mu**power, -1, 1, points=[0.9, 0.99, 0.999, -0.9, -0.99],
-                  limit=400, epsabs=0, epsrel=1e-11)
+                  limit=400, epsabs=1e-13, epsrel=1e-11)
     return val
 
 
