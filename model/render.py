@@ -12,9 +12,10 @@ from the point to the sphere's surface along ω, u the ray direction and p the p
 function (an HG mixture). Far from the bulb the inner integral tends to the point form
 π r² L p(cos ψ) e^{−σt(d−r)} / d²; near it, it does not, because the cap is as wide as
 the HG lobe. The bulb itself contributes L e^{−σt t_hit} to the rays that hit it. Light
-of the bulb that the front wall reflects back into the tank (its Fresnel image, with
-total internal reflection beyond 48.6° at a glass/air face) adds a small glow of its
-own, computed in the point form about the mirror image of the bulb. Everything is
+of the bulb that the front wall reflects back into the tank (its Fresnel images in the
+wall's two faces, the outer one reflecting totally beyond 48.6° in the water) adds a
+glow of its own, small except near the tank's edges, computed in the point form about
+each image (``_mirror_nodes``). Everything is
 finally multiplied by T_wall / n_water² (``model.optics``).
 
 Quadrature (all of it Gauss–Legendre, the sizes tested against brute force in
@@ -35,9 +36,12 @@ Quadrature (all of it Gauss–Legendre, the sizes tested against brute force in
   ray's value is a small difference of large ones. K is interpolated by cubic Hermite
   polynomials in v, with its exact derivative, and Catmull–Rom in log b.
 
-Sub-pixel coverage: pixels on the rim of the bulb's image are supersampled (the bulb
-with an antialiased edge on 16 × 16 samples, the glow on 3 × 3), so that the bulb's
-flux is right even when it spans a few pixels. Elsewhere a pixel is its centre ray.
+Pixels: a sensor pixel averages over its area (a box filter). Pixels on the rim of the
+bulb's image are supersampled (the bulb with an antialiased edge on 16 × 16 samples),
+so that the bulb's flux is right even when it spans a few pixels; the glow is
+supersampled on 3 × 3 rays there, on the tank's silhouette, and wherever the pixel's
+footprint exceeds 0.15 of its distance from the bulb (the glow's curvature). Elsewhere
+a pixel is its centre ray, as DESIGN.md samples it.
 
 The geometry of every ray and node is fixed by the setup and computed once, in
 float64, by :func:`prepare_render`; :func:`render` is then a pure jitted function of
@@ -90,7 +94,8 @@ class RenderSettings(eqx.Module):
     table_rows: int = 64  # log-spaced impact parameters
     table_dv: float = 0.04  # spacing of the table's v axis
     table_w0: float = 0.005  # rad, grading scale of χ near the forward direction
-    glow_subsamples: int = 3  # per axis, on the rim of the bulb's image
+    glow_subsamples: int = 3  # per axis, where a pixel's centre does not represent it
+    box_filter_ratio: float = 0.15  # supersample the glow where footprint > ratio × impact parameter
     bulb_subsamples: int = 16  # per axis, on the rim of the bulb's image
     wall_reflection: bool = True
 
@@ -417,7 +422,21 @@ def _wall_reflectance_jit(cos_wall, scene):
 
 
 def _mirror_nodes(rays, scene: Scene, settings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Point-form nodes for the bulb's image in the front wall (reflected about z = 0)."""
+    """Point-form nodes for the bulb's images in the front wall's two faces.
+
+    The inner face (glass/water, or water/air without glass) is a plane mirror at z = 0:
+    the image is the bulb reflected about it, with reflectance R_inner. Light reflected
+    by the outer face (glass/air, totally beyond 48.6° in the water) crosses the glass
+    twice and comes back displaced by 2·wall·tan θ_glass: for each node the water angle θ
+    of that path is solved for (Newton on sin θ), the image's solid angle is π r²/(D_t D_s)
+    with its tangential and sagittal distances D_t = Z/cos θ + 2 wall k cos²θ/cos³θ_g,
+    D_s = Z/cos θ + 2 wall k/cos θ_g (k = n_water/n_glass, Z the two depths), and the
+    reflectance is T_inner² R_outer/(1 − R_outer R_inner).
+    Returns (geometric weight dt·Ω·R, path length in water, cos of the scattering angle),
+    each (R, 2N): the inner face's N nodes, then the outer face's.
+    """
+    from .optics import _wall_faces
+
     c = np.asarray(scene.source.position, float)
     r = float(scene.source.radius)
     c_img = np.array([c[0], c[1], -c[2]])
@@ -427,12 +446,73 @@ def _mirror_nodes(rays, scene: Scene, settings) -> tuple[np.ndarray, np.ndarray,
     b = np.sqrt(np.maximum(np.sum(oc * oc, axis=-1) - t0**2, 0.0))
     s_e = np.hypot(b, r)
     t, tau, dt = _chi_nodes(t0, b, t_end, s_e, settings.mirror_nodes)
+    x = o[:, None, :] + t[..., None] * u[:, None, :]
+    faces = jax.jit(lambda cw: _wall_faces(cw, scene.tank, scene.medium_ior))
+    # Inner face: the plane mirror.
     d = np.hypot(b[:, None], tau)
-    solid = 2 * np.pi * (1 - np.sqrt(np.clip(1 - (r / d) ** 2, 0, 1)))
-    x_z = o[:, 2:3] + t * u[:, 2:3]
-    cos_wall = np.clip((c_img[2] - x_z) / d, 0.0, 1.0)
-    refl = _np(_wall_reflectance_jit(jnp.asarray(cos_wall), scene))
-    return dt * solid * refl, t + d - r, -tau / d
+    solid1 = 2 * np.pi * (1 - np.sqrt(np.clip(1 - (r / d) ** 2, 0, 1)))
+    cos_wall = np.clip((c_img[2] - x[..., 2]) / d, 0.0, 1.0)
+    r_outer, r_inner = (np.asarray(a) for a in faces(jnp.asarray(cos_wall)))
+    geo1, path1, cos1 = dt * solid1 * r_inner, t + d - r, -tau / d
+    # Outer face: the displaced path through the glass.
+    wall = float(scene.tank.wall)
+    k = float(scene.medium_ior) / float(scene.tank.glass_ior) if wall > 0 else 1.0
+    z_sum = -x[..., 2] - c[2]
+    horiz = c[:2] - x[..., :2]
+    rho = np.linalg.norm(horiz, axis=-1)
+    h_dir = horiz / np.maximum(rho, 1e-12)[..., None]
+    sin_w = rho / np.hypot(rho, z_sum)
+    for _ in range(8):
+        cw = np.sqrt(np.maximum(1 - sin_w**2, 1e-15))
+        cg = np.sqrt(np.maximum(1 - (k * sin_w) ** 2, 1e-15))
+        f = z_sum * sin_w / cw + 2 * wall * k * sin_w / cg - rho
+        sin_w = np.clip(sin_w - f / (z_sum / cw**3 + 2 * wall * k / cg**3), 0.0, 1 - 1e-12)
+    cw = np.sqrt(1 - sin_w**2)
+    cg = np.sqrt(np.maximum(1 - (k * sin_w) ** 2, 1e-15))
+    path_w = z_sum / cw
+    d_t = path_w + 2 * wall * k * cw**2 / cg**3
+    d_s = path_w + 2 * wall * k / cg
+    solid2 = np.pi * r * r / (d_t * d_s)
+    r_outer, r_inner = (np.asarray(a) for a in faces(jnp.asarray(cw)))
+    refl2 = (1 - r_inner) ** 2 * r_outer / np.maximum(1 - r_outer * r_inner, 1e-30)
+    arrival = np.concatenate([-sin_w[..., None] * h_dir, -cw[..., None]], axis=-1)
+    cos2 = -np.sum(arrival * u[:, None, :], axis=-1)
+    geo2 = np.where(wall > 0, dt * solid2 * refl2, 0.0)
+    return (np.concatenate([geo1, geo2], axis=1), np.concatenate([path1, t + path_w - r], axis=1),
+            np.concatenate([cos1, cos2], axis=1))
+
+
+def _exit_face(rays, scene: Scene) -> np.ndarray:
+    """Which black wall each ray leaves by: 0/1 left/right, 2/3 bottom/top, 4 back."""
+    end = rays["origin"] + rays["t_exit"][:, None] * rays["direction"]
+    t = scene.tank
+    dist = np.stack([np.abs(end[:, 0] + t.width / 2), np.abs(end[:, 0] - t.width / 2),
+                     np.abs(end[:, 1] + t.height / 2), np.abs(end[:, 1] - t.height / 2),
+                     np.abs(end[:, 2] + t.depth)], axis=-1)
+    return np.argmin(dist, axis=-1)
+
+
+def _edge_rays(scene, ii, jj, owner_pix, n_cover, n_glow):
+    """Glow rays of pixels on the tank's silhouette: coverage × mean over valid sub-rays.
+
+    The fraction of the pixel that sees the water comes from n_cover² validity tests; the
+    glow from the valid rays of the n_glow² subgrid (or, if none is valid, of all valid
+    ones), so that a sharp edge's coverage is not quantised in ninths.
+    """
+    rows, cols, owner = _subsample(ii, jj, n_cover)
+    sub = trace_points(scene, rows, cols)
+    ok = sub["valid"].reshape(len(ii), n_cover, n_cover)
+    step = max(n_cover // n_glow, 1)
+    pick = np.zeros_like(ok)
+    pick[:, step // 2 :: step, step // 2 :: step] = True
+    chosen = ok & pick
+    none = ~chosen.reshape(len(ii), -1).any(axis=1)
+    chosen[none] = ok[none]
+    coverage = ok.reshape(len(ii), -1).mean(axis=1)
+    count = chosen.reshape(len(ii), -1).sum(axis=1)
+    sel = chosen.ravel()
+    per = np.repeat(np.where(count > 0, coverage / np.maximum(count, 1), 0.0), n_cover * n_cover)
+    return _select(sub, sel), owner_pix[owner[sel]], (sub["factor"] * per)[sel]
 
 
 def _pixel_grid(height, width):
@@ -544,22 +624,45 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
     closest = centre["origin"] + centre["t0"][:, None] * centre["direction"]
     fp = _footprint(closest.reshape(ny, nx, 3)).ravel()
     rim = valid & (np.abs(centre["b"] - r) < fp)
-    plain = valid & ~rim
+    # The glow of a pixel is its centre ray unless that is not representative of the
+    # pixel's average (the box filter of a real sensor): on the bulb's rim, where the
+    # pixel straddles the tank's silhouette, and where the footprint is not small
+    # against the distance from the bulb (there the glow's curvature matters).
+    corner_rays = trace_points(scene, *(a.ravel().astype(float) for a in np.meshgrid(
+        np.arange(ny + 1), np.arange(nx + 1), indexing="ij")))
 
-    # Glow rays: centre rays of plain pixels, sub-rays of rim pixels.
+    def at_corners(values):
+        v = values.reshape(ny + 1, nx + 1)
+        return np.stack([v[:-1, :-1], v[1:, :-1], v[:-1, 1:], v[1:, 1:]]).reshape(4, -1)
+
+    corners = at_corners(corner_rays["valid"])
+    faces = at_corners(np.where(corner_rays["valid"], _exit_face(corner_rays, scene), -1))
+    # The silhouette of the tank, and the lines where rays change the wall they leave by
+    # (a kink in the path length, so in the glow).
+    edge = ((valid | corners.any(axis=0)) & ~(valid & corners.all(axis=0))) | (faces != faces[:1]).any(axis=0)
+    curved = valid & (fp > st.box_filter_ratio * centre["b"])
+    boxed = (rim | curved) & ~edge
+    plain = valid & ~boxed & ~edge
+
+    # Glow rays: centre rays of plain pixels, sub-rays of the others.
     pix = np.flatnonzero(plain)
     glow = _select(centre, plain)
     glow_index, glow_weight = pix, glow["factor"]
-    rim_pix = np.flatnonzero(rim)
-    if len(rim_pix):
+    parts = [(glow, glow_index, glow_weight)]
+    boxed_pix = np.flatnonzero(boxed)
+    if len(boxed_pix):
         n = st.glow_subsamples
-        rows, cols, owner = _subsample(ii[rim_pix], jj[rim_pix], n)
+        rows, cols, owner = _subsample(ii[boxed_pix], jj[boxed_pix], n)
         sub = trace_points(scene, rows, cols)
         ok = sub["valid"]
-        sub = _select(sub, ok)
-        glow = {k: np.concatenate([glow[k], sub[k]]) for k in glow}
-        glow_index = np.concatenate([glow_index, rim_pix[owner[ok]]])
-        glow_weight = np.concatenate([glow_weight, sub["factor"] / n**2])
+        parts.append((_select(sub, ok), boxed_pix[owner[ok]], sub["factor"][ok] / n**2))
+    edge_pix = np.flatnonzero(edge)
+    if len(edge_pix):
+        parts.append(_edge_rays(scene, ii[edge_pix], jj[edge_pix], edge_pix, st.bulb_subsamples, st.glow_subsamples))
+    glow = {k: np.concatenate([p[0][k] for p in parts]) for k in glow}
+    glow_index = np.concatenate([p[1] for p in parts])
+    glow_weight = np.concatenate([p[2] for p in parts])
+    rim_pix = np.flatnonzero(rim)
 
     near, far, table, mirror = _glow_parts(scene, glow, glow_index, glow_weight, st)
 

@@ -1,0 +1,712 @@
+"""Monte Carlo renderer of the lit tank with all orders of scattering.
+
+Independent of ``model.render``'s quadrature: it estimates the radiance transport
+equation by path tracing (Veach 1997, ch. 3 and 9; Pharr, Jakob & Humphreys, *PBRT*,
+4th ed., ch. 14). Paths start at the camera (adjoint tracing) and
+
+- enter the water through the glass slab with the slab's Fresnel transmittance and the
+  n² law (the camera ray's weight, as in the model);
+- fly freely with density σt e^{−σt s}; on segments that end at the bulb or a black wall
+  a collision is *forced* inside the segment (weight 1 − e^{−σt T}) and the light that
+  would have passed unscattered is added deterministically (e^{−σt T}), which keeps
+  dilute media from wasting most paths;
+- scatter with probability σs/σt (the albedo weights the path); the new direction is
+  sampled from the HG mixture (inverse CDF of each lobe);
+- at every scattering vertex collect the bulb by next-event estimation: a direction
+  uniformly within the cone the sphere subtends, attenuated by e^{−σt ℓ} to its surface;
+  directions sampled from the phase function that hit the bulb are counted too, and on
+  every segment a second, equi-angular vertex (Kulla & Fajardo 2012) collects the bulb
+  where its light peaks, all weighted by the balance heuristic of multiple importance
+  sampling (Veach & Guibas 1995); the bulb's images in the front wall's two faces are
+  sampled the same way (exact plane mirror; the glass path found by Newton's method);
+- at the front wall, from inside, reflect with the incoherent slab's Fresnel
+  reflectance (total internal reflection at the glass/air face included; a second-face
+  reflection comes back shifted by 2·wall·tan θ_glass per pass) or leave the tank; the
+  bulb reached after such a mirror bounce is counted in full (no NEE could sample it);
+- end at the black walls, at the (black) bulb, or by Russian roulette from the second
+  scattering on (survival q = min(1, β/β₀), weight 1/q: unbiased).
+
+Every path carries one channel. ``max_order = k`` keeps only paths with at most k
+scattering events (mirror bounces do not count); with all orders, the part of every
+path's contribution due to exactly one scattering event is tallied on the side, so one
+run gives the single-scattering image and the full one from the same paths.
+
+The implementation keeps a fixed pool of path slots and starts a new path in a slot as
+soon as its path ends, so every iteration of the jitted loop works on live paths. The
+estimate for a pixel is the mean of its paths' totals and its variance the sample
+variance of those totals over the number of paths. Random numbers are a counter-based
+hash of (seed, path, event, dimension) (``uniforms``): the same seed, scene and
+settings give the same image bit for bit; another number of slots changes it only by
+the rounding of differently vectorised float32 code.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+from model._fastmath import atan_fast, cos_bounded, sin_bounded
+from model.medium import Medium
+from model.optics import enter_water, fresnel_reflectance, pixel_directions
+from model.scene import Scene
+
+__all__ = ["MCSettings", "MCResult", "render_mc", "fluence_mc", "sample_hg", "sample_cone", "uniforms"]
+
+
+# ------------------------------------------------------------------------------ random numbers
+
+
+def _lowbias32(x):
+    """A 32-bit integer hash with low bias (C. Wellons, "Prospecting for hash functions", 2018)."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def uniforms(seed: int, path, event, n: int, dtype=jnp.float32):
+    """n uniforms in [0, 1) for each (path, event): a counter-based generator.
+
+    Every number is a hash of (seed, global path index, event number, dimension), so a
+    path's random numbers do not depend on how paths are scheduled, and the image for a
+    seed is reproducible bit for bit on the same machine. (JAX's threefry costs 22 ns per
+    number on this CPU, this 2 ns.)
+    """
+    key = _lowbias32(jnp.asarray(path).astype(jnp.uint32) ^ jnp.uint32(seed * 0x9E3779B1 & 0xFFFFFFFF))
+    key = _lowbias32(key + jnp.asarray(event).astype(jnp.uint32) * jnp.uint32(0x9E3779B9))
+    dims = jnp.arange(n, dtype=jnp.uint32) * jnp.uint32(0x85EBCA6B) + jnp.uint32(0x27D4EB2F)
+    h = _lowbias32(key[..., None] ^ dims)
+    return (h >> 8).astype(dtype) * jnp.asarray(2.0**-24, dtype)
+
+
+# ------------------------------------------------------------------------------ sampling
+
+
+def sample_hg(u: Array, g: Array) -> Array:
+    """cos θ distributed as the HG phase function (inverse CDF), u uniform in [0, 1)."""
+    small = jnp.abs(g) < 1e-3
+    gs = jnp.where(small, 0.5, g)
+    s = (1.0 - gs * gs) / (1.0 - gs + 2.0 * gs * u)
+    mu = (1.0 + gs * gs - s * s) / (2.0 * gs)
+    return jnp.clip(jnp.where(small, 1.0 - 2.0 * u, mu), -1.0, 1.0)
+
+
+def _onb(n: Array) -> tuple[Array, Array]:
+    """Two unit vectors completing n to an orthonormal basis (Duff et al. 2017, branchless)."""
+    x, y, z = n[..., 0], n[..., 1], n[..., 2]
+    sign = jnp.where(z >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + z)
+    b = x * y * a
+    b1 = jnp.stack([1.0 + sign * x * x * a, sign * b, -sign * x], axis=-1)
+    b2 = jnp.stack([b, sign + y * y * a, -y], axis=-1)
+    return b1, b2
+
+
+def _around(axis: Array, cos_t: Array, u_phi: Array) -> Array:
+    """The unit vector at angle acos(cos_t) from ``axis``, azimuth 2π u_phi."""
+    phi = 2.0 * jnp.pi * u_phi - jnp.pi  # in [−π, π) for the bounded polynomials
+    sin_t = jnp.sqrt(jnp.maximum(1.0 - cos_t * cos_t, 0.0))
+    b1, b2 = _onb(axis)
+    return (sin_t * cos_bounded(phi))[..., None] * b1 + (sin_t * sin_bounded(phi))[..., None] * b2 + cos_t[
+        ..., None] * axis
+
+
+def sample_cone(u1: Array, u2: Array, axis: Array, one_minus_cos_max: Array) -> tuple[Array, Array]:
+    """Direction uniform within a cone; returns (direction, cos of its angle to the axis)."""
+    cos_t = 1.0 - u1 * one_minus_cos_max
+    return _around(axis, cos_t, u2), cos_t
+
+
+def _hg(mu, g):
+    d = 1.0 + g * g - 2.0 * g * mu
+    return (1.0 - g * g) / (4.0 * jnp.pi * d * jnp.sqrt(d))
+
+
+# ------------------------------------------------------------------------------ settings
+
+
+@dataclass(frozen=True)
+class MCSettings:
+    """Monte Carlo settings.
+
+    spp : paths per pixel and channel
+    max_order : keep paths with at most this many scattering events (None: all orders)
+    seed : random seed
+    slots : number of path slots processed together (memory ∝ slots)
+    iterations_per_call : loop iterations per jitted call (the progress bar's granularity)
+    roulette_floor : smallest survival probability of Russian roulette
+    """
+
+    spp: int = 64
+    max_order: int | None = None
+    seed: int = 0
+    slots: int = 1 << 14
+    iterations_per_call: int = 64
+    roulette_floor: float = 0.05
+    progress: bool = True
+
+
+class MCResult(eqx.Module):
+    """Per-pixel estimates (H, W, C) and their Monte Carlo variances."""
+
+    image: np.ndarray  # all orders kept (or up to max_order)
+    variance: np.ndarray
+    single: np.ndarray  # the part of ``image`` due to paths with exactly one scattering event
+    single_variance: np.ndarray
+    direct: np.ndarray  # the bulb seen without scattering
+    glow_variance: np.ndarray  # variance of image − direct
+    paths: int = eqx.field(static=True)
+    seconds: float = eqx.field(static=True)
+
+    @property
+    def glow(self) -> np.ndarray:
+        return self.image - self.direct
+
+
+# ------------------------------------------------------------------------------ geometry
+
+
+class _Geometry(eqx.Module):
+    half: Array  # (2,) half width and height
+    depth: float
+    wall: float
+    n_water: float
+    n_glass: float
+    ar_coated: bool = eqx.field(static=True)
+    center: Array  # (3,)
+    radius: float
+
+
+def _geometry(scene: Scene) -> _Geometry:
+    t = scene.tank
+    return _Geometry(half=jnp.array([t.width / 2, t.height / 2]), depth=float(t.depth), wall=float(t.wall),
+                     n_water=float(scene.medium_ior), n_glass=float(t.glass_ior) if t.wall > 0 else 1.0,
+                     ar_coated=bool(t.ar_coated), center=jnp.asarray(scene.source.position, float),
+                     radius=float(scene.source.radius))
+
+
+def _box_exit(p, w, geo: _Geometry):
+    """Distance to the black walls (sides, floor, lid, back); the front wall is handled apart."""
+    big = 1e30
+    safe = jnp.where(w[..., :2] == 0, 1.0, w[..., :2])
+    target = jnp.where(w[..., :2] > 0, geo.half, -geo.half)
+    t_xy = jnp.where(w[..., :2] == 0, big, (target - p[..., :2]) / safe)
+    t_back = jnp.where(w[..., 2] < 0, (-geo.depth - p[..., 2]) / jnp.where(w[..., 2] < 0, w[..., 2], -1.0), big)
+    return jnp.maximum(jnp.minimum(jnp.min(t_xy, axis=-1), t_back), 0.0)
+
+
+def _sphere_hit(p, w, geo: _Geometry):
+    oc = p - geo.center
+    t0 = -jnp.sum(oc * w, axis=-1)
+    b2 = jnp.sum(oc * oc, axis=-1) - t0 * t0
+    h2 = geo.radius**2 - b2
+    hit = (h2 > 0) & (t0 > 0)
+    return jnp.where(hit, t0 - jnp.sqrt(jnp.maximum(h2, 0.0)), 1e30)
+
+
+def _wall_reflection(cos_w, geo: _Geometry):
+    """Reflectance of the inner face, of the outer face (for the slab) and cos θ in the glass."""
+    sin_w2 = 1.0 - cos_w * cos_w
+    cos_g = jnp.sqrt(jnp.clip(1.0 - (geo.n_water / geo.n_glass) ** 2 * sin_w2, 0.0, 1.0))
+    r_b = fresnel_reflectance(cos_w, geo.n_water, geo.n_glass)
+    r_a = fresnel_reflectance(cos_g, geo.n_glass, 1.0) if geo.wall > 0 else jnp.zeros_like(cos_w)
+    if geo.ar_coated:
+        r_b = jnp.where(r_b >= 1.0, 1.0, 0.0)
+        r_a = jnp.where(r_a >= 1.0, 1.0, 0.0)
+    return r_b, r_a, cos_g
+
+
+# ------------------------------------------------------------------------------ ray sources
+
+
+class CameraRays(eqx.Module):
+    """Camera paths: pixel (flat index into the valid-pixel list) jittered uniformly in the pixel."""
+
+    scene: Scene
+    pixels: Array  # (N,) flat pixel indices (row-major) that see the tank
+
+    def __call__(self, pixel_slot, u1, u2):
+        pix = self.pixels[pixel_slot]
+        w = self.scene.camera.resolution[0]
+        row = (pix // w).astype(float) + u1
+        col = (pix % w).astype(float) + u2
+        d = pixel_directions(self.scene.camera, row, col)
+        wr = enter_water(self.scene.camera.position, d, self.scene.tank, self.scene.medium_ior)
+        return wr.origin, wr.direction, wr.radiance_factor, pix
+
+
+class ProbeRays(eqx.Module):
+    """Rays from fixed points in the water in uniformly random directions (weight 4π: fluence)."""
+
+    points: Array  # (N, 3)
+
+    def __call__(self, slot, u1, u2):
+        cos_t = 1.0 - 2.0 * u1
+        direction = _around(jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), (slot.shape[0], 3)), cos_t, u2)
+        return self.points[slot], direction, jnp.full(slot.shape, 4.0 * jnp.pi), slot
+
+
+# ------------------------------------------------------------------------------ the loop
+
+
+class _State(eqx.Module):
+    pos: Array
+    dir: Array
+    beta: Array
+    beta0: Array
+    order: Array  # scattering events so far
+    mirror: Array  # 0: none; 1, 2: a mirror bounce at the inner / outer face (one pass); 3: other
+    mirror_prob: Array  # probability with which that bounce was chosen
+    pdf_phase: Array  # phase pdf of the last sampled direction, and the pdfs of the
+    pdf_direct: Array  # three light-sampling cones for that same direction (MIS)
+    pdf_mirror1: Array
+    pdf_mirror2: Array
+    total: Array  # this path's contribution so far
+    single: Array  # ... from exactly one scattering event
+    direct: Array  # ... from no scattering event
+    channel: Array
+    pixel: Array
+    alive: Array
+    path_id: Array  # global index of the path in the slot (its random stream)
+    event: Array  # events so far on this path
+    next_path: Array  # scalar: index of the next path to start
+    seed: int = eqx.field(static=True)
+    # accumulators per (pixel, channel): sums of totals and their squares
+    acc: Array  # (n_pixels, C, 6): total, total², single, single², direct, (total − direct)²
+
+
+class _Params(eqx.Module):
+    sigma_t: Array  # (C,)
+    albedo: Array
+    lobe_w: Array  # (C, K)
+    lobe_g: Array
+    radiance: Array  # (C,)
+
+
+_RESET = ("pos", "dir", "beta", "beta0", "order", "mirror", "mirror_prob", "pdf_phase", "pdf_direct", "pdf_mirror1",
+          "pdf_mirror2", "total", "single", "direct", "channel", "pixel", "alive", "path_id", "event")
+
+
+def _start_paths(st: _State, mask, rays, n_paths, n_channels, n_sources):
+    """Start new paths in the slots given by ``mask`` (dead slots) while paths remain."""
+    rank = jnp.cumsum(mask) - 1
+    index = st.next_path + rank
+    start = mask & (index < n_paths)
+    index = jnp.where(start, index, 0)
+    u = uniforms(st.seed, index, jnp.zeros_like(index), 2, st.pos.dtype)
+    channel = (index % n_channels).astype(jnp.int32)
+    sample = index // n_channels
+    o, d, w, pix = rays(sample % n_sources, u[:, 0], u[:, 1])
+    dtype = st.pos.dtype
+    zero = jnp.zeros_like(st.beta)
+    fresh = dict(pos=o.astype(dtype), dir=d.astype(dtype), beta=w.astype(dtype),
+                 beta0=jnp.maximum(w.astype(dtype), 1e-30), order=jnp.zeros_like(st.order),
+                 mirror=jnp.zeros_like(st.mirror), mirror_prob=zero, pdf_phase=zero, pdf_direct=zero,
+                 pdf_mirror1=zero, pdf_mirror2=zero, total=zero, single=zero, direct=zero, channel=channel,
+                 pixel=pix.astype(jnp.int32), alive=w > 0, path_id=index.astype(st.path_id.dtype),
+                 event=jnp.ones_like(st.event))
+
+    def pick(name):
+        new, old = fresh[name], getattr(st, name)
+        m = start.reshape(start.shape + (1,) * (old.ndim - 1))
+        return jnp.where(m, new, old)
+
+    st = eqx.tree_at(lambda t: tuple(getattr(t, n) for n in _RESET), st, tuple(pick(n) for n in _RESET))
+    return eqx.tree_at(lambda t: t.next_path, st, st.next_path + jnp.sum(start))
+
+
+def _finish_paths(st: _State, ending):
+    """Add the totals of ending paths to the per-pixel accumulators."""
+    glow = st.total - st.direct
+    vals = jnp.stack([st.total, st.total**2, st.single, st.single**2, st.direct, glow * glow], axis=-1)
+    vals = jnp.where(ending[:, None], vals, 0.0)
+    acc = st.acc.at[st.pixel, st.channel].add(vals.astype(st.acc.dtype))
+    return eqx.tree_at(lambda s: s.acc, st, acc)
+
+
+def _cone(x, center, radius):
+    """Axis, 1 − cos(half-angle) and solid angle of the cone a sphere subtends from x."""
+    rel = center - x
+    d = jnp.sqrt(jnp.sum(rel * rel, axis=-1))
+    sin2 = jnp.minimum((radius / d) ** 2, 1.0)
+    one_minus_cos = sin2 / (1.0 + jnp.sqrt(1.0 - sin2))
+    return rel / d[:, None], one_minus_cos, 2.0 * jnp.pi * one_minus_cos, d
+
+
+def _cone_pdf(direction, axis, one_minus_cos, solid):
+    inside = jnp.sum(direction * axis, axis=-1) >= 1.0 - one_minus_cos
+    return jnp.where(inside & (solid > 0), 1.0 / jnp.maximum(solid, 1e-30), 0.0)
+
+
+def _outer_face_axis(x, geo: _Geometry):
+    """Direction from x whose path through the glass, reflected at its outer face, meets the
+    bulb's centre; and the water path length along it (Newton on sin θ, convex: from above)."""
+    c = geo.center
+    z_sum = -x[:, 2] - c[2]
+    horiz = c[:2] - x[:, :2]
+    rho = jnp.sqrt(jnp.sum(horiz * horiz, axis=-1))
+    h_dir = horiz / jnp.maximum(rho, 1e-12)[:, None]
+    k = geo.n_water / geo.n_glass
+    s = rho / jnp.sqrt(rho * rho + z_sum * z_sum)
+    for _ in range(6):
+        cw = jnp.sqrt(jnp.maximum(1.0 - s * s, 1e-12))
+        cg = jnp.sqrt(jnp.maximum(1.0 - (k * s) ** 2, 1e-12))
+        f = z_sum * s / cw + 2.0 * geo.wall * k * s / cg - rho
+        df = z_sum / cw**3 + 2.0 * geo.wall * k / cg**3
+        s = jnp.clip(s - f / df, 0.0, 1.0 - 1e-7)
+    cw = jnp.sqrt(1.0 - s * s)
+    axis = jnp.concatenate([s[:, None] * h_dir, cw[:, None]], axis=-1)
+    return axis, z_sum / cw
+
+
+def _via_wall(x, omega, face, geo: _Geometry):
+    """Trace x → front wall → (inner face 1 or outer face 2) → back into the water → bulb.
+
+    Returns (reaches_bulb, water path length, reflectance of that bounce).
+    """
+    up = omega[:, 2] > 1e-9
+    t1 = -x[:, 2] / jnp.where(up, omega[:, 2], 1.0)
+    p1 = x + t1[:, None] * omega
+    cos_w = jnp.clip(omega[:, 2], 0.0, 1.0)
+    r_b, r_a, cos_g = _wall_reflection(cos_w, geo)
+    if face == 1:
+        p3 = p1
+        refl = r_b
+        ok = up
+    else:
+        k = geo.n_water / geo.n_glass
+        tan_g = k * jnp.sqrt(jnp.maximum(1.0 - cos_w**2, 0.0)) / jnp.maximum(cos_g, 1e-12)
+        horiz = omega[:, :2] / jnp.maximum(jnp.sqrt(jnp.sum(omega[:, :2] ** 2, axis=-1)), 1e-30)[:, None]
+        p2_xy = p1[:, :2] + (geo.wall * tan_g)[:, None] * horiz
+        p3_xy = p1[:, :2] + (2.0 * geo.wall * tan_g)[:, None] * horiz
+        p3 = jnp.concatenate([p3_xy, jnp.zeros_like(p3_xy[:, :1])], axis=-1)
+        refl = (1.0 - r_b) ** 2 * r_a
+        ok = up & jnp.all(jnp.abs(p2_xy) <= geo.half, axis=-1) & (geo.wall > 0)
+    ok = ok & jnp.all(jnp.abs(p1[:, :2]) <= geo.half, axis=-1) & jnp.all(jnp.abs(p3[:, :2]) <= geo.half, axis=-1)
+    ok = ok & (_sphere_hit(x, omega, geo) >= t1)  # the bulb does not stand in the way
+    down = omega * jnp.asarray([1.0, 1.0, -1.0], omega.dtype)
+    t3 = _sphere_hit(p3, down, geo)
+    hits = ok & (t3 < 1e29)
+    return hits, t1 + jnp.where(hits, t3, 0.0), refl
+
+
+def _phase(mu, lobe_w, lobe_g):
+    return jnp.sum(lobe_w * _hg(mu[:, None], lobe_g), axis=-1)
+
+
+def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: float):
+    """One event for every live path."""
+    u = uniforms(st.seed, st.path_id, st.event, 16, st.pos.dtype)
+    c = st.channel
+    sigma_t = par.sigma_t[c]
+    albedo = par.albedo[c]
+    lobe_w = par.lobe_w[c]
+    lobe_g = par.lobe_g[c]
+    radiance = par.radiance[c]
+    p, w = st.pos, st.dir
+    alive = st.alive
+
+    # Nearest surface: black walls, the bulb, or the front wall (only when heading to it).
+    t_box = _box_exit(p, w, geo)
+    t_bulb = _sphere_hit(p, w, geo)
+    to_front = w[:, 2] > 0
+    t_front = jnp.where(to_front, -p[:, 2] / jnp.where(to_front, w[:, 2], 1.0), 1e30)
+    t_surf = jnp.minimum(jnp.minimum(t_box, t_bulb), t_front)
+    at_front = to_front & (t_front <= jnp.minimum(t_box, t_bulb))
+    at_bulb = (t_bulb <= jnp.minimum(t_box, t_front)) & ~at_front
+    can_scatter = (st.order < max_order) if max_order is not None else jnp.ones_like(alive)
+    transmit = jnp.exp(-sigma_t * t_surf)
+
+    # The bulb reached along a sampled direction: MIS weight against the light-sampling
+    # strategy that could have produced the same path (none from the camera, or after an
+    # inter-reflection in the glass).
+    p_ph = st.pdf_phase
+    w_direct = p_ph / jnp.maximum(p_ph + st.pdf_direct, 1e-30)
+    p_m = p_ph * st.mirror_prob
+    w_m1 = p_m / jnp.maximum(p_m + st.pdf_mirror1, 1e-30)
+    w_m2 = p_m / jnp.maximum(p_m + st.pdf_mirror2, 1e-30)
+    w_hit = jnp.select([st.order == 0, st.mirror == 0, st.mirror == 1, st.mirror == 2], [1.0, w_direct, w_m1, w_m2],
+                       1.0)
+    emission = jnp.where(alive & at_bulb, st.beta * transmit * radiance * w_hit, 0.0)
+
+    # Where does this segment end? Forced collision (bulb or black wall ahead), free flight
+    # toward the front wall, or no scattering at all once max_order is reached.
+    forced = can_scatter & ~at_front
+    one_minus_t = -jnp.expm1(-sigma_t * t_surf)
+    s_forced = jnp.where(sigma_t > 0, -jnp.log1p(-u[:, 0] * one_minus_t) / jnp.where(sigma_t > 0, sigma_t, 1.0),
+                         u[:, 0] * t_surf)
+    s_free = -jnp.log1p(-u[:, 0]) / jnp.maximum(sigma_t, 1e-30)
+    scatters = alive & jnp.where(forced, one_minus_t > 0, can_scatter & (s_free < t_surf))
+    s = jnp.where(forced, s_forced, s_free)
+    beta = jnp.where(forced, st.beta * one_minus_t, jnp.where(can_scatter, st.beta, st.beta * transmit))
+
+    # Density of the collision vertex at distance t, and of the equi-angular vertex
+    # (Kulla & Fajardo 2012): uniform in the angle seen from the bulb's centre, t = t0 +
+    # s_e tan χ with s_e = √(b² + r²), which follows the 1/d² peak of the light in front of
+    # and beside the bulb. The equi-angular vertex only collects the bulb directly.
+    def pdf_collision(t):
+        dens = sigma_t * jnp.exp(-sigma_t * t)
+        return jnp.where(forced, dens / jnp.maximum(one_minus_t, 1e-30), dens)
+
+    rel_c = geo.center - p
+    t0_eq = jnp.sum(rel_c * w, axis=-1)
+    s_eq = jnp.sqrt(jnp.maximum(jnp.sum(rel_c * rel_c, axis=-1) - t0_eq**2, 0.0) + geo.radius**2)
+    chi_a = atan_fast(-t0_eq / s_eq)
+    chi_b = atan_fast((jnp.minimum(t_surf, 1e7) - t0_eq) / s_eq)
+    chi = chi_a + u[:, 13] * (chi_b - chi_a)
+    t_eq = jnp.clip(t0_eq + s_eq * sin_bounded(chi) / cos_bounded(chi), 0.0, t_surf)
+
+    def pdf_equiangular(t):
+        return s_eq / jnp.maximum((chi_b - chi_a) * (s_eq**2 + (t - t0_eq) ** 2), 1e-30)
+
+    x_eq = p + t_eq[:, None] * w
+    axis_e, omc_e, cone_e, d_e = _cone(x_eq, geo.center, geo.radius)
+    w_e, cos_e = sample_cone(u[:, 14], u[:, 15], axis_e, omc_e)
+    ell_e = d_e * cos_e - jnp.sqrt(jnp.maximum(geo.radius**2 - d_e * d_e * (1.0 - cos_e * cos_e), 0.0))
+    p_e = _phase(jnp.sum(w_e * w, axis=-1), lobe_w, lobe_g)
+    pe_eq, pe_col = pdf_equiangular(t_eq), pdf_collision(t_eq)
+    weight_e = pe_eq / jnp.maximum(pe_col * (1.0 + cone_e * p_e) + pe_eq, 1e-30)
+    nee_eq = (st.beta * albedo * sigma_t * jnp.exp(-sigma_t * t_eq) / jnp.maximum(pe_eq, 1e-30)
+              * p_e * cone_e * radiance * jnp.exp(-sigma_t * ell_e) * weight_e)
+    nee_eq = jnp.where(alive & can_scatter & (one_minus_t > 0) & (albedo > 0), nee_eq, 0.0)
+
+    # --- scattering vertex: three light-sampling strategies, each MIS-weighted against phase sampling.
+    x = p + s[:, None] * w
+    beta_s = beta * albedo
+    order_s = st.order + 1
+    rho_eq = pdf_equiangular(s) / jnp.maximum(pdf_collision(s), 1e-30)
+    axis0, omc0, cone0, d0 = _cone(x, geo.center, geo.radius)
+    w0, cos0 = sample_cone(u[:, 1], u[:, 2], axis0, omc0)
+    ell0 = d0 * cos0 - jnp.sqrt(jnp.maximum(geo.radius**2 - d0 * d0 * (1.0 - cos0 * cos0), 0.0))
+    p0 = _phase(jnp.sum(w0 * w, axis=-1), lobe_w, lobe_g)
+    light = p0 * cone0 * jnp.exp(-sigma_t * ell0) / ((1.0 + rho_eq) + cone0 * p0)
+    image1 = geo.center * jnp.asarray([1.0, 1.0, -1.0], x.dtype)
+    axis1, omc1, cone1, _ = _cone(x, image1, geo.radius)
+    w1, _ = sample_cone(u[:, 7], u[:, 8], axis1, omc1)
+    hit1, ell1, refl1 = _via_wall(x, w1, 1, geo)
+    p1 = _phase(jnp.sum(w1 * w, axis=-1), lobe_w, lobe_g)
+    light = light + jnp.where(hit1, p1 * refl1 * cone1 * jnp.exp(-sigma_t * ell1) / (1.0 + cone1 * p1 * refl1), 0.0)
+    axis2, path2 = _outer_face_axis(x, geo)
+    sin2 = jnp.minimum((1.25 * geo.radius / path2) ** 2, 1.0)
+    omc2 = sin2 / (1.0 + jnp.sqrt(1.0 - sin2))
+    cone2 = jnp.where(geo.wall > 0, 2.0 * jnp.pi * omc2, 0.0)
+    w2, _ = sample_cone(u[:, 9], u[:, 10], axis2, omc2)
+    hit2, ell2, refl2 = _via_wall(x, w2, 2, geo)
+    p2 = _phase(jnp.sum(w2 * w, axis=-1), lobe_w, lobe_g)
+    light = light + jnp.where(hit2 & (cone2 > 0),
+                              p2 * refl2 * cone2 * jnp.exp(-sigma_t * ell2) / (1.0 + cone2 * p2 * refl2), 0.0)
+    nee = jnp.where(scatters, beta_s * radiance * light, 0.0)
+    # New direction from the HG mixture: pick a lobe, then its cos θ; the pdfs of all
+    # strategies for it are kept for the MIS weight of a later hit.
+    cum = jnp.cumsum(lobe_w, axis=-1)
+    lobe = jnp.sum(u[:, 3:4] * cum[:, -1:] > cum, axis=-1)
+    g_pick = jnp.take_along_axis(lobe_g, jnp.minimum(lobe, lobe_g.shape[-1] - 1)[:, None], axis=-1)[:, 0]
+    mu_new = sample_hg(u[:, 4], g_pick)
+    w_new = _around(w, mu_new, u[:, 5])
+    pdf_new = _phase(mu_new, lobe_w, lobe_g) / cum[:, -1]
+    pdf_c0 = _cone_pdf(w_new, axis0, omc0, cone0) * (1.0 + rho_eq)
+    pdf_c1 = _cone_pdf(w_new, axis1, omc1, cone1)
+    pdf_c2 = _cone_pdf(w_new, axis2, omc2, cone2)
+    # Russian roulette from the second scattering on.
+    q = jnp.clip(beta_s / st.beta0, roulette_floor, 1.0)
+    survive = (order_s < 2) | (u[:, 6] < q)
+    beta_s = jnp.where(order_s < 2, beta_s, beta_s / q)
+
+    # --- front wall reached without scattering: reflect (slab) or leave
+    cos_w = jnp.clip(w[:, 2], 0.0, 1.0)
+    r_b, r_a, cos_g = _wall_reflection(cos_w, geo)
+    t_b = 1.0 - r_b
+    p_second = t_b * t_b * r_a / jnp.maximum(1.0 - r_a * r_b, 1e-30)
+    u_r = u[:, 11]
+    first = u_r < r_b
+    second = ~first & (u_r < r_b + p_second)
+    ratio = jnp.clip(r_a * r_b, 1e-30, 1.0 - 1e-12)
+    passes = 1.0 + jnp.floor(jnp.log(jnp.maximum(u[:, 12], 1e-30)) / jnp.log(ratio))
+    passes = jnp.where(r_a * r_b > 1e-30, passes, 1.0)
+    k_glass = geo.n_water / geo.n_glass
+    tan_g = k_glass * jnp.sqrt(jnp.maximum(1.0 - cos_w**2, 0.0)) / jnp.maximum(cos_g, 1e-12)
+    horiz = w[:, :2] / jnp.maximum(jnp.sqrt(jnp.sum(w[:, :2] ** 2, axis=-1)), 1e-30)[:, None]
+    wall_point = p + t_front[:, None] * w
+    on_wall = jnp.all(jnp.abs(wall_point[:, :2]) <= geo.half, axis=-1)
+    inner_xy = wall_point[:, :2] + (geo.wall * tan_g)[:, None] * horiz
+    inner_ok = jnp.all(jnp.abs(inner_xy) <= geo.half, axis=-1)
+    wall_xy = wall_point[:, :2] + jnp.where(second, 2.0 * geo.wall * passes * tan_g, 0.0)[:, None] * horiz
+    inside = on_wall & jnp.all(jnp.abs(wall_xy) <= geo.half, axis=-1) & (first | inner_ok)
+    reflects = alive & ~scatters & at_front & (first | second) & inside
+    wall_pos = jnp.concatenate([wall_xy, jnp.zeros_like(wall_xy[:, :1])], axis=-1)
+    wall_dir = w * jnp.asarray([1.0, 1.0, -1.0], w.dtype)
+    kind = jnp.where(first, 1, jnp.where(passes == 1, 2, 3)).astype(st.mirror.dtype)
+    kind_prob = jnp.where(first, r_b, t_b * t_b * r_a)
+
+    # --- update
+    nee = nee + nee_eq
+    total = st.total + nee + emission
+    single = st.single + jnp.where(order_s == 1, nee, 0.0) + jnp.where(st.order == 1, emission, 0.0)
+    direct = st.direct + jnp.where(st.order == 0, emission, 0.0)
+    cont = scatters & survive
+    new_alive = alive & (cont | reflects)
+
+    def choose(on_scatter, on_reflect, otherwise):
+        cs = cont.reshape(cont.shape + (1,) * (jnp.ndim(on_scatter) - 1))
+        rf = reflects.reshape(cs.shape)
+        return jnp.where(cs, on_scatter, jnp.where(rf, on_reflect, otherwise))
+
+    updates = dict(
+        pos=choose(x, wall_pos, p), dir=choose(w_new, wall_dir, w), beta=choose(beta_s, beta, 0.0 * beta),
+        order=choose(order_s, st.order, st.order), mirror=choose(jnp.zeros_like(kind), kind, st.mirror),
+        mirror_prob=choose(jnp.zeros_like(kind_prob), kind_prob, st.mirror_prob),
+        pdf_phase=choose(pdf_new, st.pdf_phase, st.pdf_phase), pdf_direct=choose(pdf_c0, st.pdf_direct, st.pdf_direct),
+        pdf_mirror1=choose(pdf_c1, st.pdf_mirror1, st.pdf_mirror1),
+        pdf_mirror2=choose(pdf_c2, st.pdf_mirror2, st.pdf_mirror2),
+        total=total, single=single, direct=direct, alive=new_alive, event=st.event + 1)
+    names = tuple(updates)
+    return eqx.tree_at(lambda t: tuple(getattr(t, n) for n in names), st, tuple(updates[n] for n in names))
+
+
+@eqx.filter_jit
+def _run_chunk(st: _State, geo: _Geometry, par: _Params, rays, n_paths, n_channels, n_sources, iterations,
+               max_order, roulette_floor):
+    """Up to ``iterations`` events for every slot; stops early once every path has ended."""
+
+    def body(carry):
+        i, s = carry
+        s = _start_paths(s, ~s.alive, rays, n_paths, n_channels, n_sources)
+        was_alive = s.alive
+        s = _step(s, geo, par, max_order, roulette_floor)
+        return i + 1, _finish_paths(s, was_alive & ~s.alive)
+
+    def more(carry):
+        i, s = carry
+        return (i < iterations) & ((s.next_path < n_paths) | jnp.any(s.alive))
+
+    return jax.lax.while_loop(more, body, (0, st))[1]
+
+
+def _params(medium: Medium, radiance, dtype) -> _Params:
+    sigma_t = jnp.asarray(medium.sigma_t, dtype)
+    albedo = jnp.where(sigma_t > 0, jnp.asarray(medium.sigma_s, dtype) / jnp.where(sigma_t > 0, sigma_t, 1.0), 0.0)
+    c = sigma_t.shape[0]
+    return _Params(sigma_t=sigma_t, albedo=albedo, lobe_w=jnp.asarray(medium.lobe_weights, dtype),
+                   lobe_g=jnp.asarray(medium.lobe_g, dtype),
+                   radiance=jnp.broadcast_to(jnp.asarray(radiance, dtype), (c,)))
+
+
+def _trace(scene: Scene, medium: Medium, radiance, rays, n_sources: int, n_pixels: int, settings: MCSettings,
+           description: str):
+    dtype = jnp.float32
+    c = medium.n_channels
+    n_paths = n_sources * settings.spp * c
+    slots = int(min(settings.slots, max(1024, n_paths)))
+    geo = _geometry(scene)
+    par = _params(medium, radiance, dtype)
+    zeros = jnp.zeros(slots, dtype)
+    st = _State(pos=jnp.zeros((slots, 3), dtype), dir=jnp.zeros((slots, 3), dtype), beta=zeros, beta0=zeros + 1,
+                order=jnp.zeros(slots, jnp.int32), mirror=jnp.zeros(slots, jnp.int32), mirror_prob=zeros,
+                pdf_phase=zeros, pdf_direct=zeros, pdf_mirror1=zeros, pdf_mirror2=zeros,
+                total=zeros, single=zeros, direct=zeros, channel=jnp.zeros(slots, jnp.int32),
+                pixel=jnp.zeros(slots, jnp.int32), alive=jnp.zeros(slots, bool), path_id=jnp.zeros(slots, jnp.int64),
+                event=jnp.zeros(slots, jnp.int32), next_path=jnp.array(0, jnp.int64), seed=int(settings.seed),
+                acc=jnp.zeros((n_pixels, c, 6), jnp.float64))
+    geo = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if isinstance(a, jax.Array) else a, geo)
+    start = time.perf_counter()
+    progress = _Progress(description, n_paths, settings.progress)
+    while True:
+        st = _run_chunk(st, geo, par, rays, n_paths, c, n_sources, settings.iterations_per_call, settings.max_order,
+                        settings.roulette_floor)
+        started = int(st.next_path)
+        live = int(jnp.sum(st.alive))
+        progress.update(started - live)
+        if started >= n_paths and live == 0:
+            break
+    progress.close()
+    acc = np.asarray(st.acc)
+    n = settings.spp
+    mean = acc[..., 0] / n
+    var = np.maximum(acc[..., 1] / n - mean**2, 0.0) / max(n - 1, 1)
+    single = acc[..., 2] / n
+    single_var = np.maximum(acc[..., 3] / n - single**2, 0.0) / max(n - 1, 1)
+    direct = acc[..., 4] / n
+    glow_var = np.maximum(acc[..., 5] / n - (mean - direct) ** 2, 0.0) / max(n - 1, 1)
+    return mean, var, single, single_var, direct, glow_var, n_paths, time.perf_counter() - start
+
+
+class _Progress:
+    """A rich progress bar over paths (quiet when disabled or not on a terminal)."""
+
+    def __init__(self, description: str, total: int, enabled: bool):
+        self.bar = None
+        if enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+            self.bar = Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                                TimeRemainingColumn(), transient=True)
+            self.bar.start()
+            self.task = self.bar.add_task(description, total=total)
+
+    def update(self, done: int) -> None:
+        if self.bar is not None:
+            self.bar.update(self.task, completed=done)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def render_mc(scene: Scene, medium: Medium, source_radiance=1.0, settings: MCSettings | None = None) -> MCResult:
+    """Monte Carlo photograph of the tank (radiance at the camera), all orders by default.
+
+    Parameters
+    ----------
+    scene : Scene
+    medium : Medium
+        σa, σs (1/mm) and HG lobes per channel.
+    source_radiance : scalar or (C,)
+        Radiance of the bulb inside the water.
+    settings : MCSettings
+        Paths per pixel, maximum order, seed, ...
+
+    Returns
+    -------
+    MCResult
+        ``image`` and ``variance`` (H, W, C); ``single`` (exactly one scattering event),
+        ``direct`` (the bulb seen without scattering) from the same paths.
+    """
+    settings = settings or MCSettings()
+    nx, ny = scene.camera.resolution
+    # Only pixels whose footprint can see the tank get paths.
+    from model.render import trace_points
+
+    ii, jj = np.meshgrid(np.arange(ny + 1), np.arange(nx + 1), indexing="ij")
+    corners = trace_points(scene, ii.ravel().astype(float), jj.ravel().astype(float))["valid"].reshape(ny + 1, nx + 1)
+    centres = trace_points(scene, (np.arange(ny)[:, None] + 0.5 + 0 * np.arange(nx)).ravel(),
+                           (np.arange(nx)[None, :] + 0.5 + 0 * np.arange(ny)[:, None]).ravel())["valid"]
+    seen = centres.reshape(ny, nx) | corners[:-1, :-1] | corners[1:, :-1] | corners[:-1, 1:] | corners[1:, 1:]
+    pixels = np.flatnonzero(seen.ravel())
+    rays = CameraRays(scene=scene, pixels=jnp.asarray(pixels, jnp.int32))
+    mean, var, single, single_var, direct, glow_var, n_paths, secs = _trace(
+        scene, medium, source_radiance, rays, len(pixels), nx * ny, settings, "Monte Carlo")
+    shape = (ny, nx, medium.n_channels)
+    return MCResult(image=mean.reshape(shape), variance=var.reshape(shape), single=single.reshape(shape),
+                    single_variance=single_var.reshape(shape), direct=direct.reshape(shape),
+                    glow_variance=glow_var.reshape(shape), paths=n_paths, seconds=secs)
+
+
+def fluence_mc(scene: Scene, medium: Medium, points, source_radiance=1.0, settings: MCSettings | None = None):
+    """Fluence φ = ∫ L dω at points in the water, by the same path tracer (for checks).
+
+    Returns (fluence, variance, scattered, scattered_variance), each (N, C): the total and
+    the part of it carried by light that scattered at least once.
+    """
+    settings = settings or MCSettings()
+    pts = jnp.asarray(np.atleast_2d(points), float)
+    rays = ProbeRays(points=pts)
+    mean, var, _, _, direct, glow_var, *_ = _trace(scene, medium, source_radiance, rays, pts.shape[0], pts.shape[0],
+                                                   settings, "fluence")
+    return mean, var, mean - direct, glow_var

@@ -1,0 +1,156 @@
+"""The Monte Carlo renderer: against the model in single scattering, HG sampling,
+an analytic infinite-medium solution with all orders, reproducibility, roulette."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+from scipy.integrate import quad
+from scipy.optimize import brentq
+
+from data_synthetic.montecarlo import MCSettings, fluence_mc, render_mc, sample_hg, uniforms
+from model import Medium, prepare_render, render_components
+from tests.conftest import make_scene
+
+MEDIUM = Medium.hg([3e-5], [0.003], [0.9])
+
+
+@pytest.fixture(scope="module")
+def centred_96():
+    return make_scene(**{"camera.resolution": [96, 96]})
+
+
+def _compare_single(scene, medium, spp, seed):
+    glow, bulb = render_components(prepare_render(scene, dtype=jnp.float64), medium)
+    glow, bulb = np.asarray(glow), np.asarray(bulb)
+    res = render_mc(scene, medium, settings=MCSettings(spp=spp, max_order=1, seed=seed, progress=False))
+    sd = np.sqrt(res.variance)
+    ok = sd > 0
+    z = (res.image - glow - bulb)[ok] / sd[ok]
+    bias = (res.glow.sum() - glow.sum()) / np.sqrt(res.glow_variance.sum())
+    return z, bias, res, glow
+
+
+@pytest.mark.parametrize("which", ["centred", "oblique"])
+def test_single_scattering_agrees_with_the_model(which, centred_96, oblique_scene):
+    scene = centred_96 if which == "centred" else oblique_scene
+    z, bias, res, glow = _compare_single(scene, MEDIUM, spp=256, seed=3)
+    assert z.size > 4000
+    assert 0.9 <= z.std() <= 1.1, f"z-scores: std {z.std():.3f}"
+    assert abs(bias) < 3.0, f"glow sum off by {bias:.2f} standard errors"
+    assert abs(z.mean()) < 0.2
+
+
+def test_single_scattering_agrees_for_a_wide_lobe(centred_96):
+    z, bias, _, _ = _compare_single(centred_96, Medium.hg([1e-4], [0.004], [0.3]), spp=128, seed=5)
+    assert 0.9 <= z.std() <= 1.1 and abs(bias) < 3.0
+
+
+def _hg_cdf(mu, g):
+    if abs(g) < 1e-6:
+        return 0.5 * (mu + 1.0)
+    return (1 - g * g) / (2 * g) * (1 / np.sqrt(1 + g * g - 2 * g * mu) - 1 / (1 + g))
+
+
+@pytest.mark.parametrize("g", [-0.5, 0.0, 0.5, 0.9, 0.99])
+def test_hg_sampling_matches_the_density(g):
+    n, bins = 400_000, 50
+    u = uniforms(11, jnp.arange(n), jnp.zeros(n, jnp.int32), 1, jnp.float64)[:, 0]
+    mu = np.asarray(sample_hg(u, jnp.asarray(g)))
+    # Equiprobable bins from the analytic CDF (inverted numerically, not by the sampler's formula).
+    edges = [-1.0] + [brentq(lambda m, q=q: _hg_cdf(m, g) - q, -1, 1, xtol=1e-14) for q in
+                      np.arange(1, bins) / bins] + [1.0]
+    counts, _ = np.histogram(mu, bins=edges)
+    chi2 = stats.chisquare(counts).pvalue
+    assert chi2 > 1e-3, f"chi² p = {chi2:.2g}"
+
+
+def test_mixture_sampling_and_uniform_generator():
+    u = np.asarray(uniforms(3, jnp.arange(200_000), jnp.full(200_000, 7), 4, jnp.float64))
+    assert abs(u.mean() - 0.5) < 3e-3 and abs(u.var() - 1 / 12) < 2e-3
+    assert abs(np.corrcoef(u[:, 0], u[:, 1])[0, 1]) < 0.01 and abs(np.corrcoef(u[:-1, 0], u[1:, 0])[0, 1]) < 0.01
+    assert stats.kstest(u[:, 2], "uniform").pvalue > 1e-3
+
+
+def _point_source_scene(radius):
+    # A tank so large that its walls are ~1000 mean free paths away: an infinite medium.
+    return make_scene(**{"tank.width": 2e5, "tank.height": 2e5, "tank.depth": 2e5,
+                         "source.position": [0.0, 0.0, -1e5], "source.radius": radius,
+                         "camera.position": [0.0, 0.0, 1e6], "camera.look_at": [0.0, 0.0, -1e5]})
+
+
+def _scattered_fluence_case(r_mfp, albedo):
+    """Fluence of light scattered at least once, unit isotropic point source, σt = 1:
+    φ̂(k) − Â(k) = c Â²/(1 − c Â), Â = arctan(k)/k (Case & Zweifel 1967), inverted as a
+    radial 3-D Fourier transform."""
+    def a_hat(k):
+        return np.arctan(k) / k if k > 0 else 1.0
+
+    val = quad(lambda k: k * albedo * a_hat(k) ** 2 / (1 - albedo * a_hat(k)), 0, np.inf, weight="sin",
+               wvar=r_mfp, limlst=200)[0]
+    return val / (2 * np.pi**2 * r_mfp)
+
+
+def test_all_orders_match_the_infinite_medium_solution():
+    sigma_t, albedo, radius, radiance = 0.01, 0.9, 0.2, 1.0
+    scene = _point_source_scene(radius)
+    medium = Medium.hg([sigma_t * (1 - albedo)], [sigma_t * albedo], [0.0])
+    distances = np.array([50.0, 100.0, 200.0])
+    points = np.stack([distances, 0 * distances, -1e5 + 0 * distances], axis=1)
+    _, _, scattered, var = fluence_mc(scene, medium, points, radiance,
+                                      MCSettings(spp=60_000, seed=1, progress=False))
+    power = 4 * np.pi * radius**2 * np.pi * radiance
+    for k, r in enumerate(distances):
+        exact = power * sigma_t**2 * _scattered_fluence_case(sigma_t * r, albedo)
+        z = (scattered[k, 0] - exact) / np.sqrt(var[k, 0])
+        assert abs(z) < 3.5 and abs(scattered[k, 0] / exact - 1) < 0.03, f"R = {r} mm: z = {z:.2f}"
+
+
+def test_single_order_matches_the_once_scattered_fluence():
+    sigma_t, albedo, radius = 0.01, 0.9, 0.2
+    scene = _point_source_scene(radius)
+    medium = Medium.hg([sigma_t * (1 - albedo)], [sigma_t * albedo], [0.0])
+    power = 4 * np.pi * radius**2 * np.pi
+    r = 40.0
+    _, _, scattered, var = fluence_mc(scene, medium, [[r, 0.0, -1e5]], 1.0,
+                                      MCSettings(spp=60_000, seed=2, max_order=1, progress=False))
+
+    def inner(mu):
+        def f(rho):
+            s2 = r * r + rho * rho - 2 * r * rho * mu
+            return np.exp(-sigma_t * (rho + np.sqrt(s2))) / (4 * np.pi * s2)
+        return quad(f, 0, r, limit=300)[0] + quad(f, r, np.inf, limit=300)[0]
+
+    exact = 2 * np.pi * albedo * sigma_t / (4 * np.pi) * power * quad(inner, -1, 1, points=[0.9, 0.99, 0.999],
+                                                                       limit=300, epsrel=1e-8)[0]
+    z = (scattered[0, 0] - exact) / np.sqrt(var[0, 0])
+    assert abs(z) < 3.5 and abs(scattered[0, 0] / exact - 1) < 0.02
+
+
+def test_reproducible():
+    scene = make_scene(**{"camera.resolution": [32, 32]})
+    a = render_mc(scene, MEDIUM, settings=MCSettings(spp=16, seed=9, progress=False))
+    b = render_mc(scene, MEDIUM, settings=MCSettings(spp=16, seed=9, progress=False))
+    c = render_mc(scene, MEDIUM, settings=MCSettings(spp=16, seed=10, progress=False))
+    d = render_mc(scene, MEDIUM, settings=MCSettings(spp=16, seed=9, slots=4096, progress=False))
+    np.testing.assert_array_equal(a.image, b.image)  # bit for bit
+    assert not np.allclose(a.image, c.image)
+    # Each path's random numbers do not depend on the scheduling; only float rounding of
+    # differently compiled code does.
+    np.testing.assert_allclose(a.image, d.image, rtol=1e-4, atol=1e-12)
+
+
+def test_orders_and_roulette_are_consistent(centred_96):
+    scene = make_scene(**{"camera.resolution": [48, 48]})
+    medium = Medium.hg([1e-4], [0.008], [0.8])  # dense enough for a few percent of multiple scattering
+    full = render_mc(scene, medium, settings=MCSettings(spp=256, seed=1, progress=False))
+    lazy = render_mc(scene, medium, settings=MCSettings(spp=256, seed=2, roulette_floor=0.5, progress=False))
+    one = render_mc(scene, medium, settings=MCSettings(spp=256, seed=3, max_order=1, progress=False))
+    glow_full, glow_one = full.glow.sum(), one.glow.sum()
+    single_full = (full.single).sum()
+    assert glow_full > 1.05 * glow_one  # multiple scattering adds light
+    se = np.sqrt(full.glow_variance.sum() + one.glow_variance.sum())
+    assert abs(single_full - glow_one) < 3.5 * se  # the tallied order-1 part is the single-scattering image
+    se2 = np.sqrt(full.glow_variance.sum() + lazy.glow_variance.sum())
+    assert abs(glow_full - lazy.glow.sum()) < 3.5 * se2  # Russian roulette does not bias
+    assert np.all(full.image >= full.single - 1e-12)
