@@ -670,7 +670,7 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
     cover = np.zeros(nx * ny)
     path_sum = np.zeros(nx * ny)
     b_idx, b_w, b_path = [], [], []
-    inner = plain & centre["hit"]
+    inner = valid & centre["hit"] & ~rim  # the bulb seen whole: its centre ray stands for it
     b_idx.append(np.flatnonzero(inner))
     b_w.append(centre["factor"][inner])
     b_path.append(centre["t_hit"][inner])

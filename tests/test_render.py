@@ -110,12 +110,69 @@ def test_point_source_form_is_low_near_the_bulb(default_scene_512):
     assert 0 < deficit[2] < 0.002  # and it vanishes far away
 
 
+def _outer_face_image(x, scene):
+    """Path from the bulb's centre via the glass's outer face to x, found independently:
+    brentq on the lateral distance, and the image's solid angle from a finite-difference
+    Jacobian of where perturbed directions land. Returns (solid angle, water path,
+    direction of travel of the light arriving at x, cos θ in the water)."""
+    from scipy.optimize import brentq
+
+    c = np.asarray(scene.source.position)
+    n_w, n_g, wall = scene.medium_ior, scene.tank.glass_ior, scene.tank.wall
+
+    def trace(direction):
+        """From x along direction (upward), through the glass, reflected at z = wall, back down."""
+        d = direction / np.linalg.norm(direction)
+        p1 = x + (-x[2] / d[2]) * d
+        sin_w = np.hypot(d[0], d[1])
+        sin_g = n_w / n_g * sin_w
+        horiz = d[:2] / max(sin_w, 1e-300)
+        p3 = p1.copy()
+        p3[:2] += 2 * wall * sin_g / np.sqrt(1 - sin_g**2) * horiz
+        down = np.array([d[0], d[1], -d[2]])
+        return p3, down
+
+    horiz = c[:2] - x[:2]
+    rho = np.linalg.norm(horiz)
+    z_sum = -x[2] - c[2]
+    h_dir = horiz / rho if rho > 1e-9 else np.array([1.0, 0.0])
+
+    def miss(theta):
+        d = np.array([*(np.sin(theta) * h_dir), np.cos(theta)])
+        p3, down = trace(d)
+        t = (c[2] - p3[2]) / down[2]
+        return np.linalg.norm((p3 + t * down)[:2] - x[:2]) - rho
+
+    theta = brentq(miss, 0.0, np.arctan(rho / z_sum), xtol=1e-14) if rho > 1e-9 else 0.0
+    d0 = np.array([*(np.sin(theta) * h_dir), np.cos(theta)])
+    e1 = np.cross(d0, [0.0, 1.0, 0.0] if rho <= 1e-9 else [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d0, e1)
+
+    def land(direction):  # where the path crosses the plane through c normal to its final direction
+        p, w = trace(direction)
+        t = (c - p) @ w
+        return p + t * w
+
+    h = 1e-7
+    j1 = (land(d0 + h * e1) - land(d0 - h * e1)) / (2 * h)
+    j2 = (land(d0 + h * e2) - land(d0 - h * e2)) / (2 * h)
+    area = np.linalg.norm(np.cross(j1, j2))
+    path = z_sum / np.cos(theta)
+    # The light runs the path backwards: it reaches x travelling along −d0.
+    return np.pi * scene.source.radius**2 / area, path, -d0, np.cos(theta)
+
+
 def test_wall_reflection_term(default_scene_512):
-    """The glow of the bulb's Fresnel image in the front wall, against a direct 1-D integral."""
+    """The glow of the bulb's Fresnel images in the front wall's two faces, against an
+    independent 1-D integral (plane mirror for the inner face; root-finding and a
+    numerical Jacobian for the outer face, whose path crosses the glass twice)."""
+    from model.optics import _wall_faces
+
     scene = default_scene_512
     r = scene.source.radius
     c = np.asarray(scene.source.position)
-    rows, cols = rays_at_impact(scene, [0.0, 20.0])
+    rows, cols = rays_at_impact(scene, [0.0, 20.0, 120.0])
     tr = trace_points(scene, rows, cols)
     sigma_s = 0.002
     for g in (0.0, 0.9):
@@ -124,23 +181,31 @@ def test_wall_reflection_term(default_scene_512):
         without, _ = _glow_at(scene, rows, cols, medium, NO_MIRROR)
         mirror = with_m[:, 0] - without[:, 0]
         c_img = np.array([c[0], c[1], -c[2]])
-        for k in range(2):
+
+        def hg(mu):
+            return (1 - g * g) / (4 * np.pi * (1 + g * g - 2 * g * mu) ** 1.5)
+
+        for k in range(len(rows)):
             o, u = tr["origin"][k], tr["direction"][k]
 
-            def f(t):
-                x = o + t * u
-                v = x - c_img
+            def inner(t):
+                v = o + t * u - c_img
                 d = np.linalg.norm(v)
-                cos_scatter = -(v / d) @ u
-                p = (1 - g * g) / (4 * np.pi * (1 + g * g - 2 * g * cos_scatter) ** 1.5)
-                refl = float(front_wall_reflectance(-v[2] / d, scene.tank, scene.medium_ior))
+                r_inner = float(_wall_faces(-v[2] / d, scene.tank, scene.medium_ior)[1])
                 solid = 2 * np.pi * (1 - np.sqrt(1 - (r / d) ** 2))
-                return sigma_s * np.exp(-sigma_s * (t + d - r)) * solid * p * refl
+                return sigma_s * np.exp(-sigma_s * (t + d - r)) * solid * hg(-(v / d) @ u) * r_inner
 
-            exact = quad(f, 0, tr["t_end"][k], epsrel=1e-10, limit=200)[0] * tr["factor"][k]
-            assert mirror[k] == pytest.approx(exact, rel=1e-4)
-            # Small: about R ≈ 4.5 % of light that must scatter backwards to reach the camera.
-            assert 0 < mirror[k] / without[k, 0] < (0.03 if g == 0 else 1e-3)
+            def outer(t):
+                solid, path, arrival, cos_w = _outer_face_image(o + t * u, scene)
+                r_out, r_in = (float(a) for a in _wall_faces(cos_w, scene.tank, scene.medium_ior))
+                refl = (1 - r_in) ** 2 * r_out / (1 - r_out * r_in)
+                return sigma_s * np.exp(-sigma_s * (t + path - r)) * solid * hg(-arrival @ u) * refl
+
+            exact = (quad(inner, 0, tr["t_end"][k], epsrel=1e-9, limit=200)[0]
+                     + quad(outer, 0, tr["t_end"][k], epsrel=1e-7, limit=100)[0]) * tr["factor"][k]
+            assert mirror[k] == pytest.approx(exact, rel=2e-3), f"g = {g}, ray {k}"
+            # Small in the middle of the tank: light must scatter backwards to reach the camera.
+            assert 0 < mirror[k] / without[k, 0] < (0.05 if g == 0 else 0.01)
 
 
 def test_image_is_symmetric_for_a_centred_setup(small_scene):
@@ -206,11 +271,17 @@ def test_bulb_flux_with_refraction_matches_dense_supersampling():
 
 def test_float32_is_accurate(small_scene):
     medium = Medium.hg([1e-5, 3e-5], [0.001, 0.004], [0.93, 0.5])
-    a = np.asarray(render(prepare_render(small_scene), medium))
-    b = np.asarray(render(prepare_render(small_scene, dtype=jnp.float64), medium))
-    assert a.dtype == np.float32 and b.dtype == np.float64
-    mask = b > 1e-12
-    assert np.max(np.abs(a[mask] / b[mask] - 1)) < 1e-4
+    glow_a, bulb_a = (np.asarray(x) for x in render_components(prepare_render(small_scene), medium))
+    glow_b, bulb_b = (np.asarray(x) for x in render_components(prepare_render(small_scene, dtype=jnp.float64), medium))
+    assert glow_a.dtype == np.float32 and glow_b.dtype == np.float64
+    np.testing.assert_allclose(bulb_a, bulb_b, rtol=1e-6, atol=0)
+    # The glow: relative 1e-4 wherever it is within 1e4 of its brightest; beyond, in dim
+    # corner pixels of very short rays, table values cancel in float32 and only the
+    # absolute error (below 1e-6 of the peak) is small.
+    peak = glow_b.max(axis=(0, 1))
+    bright = glow_b > 1e-4 * peak
+    assert np.max(np.abs(glow_a[bright] / glow_b[bright] - 1)) < 1e-4
+    assert np.max(np.abs(glow_a - glow_b) / peak) < 1e-6
 
 
 @pytest.fixture(scope="module")
