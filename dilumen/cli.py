@@ -107,6 +107,125 @@ def cmd_demo(args) -> int:
     return EXIT_OK
 
 
+def _medium_from_options(args, scene, *, allow_none=False):
+    """(medium, provenance) from --material/--volume-ml/--total-ml or --sigma-a/--sigma-s/--g."""
+    import numpy as np
+
+    from model import Medium
+    from model.materials import PUBLISHED_TOTAL_ML, find_material
+    from model.media import concentration
+
+    explicit = [o for o, v in (("--sigma-a", args.sigma_a), ("--sigma-s", args.sigma_s), ("--g", args.g)) if v is not None]
+    if args.material is not None and explicit:
+        raise UsageError(f"--material and {explicit[0]} are exclusive: give a material or explicit coefficients")
+    n = scene.n_channels
+    if args.material is not None:
+        if args.volume_ml is None:
+            raise UsageError("--volume-ml is required with --material")
+        material = find_material(args.material)
+        if tuple(scene.channels) != material.channels:
+            raise UsageError(f"--material: the table has channels {', '.join(material.channels)}; the setup has "
+                             f"{', '.join(scene.channels)}")
+        total = PUBLISHED_TOTAL_ML if args.total_ml is None else args.total_ml
+        try:
+            c = concentration(args.volume_ml, total)
+        except Exception as e:  # noqa: BLE001 - reworded with the option names
+            raise UsageError(f"--volume-ml/--total-ml: {e}") from None
+        sigma_a, sigma_s, g = material.coefficients(args.volume_ml, total)
+        provenance = dict(material=material.as_dict(), concentration={"volume_ml": args.volume_ml,
+                                                                     "total_ml": total, "c": c})
+        return Medium.hg(sigma_a, sigma_s, g), provenance
+    if explicit:
+        missing = [o for o, v in (("--sigma-a", args.sigma_a), ("--sigma-s", args.sigma_s), ("--g", args.g))
+                   if v is None]
+        if missing:
+            raise UsageError(f"{missing[0]} is required with explicit coefficients")
+        if args.volume_ml is not None or args.total_ml is not None:
+            raise UsageError("--volume-ml/--total-ml go with --material")
+        sigma_a = channel_values("--sigma-a", args.sigma_a, n, minimum=0.0)
+        sigma_s = channel_values("--sigma-s", args.sigma_s, n, minimum=0.0)
+        g = channel_values("--g", args.g, n, maximum=1.0, open_interval=True)
+        return Medium.hg(np.array(sigma_a), np.array(sigma_s), np.array(g)), {}
+    if allow_none:
+        return None, {}
+    raise UsageError("give --material NAME --volume-ml V, or --sigma-a, --sigma-s and --g")
+
+
+def cmd_synth(args) -> int:
+    from data_synthetic.camera import SensorModel
+    from data_synthetic.synth import SynthOptions, estimates_dict, synthesize
+    from model import load_setup
+
+    scene = load_setup(args.setup)
+    medium, provenance = _medium_from_options(args, scene)
+    if args.spp <= 0:
+        raise UsageError(f"--spp must be a positive integer, got {args.spp}")
+    if args.orders not in ("1", "all"):
+        raise UsageError(f"--orders must be 1 or all, got {args.orders!r}")
+    radiance = channel_values("--source-radiance", args.source_radiance, scene.n_channels, positive=True)
+    exposures = None
+    if args.exposures:
+        exposures = tuple(channel_values("--exposures", args.exposures, len(args.exposures.split(",")),
+                                         positive=True))
+        if len(set(exposures)) != len(exposures):
+            raise UsageError("--exposures: duplicate exposure times")
+    try:
+        sensor = SensorModel(gain=args.gain, full_well=args.full_well, read_noise=args.read_noise,
+                             black_level=args.black_level, bit_depth=args.bit_depth, sensitivity=args.sensitivity,
+                             vignetting=args.vignetting, jitter=args.jitter, glare=args.glare)
+    except Exception as e:  # noqa: BLE001
+        raise UsageError(str(e)) from None
+    out = Path(args.out)
+    if not out.parent.exists() if str(out.parent) else False:
+        raise UsageError(f"--out: the folder {str(out.parent)!r} does not exist")
+    options = SynthOptions(spp=args.spp, max_order=1 if args.orders == "1" else None, seed=args.seed,
+                           stack=args.stack, sensor=sensor, stops=args.stops, max_frames=args.frames,
+                           exposures=exposures)
+    natural = None
+    if provenance.get("material"):
+        mat = provenance["material"]["natural"]
+        natural = {ch: {k: mat[ch][k] for k in ("sigma_a", "sigma_s", "sigma_t", "g")} for ch in scene.channels}
+    truth = synthesize(out, scene, medium, radiance, options, material=provenance.get("material"),
+                       concentration=provenance.get("concentration"), natural=natural)
+    ms = truth["render"]["glow"]
+    fractions = ", ".join(f"{ch} {v['multiple_scattering_fraction']:+.1%}" for ch, v in ms.items()
+                          if v["multiple_scattering_fraction"] is not None)
+    print(f"wrote {out}/reference, {out}/measurement and {out}/truth.json"
+          + (f"; multiple scattering adds {fractions} to the single-scattered glow" if fractions else ""))
+    del estimates_dict
+    return EXIT_OK
+
+
+def cmd_materials(args) -> int:
+    import json
+
+    from model.materials import CITATION, find_material, materials
+
+    if args.name:
+        m = find_material(args.name)
+        if args.json:
+            print(json.dumps(m.as_dict(), indent=2))
+            return EXIT_OK
+        print(f"{m.name} — natural concentration, 1/mm ({CITATION})")
+        print(f"{'':4}{'sigma_s':>12}{'sigma_a':>12}{'sigma_t':>12}{'g':>8}")
+        for i, ch in enumerate(m.channels):
+            print(f"{ch:4}{m.sigma_s[i]:12.5g}{m.sigma_a[i]:12.5g}{m.sigma_s[i] + m.sigma_a[i]:12.5g}{m.g[i]:8.3f}")
+        print(f"published dilution: {m.volume_ml:g} ml in 23000 ml; there sigma_t = "
+              + ", ".join(f"{v:.4g}" for v in m.published_sigma_t) + " /mm")
+        return EXIT_OK
+    rows = materials()
+    if args.json:
+        print(json.dumps([m.as_dict() for m in rows], indent=2))
+        return EXIT_OK
+    print(f"{len(rows)} materials of {CITATION}; natural sigma_s (1/mm) and g, R/G/B")
+    width = max(len(m.name) for m in rows)
+    for m in rows:
+        ss = "/".join(f"{v:.4g}" for v in m.sigma_s)
+        gg = "/".join(f"{v:.3f}" for v in m.g)
+        print(f"  {m.name:<{width}}  sigma_s {ss:<26} g {gg:<18} ({m.volume_ml:g} ml in 23 l)")
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------- parser
 
 
@@ -129,6 +248,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output OpenEXR file")
     p.add_argument("--preview", help="tone-mapped PNG preview")
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("synth", help="synthetic reference and measurement (exposure stacks or HDR) with truth.json")
+    p.add_argument("--setup", required=True, help="setup file (TOML)")
+    p.add_argument("--material", help="a published material (see `dilumen materials`)")
+    p.add_argument("--volume-ml", type=float, help="amount of the material, ml")
+    p.add_argument("--total-ml", type=float, help="total liquid in the tank, ml (default 23000)")
+    p.add_argument("--sigma-a", help="explicit absorption coefficient in the tank, 1/mm, per channel")
+    p.add_argument("--sigma-s", help="explicit scattering coefficient in the tank, 1/mm, per channel")
+    p.add_argument("--g", help="explicit HG mean cosine, per channel")
+    p.add_argument("--source-radiance", default="1", help="bulb radiance in the water, per channel (default 1)")
+    p.add_argument("--orders", default="all", help="1 (single scattering only) or all (default)")
+    p.add_argument("--spp", type=int, default=64, help="Monte Carlo paths per pixel and channel (default 64)")
+    p.add_argument("--stack", choices=("tiff", "jpeg", "none"), default="tiff",
+                   help="16-bit linear TIFFs, 8-bit sRGB JPEGs, or none (HDR EXRs with variance)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--exposures", help="exposure times in s, comma-separated (default: planned from the scene)")
+    p.add_argument("--stops", type=float, default=2.0, help="spacing of the planned bracket, stops (default 2)")
+    p.add_argument("--frames", type=int, default=15, help="most frames in the planned bracket (default 15)")
+    p.add_argument("--bit-depth", type=int, default=16, help="ADC bits (default 16)")
+    p.add_argument("--gain", type=float, default=1.0, help="electrons per digital number (default 1)")
+    p.add_argument("--full-well", type=float, default=40000.0, help="electrons (default 40000)")
+    p.add_argument("--read-noise", type=float, default=3.0, help="electrons rms (default 3)")
+    p.add_argument("--black-level", type=float, default=256.0, help="digital numbers (default 256)")
+    p.add_argument("--sensitivity", type=float, default=2e8, help="electrons per radiance unit and second")
+    p.add_argument("--vignetting", type=float, default=0.0, help="0 (off) to 1 (cos^4)")
+    p.add_argument("--jitter", type=float, default=0.0, help="rms shift between frames, pixels (default 0)")
+    p.add_argument("--glare", type=float, default=0.0, help="fraction of light in a lens-glare halo (default 0)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("materials", help="the built-in database of published materials")
+    p.add_argument("name", nargs="?", help="show one material (case-insensitive)")
+    p.add_argument("--json", action="store_true", help="JSON instead of a table")
+    p.set_defaults(func=cmd_materials)
     return parser
 
 

@@ -1,0 +1,129 @@
+"""Synthetic measurements: clear-water reference and measurement of a medium, as the
+camera would record them, with the truth beside them.
+
+The radiance images come from the Monte Carlo renderer (all orders of scattering by
+default), never from the model the fit uses; the camera simulator turns them into
+exposure stacks (or they are written as HDR EXRs with their Monte Carlo variance).
+Layout (DESIGN.md): ``DIR/reference/``, ``DIR/measurement/``, ``DIR/truth.json``, a copy
+of the setup as ``DIR/setup.toml``, and for stacks the true radiance images the camera
+saw, ``DIR/truth/{reference,measurement}.exr`` (with their Monte Carlo variance).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from model import Medium, Scene, scene_to_toml
+from model.imageio import atomic_directory, write_exr
+
+from .camera import SensorModel, plan_exposures, simulate_stack, write_stack
+from .montecarlo import MCResult, MCSettings, render_mc
+
+__all__ = ["SynthOptions", "synthesize", "estimates_dict"]
+
+
+@dataclass(frozen=True)
+class SynthOptions:
+    spp: int = 64
+    max_order: int | None = None
+    seed: int = 0
+    stack: str = "tiff"  # tiff | jpeg | none
+    sensor: SensorModel = SensorModel()
+    stops: float = 2.0
+    max_frames: int = 15
+    exposures: tuple[float, ...] | None = None
+    progress: bool = True
+
+
+def estimates_dict(channels, sigma_a, sigma_s, g) -> dict:
+    """Per channel {sigma_a, sigma_s, sigma_t, g} (plain floats), the layout of fit.json's values."""
+    return {ch: {"sigma_a": float(sigma_a[i]), "sigma_s": float(sigma_s[i]),
+                 "sigma_t": float(sigma_a[i] + sigma_s[i]), "g": float(g[i])} for i, ch in enumerate(channels)}
+
+
+def _write_hdr(folder: Path, result: MCResult, channels) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    write_exr(folder / "radiance.exr", result.image, channels, {"dilumen:content": "radiance"})
+    write_exr(folder / "variance.exr", result.variance, channels, {"dilumen:content": "Monte Carlo variance"})
+
+
+def synthesize(out: str | Path, scene: Scene, medium: Medium, source_radiance=1.0, options: SynthOptions | None = None,
+               material: dict | None = None, concentration: dict | None = None, natural: dict | None = None) -> dict:
+    """Render and write a synthetic reference/measurement pair; returns the truth dict.
+
+    Parameters
+    ----------
+    out : folder to create (replaced atomically if it exists)
+    scene, medium, source_radiance : what to render (the medium's coefficients in the tank)
+    options : SynthOptions
+    material, concentration, natural : provenance recorded in truth.json
+    """
+    opt = options or SynthOptions()
+    channels = scene.channels
+    c = medium.n_channels
+    radiance = np.broadcast_to(np.asarray(source_radiance, float), (c,))
+    mc = MCSettings(spp=opt.spp, max_order=opt.max_order, seed=opt.seed, progress=opt.progress)
+    clear = Medium.hg(np.zeros(c), np.zeros(c), np.zeros(c))
+    reference = render_mc(scene, clear, radiance, MCSettings(spp=max(opt.spp, 16), seed=opt.seed + 1,
+                                                             progress=opt.progress))
+    measurement = render_mc(scene, medium, radiance, mc)
+    glow_all = measurement.glow.sum(axis=(0, 1))
+    glow_single = measurement.single.sum(axis=(0, 1))
+    truth = {
+        "software": "dilumen",
+        "kind": "synthetic",
+        "channels": list(channels),
+        "units": "1/mm",
+        "material": material,
+        "concentration": concentration,
+        "tank": estimates_dict(channels, np.asarray(medium.sigma_a), np.asarray(medium.sigma_s),
+                               np.asarray(medium.g)),
+        "phase": {ch: [{"weight": float(w), "g": float(g)} for w, g in
+                       zip(np.asarray(medium.lobe_weights)[i], np.asarray(medium.lobe_g)[i])]
+                  for i, ch in enumerate(channels)},
+        "natural": natural,
+        "source_radiance": [float(v) for v in radiance],
+        "render": {
+            "renderer": "data_synthetic.montecarlo",
+            "max_order": opt.max_order,
+            "spp": opt.spp,
+            "seed": opt.seed,
+            "paths": measurement.paths,
+            "seconds": round(measurement.seconds, 2),
+            "glow": {ch: {"all_orders": float(glow_all[i]) if opt.max_order is None else None,
+                          "single": float(glow_single[i]),
+                          "multiple_scattering_fraction": (float(glow_all[i] / glow_single[i] - 1.0)
+                                                           if opt.max_order is None and glow_single[i] > 0 else None)}
+                     for i, ch in enumerate(channels)},
+        },
+        "camera": None,
+    }
+    with atomic_directory(out) as tmp:
+        (tmp / "setup.toml").write_text(scene_to_toml(scene))
+        if opt.stack == "none":
+            _write_hdr(tmp / "reference", reference, channels)
+            _write_hdr(tmp / "measurement", measurement, channels)
+        else:
+            exposures = list(opt.exposures) if opt.exposures else plan_exposures(
+                np.maximum(reference.image, measurement.image), opt.sensor, opt.stops, opt.max_frames)
+            focal_px = scene.camera.focal_length / scene.camera.pixel_pitch
+            stacks = {}
+            for name, res, seed in (("reference", reference, opt.seed + 11), ("measurement", measurement,
+                                                                              opt.seed + 12)):
+                st = simulate_stack(res.image, exposures, opt.sensor, seed, focal_px)
+                write_stack(tmp / name, st, channels, opt.stack)
+                stacks[name] = [list(s) for s in st.shifts]
+            for name, res in (("reference", reference), ("measurement", measurement)):
+                (tmp / "truth").mkdir(exist_ok=True)
+                write_exr(tmp / "truth" / f"{name}.exr", res.image, channels, {"dilumen:content": "radiance"})
+                write_exr(tmp / "truth" / f"{name}_variance.exr", res.variance, channels,
+                          {"dilumen:content": "Monte Carlo variance"})
+            truth["camera"] = {"format": opt.stack, "exposures": exposures, "sensor": opt.sensor.to_dict(),
+                               "frame_shifts_px": stacks,
+                               "radiance_to_electrons": "electrons = sensitivity * radiance * exposure"}
+        (tmp / "truth.json").write_text(json.dumps(truth, indent=2) + "\n")
+    return truth
