@@ -226,6 +226,42 @@ def cmd_materials(args) -> int:
     return EXIT_OK
 
 
+def cmd_measure(args) -> int:
+    import json
+
+    from measure import measure_stack
+    from model.bundle import write_bundle
+
+    response_meta = None
+    if args.response_from:
+        meta_path = Path(args.response_from) / "meta.json"
+        if not meta_path.exists():
+            raise UsageError(f"--response-from: {meta_path} does not exist")
+        response_meta = json.loads(meta_path.read_text())
+    out = Path(args.out)
+    if str(out.parent) and not out.parent.exists():
+        raise UsageError(f"--out: the folder {str(out.parent)!r} does not exist")
+    from rich.progress import Progress
+
+    with Progress(transient=True) as bar:
+        task = bar.add_task("measure", total=4)
+
+        def step(_what):
+            bar.advance(task)
+
+        radiance, variance, channels, meta = measure_stack(
+            args.stack, response=args.response, black_level=args.black_level, white_level=args.white_level,
+            dark=args.dark, align=args.align, response_meta=response_meta, variance=args.variance, progress=step)
+        meta["software"] = f"dilumen {__version__}"
+        write_bundle(out, radiance, variance, channels, meta)
+    sat = meta["saturation"]
+    src = meta.get("source") or {}
+    n_valid = int(round(sat["valid_fraction"] * radiance.shape[0] * radiance.shape[1]))
+    print(f"wrote {out}: {len(meta['frames'])} frames, {n_valid} valid pixels ({sat['valid_fraction']:.2%})"
+          + (f", bulb at ({src['x']:.1f}, {src['y']:.1f}) px, radius {src['radius_px']:.1f} px" if src else ""))
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------- parser
 
 
@@ -277,6 +313,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--glare", type=float, default=0.0, help="fraction of light in a lens-glare halo (default 0)")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("measure", help="exposure stack → measurement bundle (radiance, variance, meta)")
+    p.add_argument("stack", help="stack folder (or one HDR image)")
+    p.add_argument("--out", required=True, help="bundle folder to write")
+    p.add_argument("--response", choices=("linear", "srgb", "calibrate"),
+                   help="camera response (default: stack.toml, else linear for >8-bit and srgb for 8-bit)")
+    p.add_argument("--black-level", type=float, help="black level in the files' units (linear)")
+    p.add_argument("--white-level", type=float, help="saturation level in the files' units (default: detected)")
+    p.add_argument("--dark", help="a stack of dark frames with the same exposure times, subtracted")
+    p.add_argument("--align", choices=("auto", "on", "off"), default="auto",
+                   help="undo shifts between frames: when found (auto, default), always, never")
+    p.add_argument("--response-from", help="reuse the response curve of another bundle (same camera)")
+    p.add_argument("--variance", help="variance image for a single HDR input")
+    p.set_defaults(func=cmd_measure)
 
     p = sub.add_parser("materials", help="the built-in database of published materials")
     p.add_argument("name", nargs="?", help="show one material (case-insensitive)")

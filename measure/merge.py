@@ -1,0 +1,184 @@
+"""Noise-optimal HDR merge with a per-pixel variance.
+
+Sensor noise model (EMVA 1288): a linear signal s (digital numbers above black, or the
+linearised code) with mean μ = X·t for radiance X and exposure t has variance
+
+    Var(s) = α μ + β + q,
+
+α = 1/K the inverse conversion gain (shot noise), β the read-noise floor and q the
+quantisation variance of the code (known from the response). α and β are estimated
+from the stack itself: for consecutive frames i, j (r = t_j/t_i) the difference
+D = s_j − r s_i has zero mean and E[D²] = α (1 + r) μ_j + β (1 + r²) + q_j + r² q_i, a
+linear regression over many pixels.
+
+Merge (Granados, Ajdin, Wand, Theobalt, Seidel & Lensch, "Optimal HDR reconstruction
+with linear digital cameras", CVPR 2010): X = Σ w_i s_i/t_i / Σ w_i with inverse-variance
+weights w_i = t_i² / Var(s_i), the variance evaluated at the *predicted* signal X·t_i
+(iterated), not at the noisy sample, which would bias the estimate; Var(X) = 1/Σ w_i.
+Clipped samples are skipped, and so are near-black ones; both decisions use the
+spatially smoothed estimate, so that a pixel's own noise does not select its samples.
+Pixels clipped even in the shortest frame, or dark in the longest, are invalid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import median_filter
+
+__all__ = ["NoiseModel", "estimate_noise", "merge_exposures", "MergeResult", "predicted_rate"]
+
+
+@dataclass
+class NoiseModel:
+    alpha: np.ndarray  # (C,) variance per unit of signal (1/gain)
+    beta: np.ndarray  # (C,) variance floor (read noise²), signal units²
+    method: str = "frame pairs"
+
+    def to_dict(self, units: str) -> dict:
+        return {"variance_model": "alpha * signal + beta + quantisation", "units": units, "method": self.method,
+                "alpha": self.alpha.tolist(), "beta": self.beta.tolist(),
+                "gain_electrons_per_unit": [1 / a if a > 0 else None for a in self.alpha.tolist()],
+                "read_noise_units": np.sqrt(self.beta).tolist()}
+
+
+def _binned_regression(z, x1, x2, y, bins=60):
+    """Least squares y ≈ α x1 + β x2 on bin means, the bins of equal count in the
+    instrument z (sorted), x1 averaged within each bin (instrumental variables)."""
+    order = np.argsort(z)
+    groups = np.array_split(order, min(bins, max(order.size // 20, 1)))
+    X1 = np.array([x1[g].mean() for g in groups])
+    X2 = np.array([x2[g].mean() for g in groups])
+    Y = np.array([y[g].mean() for g in groups])
+    # Each bin mean of χ²-like values has a variance ∝ (its mean)²/n: weight accordingly.
+    w = np.array([len(g) for g in groups]) / np.maximum(np.abs(Y), 1e-300) ** 2
+    A = np.stack([X1, X2], axis=1) * np.sqrt(w)[:, None]
+    sol = np.linalg.lstsq(A, Y * np.sqrt(w), rcond=None)[0]
+    return max(float(sol[0]), 0.0), max(float(sol[1]), 0.0)
+
+
+def predicted_rate(signals, exposures, usable) -> np.ndarray:
+    """A spatially smoothed radiance estimate (ratio of sums, 5×5 median): the regressor of the
+    noise fit and the guide of the sample selection, nearly free of each pixel's own noise."""
+    s = np.stack(signals)
+    t = np.asarray(exposures, float)[:, None, None, None]
+    ok = np.stack(usable)
+    x = np.sum(np.where(ok, s, 0.0), axis=0) / np.maximum(np.sum(np.where(ok, t, 0.0), axis=0), 1e-300)
+    return np.stack([median_filter(x[..., ch], size=5, mode="nearest") for ch in range(x.shape[-1])], -1)
+
+
+def estimate_noise(signals, exposures, usable, quant, saturation=np.inf, max_samples=8_000_000, seed=0) -> NoiseModel:
+    """α and β per channel from differences of consecutive frames (see the module docstring).
+
+    Regressing D² on a pixel's noisy mean would bias the fit (errors in variables); so
+    the pixels are binned by an instrument — the 5×5 spatial mean of the ratio-of-sums
+    radiance, nearly free of any one pixel's noise — and within a bin the regressor is
+    the mean of each pixel's rate from its *other* frames (without i and j: unbiased,
+    independent of D), using only frames below 80 % of ``saturation``, which noise never
+    pushes into the clip (a selection by the observed clip would truncate them). Pairs,
+    likewise, are used where the instrument predicts frame j below 80 % of saturation.
+    With two frames only the spatial mean serves as both.
+    """
+    from scipy.ndimage import uniform_filter
+
+    c = signals[0].shape[2]
+    s_all = np.stack(signals)
+    t = np.asarray(exposures, float)
+    ok_all = np.stack(usable)
+    x = np.sum(np.where(ok_all, s_all, 0.0), axis=0) / np.maximum(
+        np.sum(np.where(ok_all, t[:, None, None, None], 0.0), axis=0), 1e-300)
+    sat = np.broadcast_to(np.asarray(saturation, float), (c,))
+    safe = ok_all & (s_all < 0.8 * sat)
+    s_sum = np.sum(np.where(safe, s_all, 0.0), axis=0)
+    t_sum = np.sum(np.where(safe, t[:, None, None, None], 0.0), axis=0)
+    spatial = np.stack([uniform_filter(x[..., ch], size=5, mode="nearest") for ch in range(c)], -1)
+    rng = np.random.default_rng(seed)
+    alpha, beta = np.zeros(c), np.zeros(c)
+    for ch in range(c):
+        zs, xs1, xs2, ys = [], [], [], []
+        for i in range(len(signals) - 1):
+            j = i + 1
+            r = t[j] / t[i]
+            # Select the pair by the instrument, not by its own values (which would truncate D).
+            ok = usable[i][..., ch] & usable[j][..., ch] & (spatial[..., ch] * t[j] < 0.8 * sat[ch])
+            if len(signals) >= 3:
+                si_safe = np.where(safe[i][..., ch], signals[i][..., ch], 0.0)
+                sj_safe = np.where(safe[j][..., ch], signals[j][..., ch], 0.0)
+                rest_t = t_sum[..., ch] - t[i] * safe[i][..., ch] - t[j] * safe[j][..., ch]
+                ok = ok & (rest_t > 0)
+                rest = (s_sum[..., ch] - si_safe - sj_safe)[ok] / rest_t[ok]
+            else:
+                rest = spatial[..., ch][ok]
+            si, sj = signals[i][..., ch][ok], signals[j][..., ch][ok]
+            qi, qj = quant[i][..., ch][ok], quant[j][..., ch][ok]
+            zi = spatial[..., ch][ok]
+            if si.size < 50:
+                continue
+            if si.size > max_samples // len(signals):
+                pick = rng.choice(si.size, max_samples // len(signals), replace=False)
+                si, sj, qi, qj, rest, zi = si[pick], sj[pick], qi[pick], qj[pick], rest[pick], zi[pick]
+            zs.append(zi * t[j] * (1 + r) / (1 + r * r))
+            xs1.append((1 + r) * rest * t[j])
+            xs2.append(np.full(rest.shape, 1 + r * r))
+            ys.append((sj - r * si) ** 2 - qj - r * r * qi)
+        if not ys:
+            continue
+        alpha[ch], beta[ch] = _binned_regression(np.concatenate(zs), np.concatenate(xs1), np.concatenate(xs2),
+                                                 np.concatenate(ys))
+    return NoiseModel(alpha, beta)
+
+
+@dataclass
+class MergeResult:
+    radiance: np.ndarray  # (H, W, C) signal per second
+    variance: np.ndarray  # inf where invalid
+    clipped: np.ndarray  # (H, W, C) bool: clipped in every frame
+    dark: np.ndarray  # (H, W, C) bool: dark in the longest frame
+    samples: np.ndarray  # (H, W, C) number of frames used
+
+
+def merge_exposures(signals, exposures, clipped, quant, noise: NoiseModel, dark_sigma: float = 3.0,
+                    iterations: int = 4, saturation=np.inf, unusable=None, rate=None) -> MergeResult:
+    """Merge linear signals (list of (H, W, C)) taken at ``exposures`` (s).
+
+    Parameters
+    ----------
+    signals : list of arrays, the linear signal of each frame (e.g. DN above black)
+    exposures : exposure times, s
+    clipped : list of bool arrays, samples at or near saturation
+    quant : list of arrays, quantisation variance of each sample
+    unusable : list of bool arrays, other samples to skip (e.g. near-black 8-bit codes)
+    noise : NoiseModel
+    dark_sigma : a frame is near-black for a pixel when its predicted signal is below
+        this many standard deviations of the noise floor
+    saturation : signal at which clipping starts; samples predicted above 96 % of it are
+        skipped too (noise would otherwise truncate them at the clip)
+    """
+    s = np.stack(signals)  # (P, H, W, C)
+    t = np.asarray(exposures, float)[:, None, None, None]
+    clip = np.stack(clipped)
+    ok = ~clip if unusable is None else ~clip & ~np.stack(unusable)
+    q = np.stack(quant)
+    a = noise.alpha[None, None, None, :]
+    b = noise.beta[None, None, None, :]
+    # Start from the ratio of sums over unclipped samples (the Poisson MLE).
+    x = np.sum(np.where(ok, s, 0.0), axis=0) / np.maximum(np.sum(np.where(ok, t, 0.0), axis=0), 1e-300)
+    floor = np.sqrt(b + q)
+    smooth = rate if rate is not None else np.stack(
+        [median_filter(x[..., ch], size=5, mode="nearest") for ch in range(x.shape[-1])], -1)
+    mu = np.maximum(smooth[None] * t, 0.0)
+    use = ok & (mu > dark_sigma * floor) & (mu < 0.96 * np.asarray(saturation, float))
+    for _ in range(iterations):
+        var_s = a * np.maximum(x[None] * t, 0.0) + b + q
+        w = np.where(use, t * t / var_s, 0.0)
+        wsum = w.sum(axis=0)
+        x_new = np.sum(w * s / t, axis=0) / np.maximum(wsum, 1e-300)
+        x = np.where(wsum > 0, x_new, x)
+    clipped_all = clip[0] | (mu[0] >= 0.96 * np.asarray(saturation, float))  # even in the shortest frame
+    dark = (~clipped_all) & (wsum <= 0)
+    variance = np.where(wsum > 0, 1.0 / np.maximum(wsum, 1e-300), np.inf)
+    # Invalid pixels: a lower bound for the clipped (the shortest frame), the best guess for the dark.
+    shortest = s[0] / t[0]
+    radiance = np.where(clipped_all, shortest, x)
+    return MergeResult(radiance=radiance, variance=variance, clipped=clipped_all, dark=dark, samples=use.sum(axis=0))

@@ -1,0 +1,213 @@
+"""Exposure stacks: the frames of one scene at several exposure times (DESIGN.md).
+
+A stack is a folder of images with an optional ``stack.toml`` (response, black level,
+frames and their exposure times). Without it, every image in the folder is a frame and
+its exposure time comes from EXIF ``ExposureTime``. Frames are read with OpenImageIO
+(any format it knows) or, for camera raw files, with rawpy (optional extra
+``dilumen[raw]``), and sorted by exposure. Frames that disagree in size, channels or
+bit depth, duplicate exposure times, a frame without exposure time, unreadable files
+and NaN in float frames are errors that name the file.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from model.errors import InputError
+from model.imageio import read_image
+
+__all__ = ["Frame", "Stack", "read_stack", "RAW_EXTENSIONS", "IMAGE_EXTENSIONS"]
+
+RAW_EXTENSIONS = {".cr2", ".cr3", ".nef", ".nrw", ".arw", ".srf", ".sr2", ".dng", ".raf", ".orf", ".rw2", ".pef",
+                  ".srw", ".x3f", ".3fr", ".iiq", ".erf", ".mef", ".mos", ".kdc", ".dcr"}
+IMAGE_EXTENSIONS = {".exr", ".tif", ".tiff", ".png", ".jpg", ".jpeg", ".hdr", ".pfm", ".ppm", ".pgm", ".pnm", ".bmp",
+                    ".tga", ".dpx", ".jp2", ".webp", ".heic", ".avif", ".sgi", ".rgb", ".fits", ".psd"} | RAW_EXTENSIONS
+_TOP_KEYS = {"response", "black_level", "white_level", "frame"}
+_FRAME_KEYS = {"file", "exposure"}
+
+
+@dataclass
+class Frame:
+    path: Path
+    exposure: float  # seconds
+    pixels: np.ndarray  # (H, W, C) float64, in the file's own units (digital numbers for integer files)
+    format: str  # uint8, uint16, float, ... ; "raw" for camera raw
+    bits: int
+    channels: tuple[str, ...] = ()
+
+
+@dataclass
+class Stack:
+    folder: Path
+    frames: list[Frame]
+    channels: tuple[str, ...]
+    response: str | None = None  # from stack.toml
+    black_level: float | None = None
+    white_level: float | None = None
+    manifest: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def exposures(self) -> list[float]:
+        return [f.exposure for f in self.frames]
+
+    @property
+    def is_float(self) -> bool:
+        return self.frames[0].format in ("float", "half", "double")
+
+    @property
+    def bits(self) -> int:
+        return self.frames[0].bits
+
+
+def _read_raw(path: Path) -> tuple[np.ndarray, dict]:
+    try:
+        import rawpy
+    except ImportError:
+        raise InputError(f"{path}: camera raw needs rawpy (pip install 'dilumen[raw]')") from None
+    try:
+        with rawpy.imread(str(path)) as raw:
+            rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=False,
+                                  user_wb=[1.0, 1.0, 1.0, 1.0], output_color=rawpy.ColorSpace.raw, user_flip=0)
+    except Exception as e:  # noqa: BLE001 - rawpy raises many kinds
+        raise InputError(f"{path}: cannot read camera raw ({e})") from None
+    meta = {"channels": ("R", "G", "B"), "format": "raw", "bits": 16}
+    try:  # EXIF through OpenImageIO where it understands the file
+        _, m = read_image(path)
+        if "ExposureTime" in m:
+            meta["ExposureTime"] = m["ExposureTime"]
+    except InputError:
+        pass
+    return rgb.astype(np.float64), meta
+
+
+def _read_frame(path: Path) -> tuple[np.ndarray, dict]:
+    if path.suffix.lower() in RAW_EXTENSIONS:
+        return _read_raw(path)
+    try:
+        return read_image(path)
+    except InputError:
+        raise
+    except Exception as e:  # noqa: BLE001
+        raise InputError(f"{path}: cannot read ({e})") from None
+
+
+def _exposure_of(path: Path, meta: dict) -> float:
+    for key in ("ExposureTime", "Exif:ExposureTime", "exif:ExposureTime"):
+        if key in meta:
+            try:
+                t = float(meta[key])
+            except (TypeError, ValueError):
+                continue
+            if math.isfinite(t) and t > 0:
+                return t
+    raise InputError(f"{path}: no exposure time (no EXIF ExposureTime, and no stack.toml lists it)")
+
+
+def _parse_manifest(folder: Path) -> dict:
+    path = folder / "stack.toml"
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(f"{path}: not valid TOML ({e})") from None
+    for key in data:
+        if key not in _TOP_KEYS:
+            raise InputError(f"{path}: unknown key {key!r}")
+    if "response" in data and data["response"] not in ("linear", "srgb", "calibrate"):
+        raise InputError(f"{path}: response must be linear, srgb or calibrate, got {data['response']!r}")
+    for key in ("black_level", "white_level"):
+        if key in data and (isinstance(data[key], bool) or not isinstance(data[key], (int, float))
+                            or not math.isfinite(data[key]) or data[key] < 0):
+            raise InputError(f"{path}: {key} must be a non-negative number, got {data[key]!r}")
+    frames = data.get("frame", [])
+    if not isinstance(frames, list) or not frames:
+        raise InputError(f"{path}: no [[frame]] entries")
+    for k, f in enumerate(frames):
+        if not isinstance(f, dict):
+            raise InputError(f"{path}: frame {k} must be a table")
+        for key in f:
+            if key not in _FRAME_KEYS:
+                raise InputError(f"{path}: frame {k}: unknown key {key!r}")
+        if "file" not in f or not isinstance(f["file"], str):
+            raise InputError(f"{path}: frame {k}: missing file")
+        e = f.get("exposure")
+        if e is None:
+            raise InputError(f"{path}: frame {f['file']!r}: missing exposure")
+        if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) or e <= 0:
+            raise InputError(f"{path}: frame {f['file']!r}: exposure must be a positive number of seconds, got {e!r}")
+    return data
+
+
+def read_stack(folder: str | Path, progress=None) -> Stack:
+    """Read every frame of a stack folder (or a single HDR image file) and sort by exposure."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise InputError(f"{folder}: no such folder")
+    if folder.is_file():  # a single image: an HDR frame (exposure 1 s unless EXIF says otherwise)
+        pixels, meta = _read_frame(folder)
+        t = float(meta.get("ExposureTime", 1.0)) if meta["format"] in ("float", "half", "double") else _exposure_of(
+            folder, meta)
+        frames = [Frame(folder, t, pixels, meta["format"], int(meta["bits"]), tuple(meta["channels"]))]
+        stack = Stack(folder=folder.parent, frames=frames, channels=tuple(meta["channels"]))
+        _check(stack)
+        return stack
+    manifest = (folder / "stack.toml").exists()
+    data = _parse_manifest(folder) if manifest else {}
+    if manifest:
+        entries = [(folder / f["file"], float(f["exposure"])) for f in data["frame"]]
+        for p, _ in entries:
+            if not p.exists():
+                raise InputError(f"{p}: listed in stack.toml but missing")
+    else:
+        files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+        if not files:
+            raise InputError(f"{folder}: no image files")
+        entries = [(p, None) for p in files]
+    frames = []
+    for p, t in entries:
+        pixels, meta = _read_frame(p)
+        if t is None:
+            t = _exposure_of(p, meta)
+        if meta["format"] in ("float", "half", "double") and np.isnan(pixels).any():
+            raise InputError(f"{p}: {int(np.isnan(pixels).sum())} pixel values are NaN")
+        frames.append(Frame(p, t, pixels, meta["format"], int(meta["bits"]), tuple(meta["channels"])))
+        if progress is not None:
+            progress()
+    stack = Stack(folder=folder, frames=sorted(frames, key=lambda f: f.exposure),
+                  channels=_channel_names(frames), response=data.get("response"),
+                  black_level=data.get("black_level"), white_level=data.get("white_level"), manifest=manifest)
+    _check(stack)
+    return stack
+
+
+def _channel_names(frames) -> tuple[str, ...]:
+    first = frames[0]
+    n = first.pixels.shape[2]
+    names = first.channels
+    if not names or len(names) != n:
+        names = ("R", "G", "B")[:n] if n <= 3 else tuple(f"C{k}" for k in range(n))
+    return tuple(names)
+
+
+def _check(stack: Stack) -> None:
+    first = stack.frames[0]
+    for f in stack.frames[1:]:
+        if f.pixels.shape[:2] != first.pixels.shape[:2]:
+            raise InputError(f"{f.path}: size {f.pixels.shape[1]}×{f.pixels.shape[0]} differs from "
+                             f"{first.path.name} ({first.pixels.shape[1]}×{first.pixels.shape[0]})")
+        if f.pixels.shape[2] != first.pixels.shape[2]:
+            raise InputError(f"{f.path}: {f.pixels.shape[2]} channels, {first.path.name} has {first.pixels.shape[2]}")
+        if (f.format, f.bits) != (first.format, first.bits):
+            raise InputError(f"{f.path}: {f.format} with {f.bits} bits, {first.path.name} is {first.format} with "
+                             f"{first.bits} bits")
+    for a, b in zip(stack.frames, stack.frames[1:]):
+        if math.isclose(a.exposure, b.exposure, rel_tol=1e-9):
+            raise InputError(f"{b.path}: duplicate exposure time {b.exposure:g} s (also {a.path.name})")
+    if len(stack.frames) == 1 and not stack.is_float and first.bits <= 8:
+        raise InputError(f"{first.path}: a single 8-bit frame is not a high-dynamic-range measurement "
+                         "(give a bracketed stack)")
