@@ -131,11 +131,11 @@ def plan_exposures(radiance: np.ndarray, sensor: SensorModel, stops: float = 2.0
     return [t_short * 2.0 ** (stops * k) for k in range(n)]
 
 
-def _shift(radiance: np.ndarray, dy: float, dx: float) -> np.ndarray:
+def _shift(radiance: np.ndarray, dy: float, dx: float, order: int = 3) -> np.ndarray:
     from scipy.ndimage import shift
 
-    return np.stack([shift(radiance[..., c], (dy, dx), order=3, mode="nearest") for c in range(radiance.shape[2])],
-                    -1)
+    return np.stack([shift(radiance[..., c], (dy, dx), order=order, mode="nearest")
+                     for c in range(radiance.shape[2])], -1)
 
 
 @dataclass
@@ -148,26 +148,46 @@ class Stack:
     shifts: list[tuple[float, float]] = field(default_factory=list)
 
 
-def simulate_stack(radiance: np.ndarray, exposures, sensor: SensorModel, seed: int = 0, focal_px: float | None = None
-                   ) -> Stack:
-    """Expose the radiance image (H, W, C) once per exposure time."""
+def _bin(img: np.ndarray, factor: int) -> np.ndarray:
+    if factor == 1:
+        return img
+    h, w, c = img.shape
+    return img.reshape(h // factor, factor, w // factor, factor, c).mean(axis=(1, 3))
+
+
+def simulate_stack(radiance: np.ndarray, exposures, sensor: SensorModel, seed: int = 0, focal_px: float | None = None,
+                   supersample: int = 1, shifts=None) -> Stack:
+    """Expose the radiance image (H, W, C) once per exposure time.
+
+    With ``supersample`` = s the radiance is given at s times the sensor's resolution, and
+    each pixel integrates its s × s block: a jittered frame then moves the scene at the
+    fine resolution before the pixels integrate it, as a real sensor would, instead of
+    resampling the pixel image (which rings at sharp edges). ``shifts`` gives each frame's
+    (dy, dx) in pixels explicitly (instead of the sensor's random jitter).
+    """
     radiance = np.asarray(radiance, np.float64)
     if radiance.ndim == 2:
         radiance = radiance[..., None]
+    if radiance.shape[0] % supersample or radiance.shape[1] % supersample:
+        raise InputError(f"the radiance's size {radiance.shape[:2]} is not a multiple of supersample={supersample}")
     rng = np.random.default_rng(seed)
-    vig = _vignette(radiance.shape, sensor.vignetting, focal_px or max(radiance.shape[:2]))
-    base = glare_halo(radiance, sensor.glare, sensor.glare_radius)
-    frames, shifts = [], []
-    for t in exposures:
-        if sensor.jitter > 0:
+    out_shape = (radiance.shape[0] // supersample, radiance.shape[1] // supersample)
+    vig = _vignette(out_shape, sensor.vignetting, focal_px or max(out_shape))
+    base = glare_halo(radiance, sensor.glare, sensor.glare_radius * supersample)
+    frames, moved = [], []
+    for k, t in enumerate(exposures):
+        if shifts is not None:
+            dy, dx = shifts[k]
+            img = _shift(base, dy * supersample, dx * supersample, order=1 if supersample > 1 else 3)
+        elif sensor.jitter > 0:
             dy, dx = rng.normal(0.0, sensor.jitter, 2)
-            img = _shift(base, dy, dx)
+            img = _shift(base, dy * supersample, dx * supersample, order=1 if supersample > 1 else 3)
         else:
             dy = dx = 0.0
             img = base
-        shifts.append((float(dy), float(dx)))
-        frames.append(expose(img, float(t), sensor, rng, vig))
-    return Stack(frames=frames, exposures=[float(t) for t in exposures], sensor=sensor, shifts=shifts)
+        moved.append((float(dy), float(dx)))
+        frames.append(expose(_bin(img, supersample), float(t), sensor, rng, vig))
+    return Stack(frames=frames, exposures=[float(t) for t in exposures], sensor=sensor, shifts=moved)
 
 
 def _to_srgb8(dn: np.ndarray, sensor: SensorModel) -> np.ndarray:

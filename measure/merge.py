@@ -3,13 +3,14 @@
 Sensor noise model (EMVA 1288): a linear signal s (digital numbers above black, or the
 linearised code) with mean μ = X·t for radiance X and exposure t has variance
 
-    Var(s) = α μ + β + q,
+    Var(s) = α μ + β + q (+ κ² μ² for 8-bit encoded frames),
 
-α = 1/K the inverse conversion gain (shot noise), β the read-noise floor and q the
-quantisation variance of the code (known from the response). α and β are estimated
+α = 1/K the inverse conversion gain (shot noise), β the read-noise floor, q the
+quantisation variance of the code (known from the response) and κ a relative error,
+which JPEG's quantised DCT coefficients add. α and β are estimated
 from the stack itself: for consecutive frames i, j (r = t_j/t_i) the difference
-D = s_j − r s_i has zero mean and E[D²] = α (1 + r) μ_j + β (1 + r²) + q_j + r² q_i, a
-linear regression over many pixels.
+D = s_j − r s_i has zero mean and E[D²] = α (1 + r) μ_j + β (1 + r²) + 2 κ² μ_j² + q_j + r² q_i,
+a linear regression over many pixels.
 
 Merge (Granados, Ajdin, Wand, Theobalt, Seidel & Lensch, "Optimal HDR reconstruction
 with linear digital cameras", CVPR 2010): X = Σ w_i s_i/t_i / Σ w_i with inverse-variance
@@ -34,28 +35,37 @@ __all__ = ["NoiseModel", "estimate_noise", "merge_exposures", "MergeResult", "pr
 class NoiseModel:
     alpha: np.ndarray  # (C,) variance per unit of signal (1/gain)
     beta: np.ndarray  # (C,) variance floor (read noise²), signal units²
+    kappa: np.ndarray | None = None  # (C,) relative error (compression), or None
     method: str = "frame pairs"
 
+    def variance(self, mu, q):
+        """Var(s) for mean signal μ and quantisation variance q (arrays broadcast on channels last)."""
+        v = self.alpha * np.maximum(mu, 0.0) + self.beta + q
+        if self.kappa is not None:
+            v = v + (self.kappa * mu) ** 2
+        return v
+
     def to_dict(self, units: str) -> dict:
-        return {"variance_model": "alpha * signal + beta + quantisation", "units": units, "method": self.method,
+        return {"variance_model": "alpha * signal + beta + quantisation" + (
+                " + (kappa * signal)^2" if self.kappa is not None else ""), "units": units, "method": self.method,
                 "alpha": self.alpha.tolist(), "beta": self.beta.tolist(),
+                "kappa": None if self.kappa is None else self.kappa.tolist(),
                 "gain_electrons_per_unit": [1 / a if a > 0 else None for a in self.alpha.tolist()],
                 "read_noise_units": np.sqrt(self.beta).tolist()}
 
 
-def _binned_regression(z, x1, x2, y, bins=60):
-    """Least squares y ≈ α x1 + β x2 on bin means, the bins of equal count in the
-    instrument z (sorted), x1 averaged within each bin (instrumental variables)."""
+def _binned_regression(z, xs, y, bins=60):
+    """Non-negative least squares y ≈ Σ c_k x_k on bin means, the bins of equal count in the
+    instrument z, the regressors averaged within each bin (instrumental variables)."""
+    from scipy.optimize import nnls
+
     order = np.argsort(z)
     groups = np.array_split(order, min(bins, max(order.size // 20, 1)))
-    X1 = np.array([x1[g].mean() for g in groups])
-    X2 = np.array([x2[g].mean() for g in groups])
+    X = np.array([[x[g].mean() for x in xs] for g in groups])
     Y = np.array([y[g].mean() for g in groups])
     # Each bin mean of χ²-like values has a variance ∝ (its mean)²/n: weight accordingly.
-    w = np.array([len(g) for g in groups]) / np.maximum(np.abs(Y), 1e-300) ** 2
-    A = np.stack([X1, X2], axis=1) * np.sqrt(w)[:, None]
-    sol = np.linalg.lstsq(A, Y * np.sqrt(w), rcond=None)[0]
-    return max(float(sol[0]), 0.0), max(float(sol[1]), 0.0)
+    w = np.sqrt(np.array([len(g) for g in groups]) / np.maximum(np.abs(Y), 1e-300) ** 2)
+    return nnls(X * w[:, None], Y * w)[0]
 
 
 def predicted_rate(signals, exposures, usable) -> np.ndarray:
@@ -68,17 +78,18 @@ def predicted_rate(signals, exposures, usable) -> np.ndarray:
     return np.stack([median_filter(x[..., ch], size=5, mode="nearest") for ch in range(x.shape[-1])], -1)
 
 
-def estimate_noise(signals, exposures, usable, quant, saturation=np.inf, max_samples=8_000_000, seed=0) -> NoiseModel:
+def estimate_noise(signals, exposures, usable, quant, saturation=np.inf, max_samples=8_000_000, seed=0,
+                   relative: bool = False) -> NoiseModel:
     """α and β per channel from differences of consecutive frames (see the module docstring).
 
-    Regressing D² on a pixel's noisy mean would bias the fit (errors in variables); so
-    the pixels are binned by an instrument — the 5×5 spatial mean of the ratio-of-sums
-    radiance, nearly free of any one pixel's noise — and within a bin the regressor is
-    the mean of each pixel's rate from its *other* frames (without i and j: unbiased,
-    independent of D), using only frames below 80 % of ``saturation``, which noise never
-    pushes into the clip (a selection by the observed clip would truncate them). Pairs,
-    likewise, are used where the instrument predicts frame j below 80 % of saturation.
-    With two frames only the spatial mean serves as both.
+    Regressing D² on a pixel's own noisy mean would bias the fit (errors in variables).
+    The regressor is M = r (s_i + s_j)/(1 + r): unbiased for μ_j and, where shot noise
+    dominates (Var s_i = Var s_j / r), uncorrelated with D — for Gaussian noise,
+    independent of it. Pairs are binned by an instrument, the 5×5 spatial mean of the
+    ratio-of-sums radiance (nearly free of any one pixel's noise), and M is averaged
+    within each bin; the pairs used are those the instrument predicts below 80 % of
+    ``saturation`` in frame j, a choice independent of the pair's own values (selecting
+    by them would truncate D). With ``relative``, κ is fitted too (8-bit encoded frames).
     """
     from scipy.ndimage import uniform_filter
 
@@ -88,45 +99,37 @@ def estimate_noise(signals, exposures, usable, quant, saturation=np.inf, max_sam
     ok_all = np.stack(usable)
     x = np.sum(np.where(ok_all, s_all, 0.0), axis=0) / np.maximum(
         np.sum(np.where(ok_all, t[:, None, None, None], 0.0), axis=0), 1e-300)
-    sat = np.broadcast_to(np.asarray(saturation, float), (c,))
-    safe = ok_all & (s_all < 0.8 * sat)
-    s_sum = np.sum(np.where(safe, s_all, 0.0), axis=0)
-    t_sum = np.sum(np.where(safe, t[:, None, None, None], 0.0), axis=0)
     spatial = np.stack([uniform_filter(x[..., ch], size=5, mode="nearest") for ch in range(c)], -1)
+    sat = np.broadcast_to(np.asarray(saturation, float), (c,))
     rng = np.random.default_rng(seed)
-    alpha, beta = np.zeros(c), np.zeros(c)
+    alpha, beta, kappa = np.zeros(c), np.zeros(c), np.zeros(c)
     for ch in range(c):
-        zs, xs1, xs2, ys = [], [], [], []
+        zs, xs1, xs2, xs3, ys = [], [], [], [], []
         for i in range(len(signals) - 1):
             j = i + 1
             r = t[j] / t[i]
-            # Select the pair by the instrument, not by its own values (which would truncate D).
             ok = usable[i][..., ch] & usable[j][..., ch] & (spatial[..., ch] * t[j] < 0.8 * sat[ch])
-            if len(signals) >= 3:
-                si_safe = np.where(safe[i][..., ch], signals[i][..., ch], 0.0)
-                sj_safe = np.where(safe[j][..., ch], signals[j][..., ch], 0.0)
-                rest_t = t_sum[..., ch] - t[i] * safe[i][..., ch] - t[j] * safe[j][..., ch]
-                ok = ok & (rest_t > 0)
-                rest = (s_sum[..., ch] - si_safe - sj_safe)[ok] / rest_t[ok]
-            else:
-                rest = spatial[..., ch][ok]
             si, sj = signals[i][..., ch][ok], signals[j][..., ch][ok]
             qi, qj = quant[i][..., ch][ok], quant[j][..., ch][ok]
-            zi = spatial[..., ch][ok]
+            zi = spatial[..., ch][ok] * t[j]
             if si.size < 50:
                 continue
             if si.size > max_samples // len(signals):
                 pick = rng.choice(si.size, max_samples // len(signals), replace=False)
-                si, sj, qi, qj, rest, zi = si[pick], sj[pick], qi[pick], qj[pick], rest[pick], zi[pick]
-            zs.append(zi * t[j] * (1 + r) / (1 + r * r))
-            xs1.append((1 + r) * rest * t[j])
-            xs2.append(np.full(rest.shape, 1 + r * r))
+                si, sj, qi, qj, zi = si[pick], sj[pick], qi[pick], qj[pick], zi[pick]
+            m = r * (si + sj) / (1 + r)
+            zs.append(zi * (1 + r) / (1 + r * r))
+            xs1.append((1 + r) * m)
+            xs2.append(np.full(m.shape, 1 + r * r))
+            xs3.append(2.0 * m * m)
             ys.append((sj - r * si) ** 2 - qj - r * r * qi)
         if not ys:
             continue
-        alpha[ch], beta[ch] = _binned_regression(np.concatenate(zs), np.concatenate(xs1), np.concatenate(xs2),
-                                                 np.concatenate(ys))
-    return NoiseModel(alpha, beta)
+        regressors = [np.concatenate(xs1), np.concatenate(xs2)] + ([np.concatenate(xs3)] if relative else [])
+        sol = _binned_regression(np.concatenate(zs), regressors, np.concatenate(ys))
+        alpha[ch], beta[ch] = sol[0], sol[1]
+        kappa[ch] = np.sqrt(sol[2]) if relative else 0.0
+    return NoiseModel(alpha, beta, kappa if relative else None)
 
 
 @dataclass
@@ -160,7 +163,6 @@ def merge_exposures(signals, exposures, clipped, quant, noise: NoiseModel, dark_
     clip = np.stack(clipped)
     ok = ~clip if unusable is None else ~clip & ~np.stack(unusable)
     q = np.stack(quant)
-    a = noise.alpha[None, None, None, :]
     b = noise.beta[None, None, None, :]
     # Start from the ratio of sums over unclipped samples (the Poisson MLE).
     x = np.sum(np.where(ok, s, 0.0), axis=0) / np.maximum(np.sum(np.where(ok, t, 0.0), axis=0), 1e-300)
@@ -170,7 +172,7 @@ def merge_exposures(signals, exposures, clipped, quant, noise: NoiseModel, dark_
     mu = np.maximum(smooth[None] * t, 0.0)
     use = ok & (mu > dark_sigma * floor) & (mu < 0.96 * np.asarray(saturation, float))
     for _ in range(iterations):
-        var_s = a * np.maximum(x[None] * t, 0.0) + b + q
+        var_s = noise.variance(x[None] * t, q)
         w = np.where(use, t * t / var_s, 0.0)
         wsum = w.sum(axis=0)
         x_new = np.sum(w * s / t, axis=0) / np.maximum(wsum, 1e-300)

@@ -10,7 +10,7 @@ import numpy as np
 from model.bundle import estimate_variance, read_bundle
 from model.errors import InputError
 
-from .align import apply_shifts, estimate_shifts
+from .align import apply_shifts, estimate_shifts, frame_disagreement
 from .merge import NoiseModel, estimate_noise, merge_exposures, predicted_rate
 from .response import Response, calibrate_response, linear_response, response_from_meta, srgb_response
 from .source import locate_source
@@ -100,33 +100,63 @@ def measure_stack(path, response: str | None = None, black_level=None, white_lev
     quant = [resp.quantization_variance(r) for r in raw]
     saturation = float(np.max(resp.linearize(np.full((1, 1, len(channels)), resp.clip_level)))) if np.isfinite(
         resp.clip_level) else np.inf
-    # Alignment on well-exposed samples.
-    well = [(~c) & (~u) & (s > 0.02 * saturation if np.isfinite(saturation) else s > 0) for s, c, u in
-            zip(signals, clipped, unusable)]
-    shifts, ref = estimate_shifts(signals, exposures, well)
+    # Alignment on every unclipped sample (dark ones included, see measure.align).
+    from . import align as _align
+
+    if align == "off":
+        shifts, ref = [(0.0, 0.0)] * len(frames), 0
+        _align.LAST_FIT.clear()
+    else:
+        shifts, ref = estimate_shifts(signals, exposures, [(~c) & (~u) for c, u in zip(clipped, unusable)],
+                                      saturation)
+    fit = dict(_align.LAST_FIT)
     moved = max(max(abs(dy), abs(dx)) for dy, dx in shifts)
-    applied = align == "on" or (align == "auto" and moved > 0.05)
+    consistent = fit.get("rms", np.inf) < 0.25
+    improves = None
+    if align == "auto" and moved > 0.1 and consistent:
+        # Shifts are believed only if they make the frames agree better than they did.
+        usable0 = [(~c) & (~u) for c, u in zip(clipped, unusable)]
+        before = frame_disagreement(signals, exposures, usable0)
+        after = frame_disagreement(apply_shifts(signals, shifts), exposures, apply_shifts(usable0, shifts))
+        improves = after < 0.9 * before
+        if not improves and moved > 1.0:
+            meta.setdefault("warnings", []).append(
+                f"frames appear to move by up to {moved:.1f} px, but shifting them makes them disagree more "
+                f"(normalised squared difference {before:.2f} -> {after:.2f}): not aligned; use --align on to force it")
+    applied = align == "on" or (align == "auto" and moved > 0.1 and consistent and bool(improves))
+    if align == "auto" and moved > 0.1 and not consistent:
+        meta.setdefault("warnings", []).append(
+            f"frames appear to move by up to {moved:.1f} px but the registrations disagree "
+            f"(rms {fit.get('rms', float('nan')):.2f} px): not aligned; use --align on to force it")
     if applied:
-        signals = apply_shifts(signals, [(-dy, -dx) for dy, dx in shifts])
-        clipped = apply_shifts(clipped, [(-dy, -dx) for dy, dx in shifts])
-        unusable = apply_shifts(unusable, [(-dy, -dx) for dy, dx in shifts])
-        quant = apply_shifts(quant, [(-dy, -dx) for dy, dx in shifts], order=0)
+        signals = apply_shifts(signals, shifts)
+        clipped = apply_shifts(clipped, shifts)
+        unusable = apply_shifts(unusable, shifts)
+        quant = apply_shifts(quant, shifts, order=0)
     meta["alignment"] = {"applied": bool(applied), "reference_frame": frames[ref].path.name,
+                         "network_rms_px": fit.get("rms"), "rejected_pairs": fit.get("outliers"),
                          "shifts_px": [{"file": f.path.name, "dy": dy, "dx": dx} for f, (dy, dx) in
-                                       zip(frames, shifts)], "method": "phase cross-correlation, 1/100 px"}
+                                       zip(frames, shifts)], "method": "masked cross-correlation, then Gauss-Newton on log radiance"}
     if progress:
         progress("aligned")
+    # A pixel clipped at one exposure is clipped at every longer one (frames are sorted; in
+    # the aligned frames, where a pixel is one point of the scene).
+    clipped = list(np.logical_or.accumulate(np.stack(clipped), axis=0))
     usable = [(~c) & (~u) for c, u in zip(clipped, unusable)]
     rate = predicted_rate(signals, exposures, usable)
-    noise = estimate_noise(signals, exposures, usable, quant, saturation)
+    noise = estimate_noise(signals, exposures, usable, quant, saturation, relative=resp.kind in ("srgb", "calibrate"))
     if not np.all(noise.alpha + noise.beta > 0):
-        noise = NoiseModel(np.maximum(noise.alpha, 1e-12), np.maximum(noise.beta, 1e-12), noise.method)
+        noise = NoiseModel(np.maximum(noise.alpha, 1e-12), np.maximum(noise.beta, 1e-12), noise.kappa, noise.method)
     meta["noise_model"] = noise.to_dict(UNITS[resp.kind].replace(" per second", ""))
     result = merge_exposures(signals, exposures, clipped, quant, noise, saturation=saturation, unusable=unusable,
                              rate=rate)
     if progress:
         progress("merged")
     n = result.radiance[..., 0].size
+    valid = np.isfinite(result.variance).all(axis=-1)
+    if not valid.any():
+        what = "clipped in the shortest frame" if result.clipped.all() else "clipped or dark in every frame"
+        raise InputError(f"{path}: every pixel is {what}: nothing to merge")
     meta["saturation"] = {
         "clipped_in_shortest": int(result.clipped.any(axis=-1).sum()),
         "dark_in_longest": int(result.dark.any(axis=-1).sum()),

@@ -39,15 +39,18 @@ class Response:
 
     @property
     def clip_level(self) -> float:
-        """Values from here up count as clipped: 2 % of the range below the white level."""
+        """Values from here up count as clipped: 2 % of the range below the white level for
+        linear data; 10 % for encoded 8-bit frames, whose compression rings below 255."""
         if not np.isfinite(self.white_level):
             return np.inf
-        return self.black_level + 0.98 * (self.white_level - self.black_level)
+        margin = 0.98 if self.kind == "linear" else 0.90
+        return self.black_level + margin * (self.white_level - self.black_level)
 
     @property
     def dark_level(self) -> float:
-        """Values up to here count as near-black for 8-bit encodings (their quantisation dominates)."""
-        return 2.0 if self.kind in ("srgb", "calibrate") else -np.inf
+        """Values up to here count as near-black for 8-bit encodings (quantisation and
+        compression dominate there)."""
+        return 4.0 * self.code_step if self.kind in ("srgb", "calibrate") else -np.inf
 
     def linearize(self, values: np.ndarray) -> np.ndarray:
         v = np.asarray(values, float)

@@ -150,6 +150,8 @@ def read_stack(folder: str | Path, progress=None) -> Stack:
         raise InputError(f"{folder}: no such folder")
     if folder.is_file():  # a single image: an HDR frame (exposure 1 s unless EXIF says otherwise)
         pixels, meta = _read_frame(folder)
+        if meta["format"] in ("float", "half", "double") and not np.all(np.isfinite(pixels)):
+            raise InputError(f"{folder}: {int(np.sum(~np.isfinite(pixels)))} pixel values are NaN or infinite")
         t = float(meta.get("ExposureTime", 1.0)) if meta["format"] in ("float", "half", "double") else _exposure_of(
             folder, meta)
         frames = [Frame(folder, t, pixels, meta["format"], int(meta["bits"]), tuple(meta["channels"]))]
