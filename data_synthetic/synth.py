@@ -48,7 +48,22 @@ def estimates_dict(channels, sigma_a, sigma_s, g) -> dict:
 def _write_hdr(folder: Path, result: MCResult, channels) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     write_exr(folder / "radiance.exr", result.image, channels, {"dilumen:content": "radiance"})
-    write_exr(folder / "variance.exr", result.variance, channels, {"dilumen:content": "Monte Carlo variance"})
+    write_exr(folder / "variance.exr", variance_floor(result.image, result.variance), channels,
+              {"dilumen:content": "Monte Carlo variance"})
+
+
+def variance_floor(image, variance, relative: float = 1e-4) -> np.ndarray:
+    """Monte Carlo variance with a floor, so that pixels every path agreed on (outside the
+    tank, inside the bulb) carry a positive variance as a bundle requires: (10⁻⁴ · value)²,
+    and at least the smallest positive variance of the channel."""
+    image = np.asarray(image, np.float64)
+    variance = np.asarray(variance, np.float64)
+    out = np.maximum(variance, (relative * image) ** 2)
+    for c in range(out.shape[-1]):
+        pos = out[..., c][out[..., c] > 0]
+        smallest = float(pos.min()) if pos.size else 1e-30
+        out[..., c] = np.maximum(out[..., c], smallest)
+    return out
 
 
 def synthesize(out: str | Path, scene: Scene, medium: Medium, source_radiance=1.0, options: SynthOptions | None = None,

@@ -86,24 +86,61 @@ def cmd_render(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    """Render the default setup with a dilute milk-like medium: EXR and a PNG preview."""
+    """The whole pipeline on built-in synthetic data: Monte Carlo photographs (all orders)
+    of a dilute published material as 16-bit exposure stacks, measured, fitted, and the
+    recovered parameters printed beside the truth."""
+    import dataclasses
+    import json
+    import shutil
+    import tempfile
+    import time
+
     import numpy as np
 
-    from model import Medium, default_scene, prepare_render, render, scene_to_toml
-    from model.imageio import atomic_directory, write_exr, write_preview
+    from data_synthetic.synth import SynthOptions, synthesize
+    from fit import build_problem, fit_least_squares
+    from fit.result import fit_summary
+    from measure import measure_stack
+    from model import Medium, default_scene, scene_to_toml
+    from model.bundle import read_bundle, write_bundle
+    from model.imageio import atomic_directory, write_preview
+    from model.materials import find_material
 
+    start = time.time()
     scene = default_scene()
-    # Lowfat milk of Narasimhan et al. (2006), 2 ml in 23 l (natural σs, σa in 1/mm).
-    c = 2.0 / 23000.0
-    medium = Medium.hg(
-        np.array([0.00287, 0.00575, 0.0115]) * c, np.array([13.1157, 15.4445, 17.9572]) * c, [0.932, 0.902, 0.859]
-    )
-    image = np.asarray(render(prepare_render(scene), medium))
+    scene = dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, resolution=(96, 96)))
+    material, volume, total = find_material("Lowfat Milk"), 0.3, 23000.0
+    c = volume / total
+    medium = Medium.hg(np.asarray(material.sigma_a) * c, np.asarray(material.sigma_s) * c, material.g)
     with atomic_directory(args.out) as tmp:
         (tmp / "setup.toml").write_text(scene_to_toml(scene))
-        write_exr(tmp / "render.exr", image, scene.channels, {"dilumen:version": __version__}, )
-        write_preview(tmp / "render.png", image)
-    print(f"rendered lowfat milk, 2 ml in 23 l, in the default tank: {args.out}/render.exr, {args.out}/render.png")
+        print(f"1/3 Monte Carlo photographs (all orders) of {material.name}, {volume} ml in {total:.0f} ml")
+        work = Path(tempfile.mkdtemp(prefix="dilumen-demo-"))
+        try:
+            truth = synthesize(work / "synth", scene, medium, 1.0, SynthOptions(spp=32, seed=args.seed, stack="tiff"),
+                               material={"name": material.name}, concentration={"volume_ml": volume, "total_ml": total})
+            print("2/3 measuring the exposure stacks")
+            for name in ("reference", "measurement"):
+                rad, var, channels, meta = measure_stack(work / "synth" / name)
+                write_bundle(tmp / name, rad, var, channels, meta)
+                write_preview(tmp / f"{name}.png", rad)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        (tmp / "truth.json").write_text(json.dumps(truth, indent=2) + "\n")
+        print("3/3 fitting (Levenberg-Marquardt, Laplace uncertainty)")
+        problem = build_problem(scene, read_bundle(tmp / "measurement"), read_bundle(tmp / "reference"),
+                                model_error=0.01)
+        lsq = fit_least_squares(problem)
+        ms = {ch: truth["render"]["glow"][ch]["multiple_scattering_fraction"] for ch in scene.channels}
+        result, warnings = fit_summary(problem, lsq, ms_fraction=ms, concentration={"volume_ml": volume,
+                                                                                     "total_ml": total})
+        (tmp / "fit.json").write_text(json.dumps(result, indent=2) + "\n")
+        h, w = problem.shape
+        write_preview(tmp / "model.png", lsq.model.T.reshape(h, w, -1))
+    _print_estimates(result, truth["tank"])
+    for line in warnings:
+        print(f"warning: {line}")
+    print(f"wrote {args.out}/ (fit.json, truth.json, bundles, previews) in {time.time() - start:.0f} s")
     return EXIT_OK
 
 
@@ -262,6 +299,93 @@ def cmd_measure(args) -> int:
     return EXIT_OK
 
 
+def multiple_scattering_fraction(scene, medium, source_radiance, spp: int = 16, size: int = 64, seed: int = 0):
+    """Share of the glow that multiple scattering adds, from a quick Monte Carlo run at a
+    reduced resolution (the ratio of image sums does not depend on the pixel size)."""
+    import dataclasses
+
+    import numpy as np
+
+    from data_synthetic.montecarlo import MCSettings, render_mc
+
+    width, height = scene.camera.resolution
+    k = max(width, height) / size
+    small = dataclasses.replace(scene, camera=dataclasses.replace(
+        scene.camera, resolution=(max(int(round(width / k)), 8), max(int(round(height / k)), 8))))
+    mc = render_mc(small, medium, source_radiance, MCSettings(spp=spp, seed=seed))
+    glow = np.asarray(mc.glow).sum(axis=(0, 1))
+    single = np.asarray(mc.single).sum(axis=(0, 1))
+    return {ch: float(a / b - 1.0) if b > 0 else None for ch, a, b in zip(scene.channels, glow, single)}
+
+
+def cmd_fit(args) -> int:
+    import json
+
+    import numpy as np
+
+    from fit import build_problem, fit_least_squares
+    from fit.result import fit_summary
+    from model import Medium, load_setup
+    from model.bundle import read_bundle
+    from model.imageio import atomic_directory, write_exr
+
+    scene = load_setup(args.setup)
+    if args.model_error < 0:
+        raise UsageError(f"--model-error: must be at least 0, got {args.model_error}")
+    concentration = None
+    if args.volume_ml is not None:
+        if args.volume_ml <= 0 or args.total_ml <= 0:
+            raise UsageError("--volume-ml and --total-ml must be positive")
+        if args.volume_ml > args.total_ml:
+            raise UsageError(f"--volume-ml {args.volume_ml} exceeds --total-ml {args.total_ml}")
+        concentration = {"volume_ml": args.volume_ml, "total_ml": args.total_ml}
+    out = Path(args.out)
+    if str(out.parent) and not out.parent.exists():
+        raise UsageError(f"--out: the folder {str(out.parent)!r} does not exist")
+    meas = read_bundle(args.measurement, args.variance, "MEASUREMENT")
+    ref = read_bundle(args.reference, args.reference_variance, "--reference")
+    problem = build_problem(scene, meas, ref, model_error=args.model_error)
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), transient=True) as bar:
+        task = bar.add_task("least squares (Levenberg-Marquardt)", total=None)
+        lsq = fit_least_squares(problem)
+        ms = None
+        if args.ms_check:
+            bar.update(task, description="multiple-scattering check (Monte Carlo)")
+            q = lsq.q
+            medium = Medium.hg(np.maximum(q[:, 0], 0), q[:, 1], np.tanh(q[:, 2]))
+            ms = multiple_scattering_fraction(scene, medium, np.exp(q[:, 3]), seed=args.seed)
+    result, warnings = fit_summary(problem, lsq, ms_fraction=ms, concentration=concentration, seed=args.seed)
+    result.update(software=f"dilumen {__version__}", measurement=str(args.measurement), reference=str(args.reference),
+                  setup=str(args.setup), model_error=args.model_error)
+    h, w = problem.shape
+    resid = np.where(problem.mask, (problem.measurement - lsq.model) * lsq.weights, np.nan)
+    with atomic_directory(out) as tmp:
+        (tmp / "fit.json").write_text(json.dumps(result, indent=2) + "\n")
+        write_exr(tmp / "model.exr", lsq.model.T.reshape(h, w, -1), problem.channels,
+                  {"dilumen:content": "fitted model of the measurement"})
+        write_exr(tmp / "residual.exr", resid.T.reshape(h, w, -1), problem.channels,
+                  {"dilumen:content": "(measurement - model) / sigma; NaN where masked"})
+    _print_estimates(result)
+    for line in warnings:
+        print(f"warning: {line}", file=sys.stderr)
+    print(f"wrote {out}/fit.json")
+    return EXIT_OK
+
+
+def _print_estimates(result: dict, truth: dict | None = None) -> None:
+    for ch, est in result["estimates"].items():
+        parts = []
+        for key in ("sigma_a", "sigma_s", "sigma_t", "g"):
+            v = est[key]
+            text = f"{key} {v['value']:.4g} ± {v['std']:.2g}"
+            if truth is not None:
+                text += f" (true {truth[ch][key]:.4g})"
+            parts.append(text)
+        print(f"{ch}: " + ", ".join(parts))
+
+
 # --------------------------------------------------------------------------- parser
 
 
@@ -273,7 +397,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the whole pipeline on built-in synthetic data")
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic photographs")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("fit", help="sigma_a, sigma_s, g per channel from a measurement and its reference")
+    p.add_argument("measurement", metavar="MEASUREMENT", help="measurement bundle or HDR EXR")
+    p.add_argument("--reference", required=True, help="clear-water reference: bundle or HDR EXR")
+    p.add_argument("--setup", required=True, help="setup file (TOML)")
+    p.add_argument("--out", required=True, help="output folder (fit.json, model.exr, residual.exr)")
+    p.add_argument("--variance", help="variance EXR of the measurement (when it is an EXR)")
+    p.add_argument("--reference-variance", help="variance EXR of the reference (when it is an EXR)")
+    p.add_argument("--volume-ml", type=float, help="material added, ml (then natural coefficients are reported)")
+    p.add_argument("--total-ml", type=float, default=23000.0, help="total liquid, ml (default 23000)")
+    p.add_argument("--model-error", type=float, default=0.01,
+                   help="relative model-error floor added to each pixel's standard deviation (default 0.01)")
+    p.add_argument("--no-ms-check", dest="ms_check", action="store_false",
+                   help="skip the Monte Carlo estimate of the multiple-scattering share")
+    p.add_argument("--seed", type=int, default=0, help="seed of the Monte Carlo check and the draws")
+    p.set_defaults(func=cmd_fit)
 
     p = sub.add_parser("render", help="the model's noiseless photo of the tank (single scattering and the bulb)")
     p.add_argument("--setup", required=True, help="setup file (TOML)")

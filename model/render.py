@@ -79,6 +79,7 @@ __all__ = [
     "trace_points",
     "render",
     "render_components",
+    "channel_glow",
     "cap_integral",
     "glow_along_rays",
 ]
@@ -721,10 +722,13 @@ def _glow_table(table: _Table, sigma_t, lobe_w, lobe_g, radius, n_cap):
     f = table.dtau_dv * jnp.exp(-sigma_t * table.tau_plus_d) * cap  # dK/dv at nodes+midpoints
     f_nodes = f[:, ::2]
     inc = table.dv / 6.0 * (f_nodes[:, :-1] + 4.0 * f[:, 1::2] + f_nodes[:, 1:])
+    # Far rays take differences of this cumulative integral, which cancel: float64 here
+    # (a float32 cumsum lost up to 90 % of the far glow, depending on how XLA ordered it).
+    inc = inc.astype(jnp.float64)
     k = jnp.concatenate([jnp.zeros_like(inc[:, :1]), jnp.cumsum(inc, axis=1)], axis=1)
     k = k - k[:, table.j0 : table.j0 + 1]
-    b = table.b[:, None]
-    return jnp.concatenate([(b * k).ravel(), (b * f_nodes).ravel()])
+    b = table.b[:, None].astype(jnp.float64)
+    return jnp.concatenate([(b * k).ravel(), (b * f_nodes.astype(jnp.float64)).ravel()])
 
 
 def glow_along_rays(geom: RenderGeometry, sigma_t, lobe_w, lobe_g):
@@ -740,7 +744,8 @@ def glow_along_rays(geom: RenderGeometry, sigma_t, lobe_w, lobe_g):
     near_val = jnp.sum(near.dt * jnp.exp(-sigma_t * (near.t + near.d - r)) * cap, axis=-1)
     table = _glow_table(geom.table, sigma_t, lobe_w, lobe_g, r, st.cap_nodes)
     far = geom.far
-    far_val = jnp.exp(-sigma_t * far.t0_minus_r) * jnp.sum(far.tap_weights * table[far.taps], axis=-1)
+    far_sum = jnp.sum(far.tap_weights.astype(jnp.float64) * table[far.taps], axis=-1).astype(near_val.dtype)
+    far_val = jnp.exp(-sigma_t * far.t0_minus_r) * far_sum
     mirror_val = None
     if geom.mirror is not None:
         m = geom.mirror
@@ -751,18 +756,30 @@ def glow_along_rays(geom: RenderGeometry, sigma_t, lobe_w, lobe_g):
     return near_val, far_val, mirror_val
 
 
+def channel_glow(geom: RenderGeometry, sigma_t, lobe_w, lobe_g) -> Float[Array, " P"]:
+    """The single-scattered glow of one channel per unit σs·L, a flat (H·W,) image.
+
+    The glow is σs · L times this: its shape depends on σt and the phase function only,
+    which the fit uses (the scattering coefficient and the source radiance enter linearly).
+    """
+    n_pix = geom.shape[0] * geom.shape[1]
+    near_val, far_val, mirror_val = glow_along_rays(geom, sigma_t, lobe_w, lobe_g)
+    index = [geom.near.index, geom.far.index]
+    values = [geom.near.weight * near_val, geom.far.weight * far_val]
+    if mirror_val is not None:
+        index.append(geom.mirror.index)
+        values.append(geom.mirror.weight * mirror_val)
+    # One scatter-add of all samples: chained scatters into one buffer came out wrong
+    # under jit(vmap(...)) on XLA:CPU (jax 0.4–0.7), by up to 60 % in pixels with many samples.
+    return jax.ops.segment_sum(jnp.concatenate(values), jnp.concatenate(index), num_segments=n_pix)
+
+
 def _channel_images(geom: RenderGeometry, sigma_a, sigma_s, lobe_w, lobe_g, radiance):
     """(glow, bulb) flat images of one channel."""
     n_pix = geom.shape[0] * geom.shape[1]
     sigma_t = sigma_a + sigma_s
-    near_val, far_val, mirror_val = glow_along_rays(geom, sigma_t, lobe_w, lobe_g)
-    glow = jnp.zeros(n_pix, near_val.dtype)
-    glow = glow.at[geom.near.index].add(geom.near.weight * near_val)
-    glow = glow.at[geom.far.index].add(geom.far.weight * far_val)
-    if mirror_val is not None:
-        glow = glow.at[geom.mirror.index].add(geom.mirror.weight * mirror_val)
-    glow = sigma_s * radiance * glow
-    bulb = jnp.zeros(n_pix, near_val.dtype)
+    glow = sigma_s * radiance * channel_glow(geom, sigma_t, lobe_w, lobe_g)
+    bulb = jnp.zeros(n_pix, glow.dtype)
     bulb = bulb.at[geom.bulb.index].add(geom.bulb.weight * jnp.exp(-sigma_t * geom.bulb.path))
     return glow, radiance * bulb
 
@@ -789,13 +806,18 @@ def render_components(
     dtype = geom.radiance_factor.dtype
     c = medium.sigma_s.shape[0]
     radiance = jnp.broadcast_to(jnp.asarray(source_radiance, dtype), (c,))
-    glow, bulb = jax.vmap(_channel_images, in_axes=(None, 0, 0, 0, 0, 0))(
-        geom,
-        medium.sigma_a.astype(dtype),
-        medium.sigma_s.astype(dtype),
-        medium.lobe_weights.astype(dtype),
-        medium.lobe_g.astype(dtype),
-        radiance,
+    # Channels one after another (lax.map), not batched by vmap: XLA:CPU mis-evaluated the
+    # batched glow when the channels' phase functions differed (jax 0.10: up to 60 % in
+    # far pixels for g = 0.5 beside g = 0.92; tests/test_render.py checks it).
+    glow, bulb = jax.lax.map(
+        lambda a: _channel_images(geom, *a),
+        (
+            medium.sigma_a.astype(dtype),
+            medium.sigma_s.astype(dtype),
+            medium.lobe_weights.astype(dtype),
+            medium.lobe_g.astype(dtype),
+            radiance,
+        ),
     )
     h, w = geom.shape
     return glow.T.reshape(h, w, c), bulb.T.reshape(h, w, c)

@@ -1,0 +1,225 @@
+"""Least-squares fit of σa, σs, g per channel and its Laplace approximation.
+
+The channels share the setup but no parameter, so each is its own four-parameter
+problem (fit.problem): all channels are solved in one compiled program, one after
+another (``jax.lax.map``; batching the glow with vmap across channels whose phase
+functions differ mis-evaluates on XLA:CPU, see model.render), by an
+optimistix Levenberg–Marquardt solve (Moré 1978; optimistix's trust-region form), which
+needs only four Jacobian columns per channel. Levenberg–Marquardt suits it: a small,
+well-scaled nonlinear least-squares problem whose Jacobian is cheap by forward-mode
+differentiation, started close to the answer by a data-driven guess:
+
+- σt from the bulb's attenuation, T = Σ measurement / Σ reference over the pixels the
+  bulb covers wholly, σt = −ln T / ℓ (an underestimate: the glow in front of the bulb
+  adds light);
+- g by a scan of HG mean cosines, each with its best linear amplitude σs·L (the glow is
+  linear in it), the best of the scan kept.
+
+The weights 1/variance depend on the model (the reference's variance scales with T², a
+relative model-error floor with the model), so the fit is repeated once with weights
+from the first solution (iteratively reweighted least squares).
+
+Uncertainty: the Laplace approximation N(q̂, (JᵀJ)⁻¹) of the weighted residual's
+Gauss–Newton Hessian in q = (σa, σs, atanh g, log L) — linear in the coefficients, so
+that a σa near zero (albedo near 1, where the logit is flat) keeps its true width —
+truncated to σa ≥ 0; when the reduced χ² exceeds 1
+the covariance is scaled by it (the Birge ratio: an honest answer when the model misses
+something, e.g. multiple scattering), which is reported. σa, σs, σt and g are
+summarised from draws of that truncated Gaussian, so intervals respect σa ≥ 0, |g| < 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from .problem import FitProblem, glow_shape, predict_channel, to_physical, to_theta
+
+__all__ = ["LsqResult", "initial_guess", "fit_least_squares", "weights", "laplace_draws", "summarize_q", "to_q",
+           "G_SCAN"]
+
+G_SCAN = np.array([-0.3, 0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.92, 0.94, 0.96, 0.975])
+
+
+@dataclass
+class LsqResult:
+    theta: np.ndarray  # (C, 4) at the optimum
+    q: np.ndarray  # (C, 4) the same point as (σa, σs, atanh g, log L)
+    cov: np.ndarray  # (C, 4, 4) Laplace covariance of q, data part scaled by max(1, χ²_red)
+    cov_unscaled: np.ndarray
+    chi2: np.ndarray  # (C,)
+    n_pixels: np.ndarray  # (C,)
+    chi2_reduced: np.ndarray
+    converged: np.ndarray  # (C,) bool
+    steps: np.ndarray  # (C,)
+    model: np.ndarray  # (C, P) model image at θ̂
+    weights: np.ndarray  # (C, P) 1/σ per pixel (0 where masked)
+    theta0: np.ndarray
+
+
+def weights(problem: FitProblem, model: np.ndarray, transmittance: np.ndarray) -> np.ndarray:
+    """1/σ per pixel: measurement, reference (× T²) and the relative model-error floor."""
+    var = problem.var_measurement + transmittance**2 * problem.var_reference + (problem.model_error * model) ** 2
+    return np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
+
+
+@eqx.filter_jit
+def _scan_g(geom, sigma_t, g_values):
+    """Ĝ at each scanned g for each channel's σt: (C, NG, P)."""
+    return jax.lax.map(lambda st: jax.lax.map(lambda g: glow_shape(geom, st, g), g_values), sigma_t)
+
+
+def initial_guess(problem: FitProblem) -> np.ndarray:
+    """θ₀ (C, 4) from the data: bulb attenuation for σt, a g scan for g and σs."""
+    c = problem.n_channels
+    centre_path = float(np.max(problem.path[problem.bulb_core])) if problem.bulb_core.any() else float(
+        np.median(problem.path))
+    sigma_t0 = np.full(c, 1e-4)
+    for ch in range(c):
+        core = problem.bulb_core & problem.mask[ch]
+        if core.any():
+            t = problem.measurement[ch][core].sum() / max(problem.reference[ch][core].sum(), 1e-300)
+            if 0 < t < 1:
+                sigma_t0[ch] = max(-np.log(t) / centre_path, 1e-6)
+    shapes = np.asarray(_scan_g(problem.geom, jnp.asarray(sigma_t0), jnp.asarray(G_SCAN)), np.float64)
+    theta0 = np.zeros((c, 4))
+    source = np.exp(problem.log_source)
+    for ch in range(c):
+        t = np.exp(-sigma_t0[ch] * problem.path)
+        d = problem.measurement[ch] - t * problem.reference[ch]
+        w = weights(problem, np.abs(problem.measurement[ch])[None].repeat(c, 0), t[None].repeat(c, 0))[ch]
+        # The glow alone: away from the bulb, whose pixels the guessed T would dominate.
+        w2 = np.where(problem.near_bulb, 0.0, w * w)
+        best = (np.inf, 0.5, 0.0)
+        for k, g in enumerate(G_SCAN):
+            shp = shapes[ch, k]
+            den = np.sum(w2 * shp * shp)
+            amp = max(np.sum(w2 * d * shp) / den, 0.0) if den > 0 else 0.0
+            chi2 = np.sum(w2 * (d - amp * shp) ** 2)
+            if chi2 < best[0]:
+                best = (chi2, g, amp)
+        _, g0, amp = best
+        sigma_s0 = max(amp / source[ch], 1e-7)
+        sigma_t = max(sigma_t0[ch], 1.02 * sigma_s0)
+        albedo = np.clip(sigma_s0 / sigma_t, 0.05, 0.98)
+        theta0[ch] = to_theta(sigma_t, albedo, g0, source[ch])
+    return theta0
+
+
+def _residual(theta, args):
+    geom, m, w, r, path, log_l, log_l_std = args
+    data = (m - predict_channel(geom, theta, r, path)) * w
+    prior = (theta[3] - log_l) / log_l_std
+    return jnp.concatenate([data, prior[None]])
+
+
+@eqx.filter_jit
+def _solve(geom, theta0, m, w, r, path, log_l, log_l_std, rtol, atol, max_steps):
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+
+    def one(t0, m_c, w_c, r_c, ll, lls):
+        sol = optx.least_squares(_residual, solver, t0, args=(geom, m_c, w_c, r_c, path, ll, lls),
+                                 max_steps=max_steps, throw=False)
+        return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+
+    return jax.lax.map(lambda a: one(*a), (theta0, m, w, r, log_l, log_l_std))
+
+
+def _residual_physical(q, args):
+    """The residual in q = (σa, σs, atanh g, log L), where the Laplace approximation is
+    taken: linear in the coefficients, so that σa near 0 keeps a finite width."""
+    sigma_a, sigma_s = q[0], q[1]
+    sigma_t = jnp.maximum(sigma_a + sigma_s, 1e-12)
+    albedo = sigma_s / sigma_t
+    theta = jnp.stack([jnp.log(sigma_t), jnp.log(albedo) - jnp.log1p(-jnp.minimum(albedo, 1 - 1e-12)), q[2], q[3]])
+    return _residual(theta, args)
+
+
+@eqx.filter_jit
+def _jacobian_physical(geom, q, m, w, r, path, log_l, log_l_std):
+    def one(q_c, m_c, w_c, r_c, ll, lls):
+        args = (geom, m_c, w_c, r_c, path, ll, lls)
+        return _residual_physical(q_c, args), jax.jacfwd(_residual_physical)(q_c, args)
+
+    return jax.lax.map(lambda a: one(*a), (q, m, w, r, log_l, log_l_std))
+
+
+def to_q(theta: np.ndarray) -> np.ndarray:
+    """θ → q = (σa, σs, atanh g, log L)."""
+    p = to_physical(np.asarray(theta, float))
+    return np.stack([p["sigma_a"], p["sigma_s"], theta[..., 2], theta[..., 3]], axis=-1)
+
+
+@eqx.filter_jit
+def _predict(geom, theta, r, path):
+    return jax.lax.map(lambda a: predict_channel(geom, a[0], a[1], path), (theta, r))
+
+
+def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rtol: float = 1e-7,
+                      atol: float = 1e-9, max_steps: int = 256, passes: int = 2) -> LsqResult:
+    """Levenberg–Marquardt on every channel at once, then the Laplace approximation."""
+    theta0 = initial_guess(problem) if theta0 is None else np.asarray(theta0, float)
+    theta = theta0
+    geom, path = problem.geom, jnp.asarray(problem.path)
+    m, r = jnp.asarray(problem.measurement), jnp.asarray(problem.reference)
+    ll, lls = jnp.asarray(problem.log_source), jnp.asarray(problem.log_source_std)
+    converged = steps = None
+    for _ in range(passes):
+        model = np.asarray(_predict(geom, jnp.asarray(theta), r, path))
+        t = np.exp(-to_physical(theta)["sigma_t"][:, None] * problem.path[None])
+        w = weights(problem, model, t)
+        theta, converged, steps = _solve(geom, jnp.asarray(theta), m, jnp.asarray(w), r, path, ll, lls, rtol, atol,
+                                         max_steps)
+        theta = np.asarray(theta)
+    q = to_q(theta)
+    res, jac = _jacobian_physical(geom, jnp.asarray(q), m, jnp.asarray(w), r, path, ll, lls)
+    res, jac = np.asarray(res), np.asarray(jac)
+    n_pix = problem.mask.sum(axis=1)
+    chi2 = np.sum(res[:, :-1] ** 2, axis=1)
+    chi2_red = chi2 / np.maximum(n_pix - 4, 1)
+    hess_data = np.einsum("cpi,cpj->cij", jac[:, :-1], jac[:, :-1])
+    hess_prior = np.einsum("ci,cj->cij", jac[:, -1], jac[:, -1])
+    cov_u = np.linalg.pinv(hess_data + hess_prior)
+    # Only the data's part is scaled: the prior on L is what it is.
+    birge = np.maximum(chi2_red, 1.0)[:, None, None]
+    cov = np.linalg.pinv(hess_data / birge + hess_prior)
+    model = np.asarray(_predict(geom, jnp.asarray(theta), r, path))
+    return LsqResult(theta=theta, q=q, cov=cov, cov_unscaled=cov_u, chi2=chi2, n_pixels=n_pix, chi2_reduced=chi2_red,
+                     converged=np.asarray(converged), steps=np.asarray(steps), model=model, weights=w,
+                     theta0=theta0)
+
+
+def laplace_draws(q: np.ndarray, cov: np.ndarray, n: int = 20000, seed: int = 0) -> np.ndarray:
+    """Draws of q from N(q̂, cov) truncated to σa ≥ 0, σs > 0 (the priors' support)."""
+    rng = np.random.default_rng(seed)
+    out = np.empty((0, 4))
+    for _ in range(50):
+        x = rng.multivariate_normal(q, cov, size=2 * n, method="eigh")
+        x = x[(x[:, 0] >= 0) & (x[:, 1] > 0)]
+        out = np.concatenate([out, x])
+        if len(out) >= n:
+            break
+    if len(out) == 0:
+        out = q[None]
+    return out[:n]
+
+
+def summarize_q(draws: np.ndarray, point: np.ndarray | None = None) -> dict:
+    """value/std/ci90 of σa, σs, σt, g from draws of q = (σa, σs, atanh g, log L)."""
+    phys = {"sigma_a": draws[:, 0], "sigma_s": draws[:, 1], "sigma_t": draws[:, 0] + draws[:, 1],
+            "g": np.tanh(draws[:, 2])}
+    at = None
+    if point is not None:
+        sa = max(float(point[0]), 0.0)
+        at = {"sigma_a": sa, "sigma_s": float(point[1]), "sigma_t": sa + float(point[1]), "g": float(np.tanh(point[2]))}
+    out = {}
+    for key, x in phys.items():
+        value = at[key] if at is not None else float(np.median(x))
+        lo, hi = np.percentile(x, [5, 95])
+        out[key] = {"value": value, "std": float(np.std(x)), "ci90": [float(lo), float(hi)]}
+    return out

@@ -1,0 +1,201 @@
+"""The measurement model of the fit: what the photo with the medium should show, given
+the clear-water reference photo.
+
+Narasimhan et al. (SIGGRAPH 2006) photograph the tank twice, with clear water and with
+the diluted medium. Everything the reference shows — the bulb, its glare in the lens,
+stray light — is light of the bulb that crossed the water along the bulb's line of
+sight; the medium attenuates it by exp(−σt ℓ), ℓ the path in water from the bulb to the
+front wall along the camera ray. The medium also adds its single-scattered glow, which
+is σs · L times a shape that depends on σt and the phase function only (model.render).
+So, per channel and pixel,
+
+    measurement ≈ exp(−σt ℓ) · reference + σs · L · Ĝ(σt, g),
+
+with the source radiance L (camera units) fixed by the reference itself: the bulb's
+flux in the reference over the model's bulb flux for L = 1 (its glare included, by
+summing over a disc around the bulb). Fitting against the reference rather than a
+model of the bulb makes the fit blind to lens flare and glare, and the attenuation of
+the bulb constrains σt directly — the only strong handle on extinction in a dilute
+medium. L is a parameter with a Gaussian prior from the reference (its photon noise
+and the model's 0.5 % bulb-flux accuracy, issue 2), so its uncertainty reaches σs.
+
+Weights: 1 / (var_measurement + T² var_reference + (f · model)²), f an optional relative
+model-error floor. Pixels invalid in the measurement (clipped, dark) are masked; pixels
+dark in the reference (no light of clear water reaches them) count as zero with the
+reference's noise floor as variance.
+
+Parameters per channel, unconstrained: θ = (log σt, logit ϖ, atanh g, log L), so that
+σa = σt (1 − ϖ) ≥ 0, σs = σt ϖ > 0 and |g| < 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from model import InputError, Medium, Scene, prepare_render, render_components
+from model.bundle import Bundle
+from model.render import RenderGeometry, channel_glow
+
+__all__ = ["FitProblem", "build_problem", "to_physical", "to_theta", "glow_shape", "predict_channel", "PARAMETERS",
+           "BULB_FLUX_ACCURACY"]
+
+PARAMETERS = ("log_sigma_t", "logit_albedo", "atanh_g", "log_source")
+BULB_FLUX_ACCURACY = 0.005  # relative; the model's sub-pixel bulb flux (tests/test_render.py)
+
+
+@dataclass(frozen=True)
+class FitProblem:
+    """Everything the fit needs, per channel as (C, P) arrays over the image's P pixels."""
+
+    scene: Scene
+    geom: RenderGeometry
+    channels: tuple[str, ...]
+    shape: tuple[int, int]
+    measurement: np.ndarray  # (C, P), NaN-free (0 where masked)
+    var_measurement: np.ndarray  # (C, P), inf where masked
+    reference: np.ndarray  # (C, P)
+    var_reference: np.ndarray  # (C, P)
+    mask: np.ndarray  # (C, P) bool, pixels that take part
+    path: np.ndarray  # (P,) mm of water between the bulb and the front wall along each ray
+    bulb_core: np.ndarray  # (P,) bool, pixels wholly covered by the bulb
+    near_bulb: np.ndarray  # (P,) bool, the disc around the bulb that holds its flux and glare
+    log_source: np.ndarray  # (C,) log L from the reference
+    log_source_std: np.ndarray  # (C,)
+    model_error: float
+
+    @property
+    def n_channels(self) -> int:
+        return len(self.channels)
+
+
+def to_physical(theta):
+    """θ (..., 4) → dict of σt, ϖ, σa, σs, g, L (same leading shape)."""
+    xp = jnp if isinstance(theta, jax.Array) else np
+    sigma_t = xp.exp(theta[..., 0])
+    albedo = 1.0 / (1.0 + xp.exp(-theta[..., 1]))
+    return {"sigma_t": sigma_t, "albedo": albedo, "sigma_a": sigma_t * (1 - albedo), "sigma_s": sigma_t * albedo,
+            "g": xp.tanh(theta[..., 2]), "source": xp.exp(theta[..., 3])}
+
+
+def to_theta(sigma_t, albedo, g, source) -> np.ndarray:
+    albedo = np.clip(albedo, 1e-6, 1 - 1e-9)
+    return np.stack([np.log(sigma_t), np.log(albedo / (1 - albedo)), np.arctanh(np.clip(g, -0.999, 0.999)),
+                     np.log(source)], axis=-1)
+
+
+def _flat(img: np.ndarray) -> np.ndarray:
+    """(H, W, C) → (C, H·W)."""
+    return np.moveaxis(np.asarray(img, np.float64), -1, 0).reshape(img.shape[-1], -1)
+
+
+def _dark_reference(ref: Bundle) -> np.ndarray:
+    """Pixels of the reference invalid because they were dark, not clipped.
+
+    A merged stack spans many decades: a clipped pixel holds a lower bound near the
+    bulb's level (at least the shortest frame's clip), a dark one a value below the
+    longest frame's noise floor. Invalid pixels below 10⁻³ of the channel's maximum are
+    the dark ones.
+    """
+    valid = ref.valid
+    out = np.zeros(ref.radiance.shape, bool)
+    for c in range(ref.radiance.shape[-1]):
+        top = np.nanmax(ref.radiance[..., c]) if np.isfinite(ref.radiance[..., c]).any() else 0.0
+        out[..., c] = (~valid[..., c]) & ~(np.nan_to_num(ref.radiance[..., c], nan=np.inf) >= 1e-3 * top)
+    return out
+
+
+def _check_inputs(scene: Scene, meas: Bundle, ref: Bundle) -> None:
+    width, height = scene.camera.resolution
+    for name, b in (("measurement", meas), ("reference", ref)):
+        if b.shape != (height, width):
+            raise InputError(f"{b.source or name}: image is {b.shape[1]}x{b.shape[0]} pixels but the setup's "
+                             f"camera.resolution is {width}x{height}")
+        if b.radiance.shape[-1] != scene.n_channels:
+            raise InputError(f"{b.source or name}: {b.radiance.shape[-1]} channels but the setup has "
+                             f"{scene.n_channels} ({', '.join(scene.channels)})")
+        finite = np.isfinite(b.variance)
+        if np.any(b.variance[finite] <= 0) or np.any(np.isnan(b.variance)):
+            raise InputError(f"{b.source or name}: variance must be positive (found zero, negative or NaN values)")
+        if not np.all(np.isfinite(b.radiance[finite])):
+            raise InputError(f"{b.source or name}: radiance is not finite where its variance is")
+    if tuple(meas.channels) != tuple(ref.channels):
+        raise InputError(f"{ref.source or 'reference'}: channels {', '.join(ref.channels)} differ from the "
+                         f"measurement's {', '.join(meas.channels)}")
+
+
+def build_problem(scene: Scene, meas: Bundle, ref: Bundle, model_error: float = 0.0,
+                  geom: RenderGeometry | None = None) -> FitProblem:
+    """Check the images against each other and the setup, and set up the measurement model."""
+    _check_inputs(scene, meas, ref)
+    geom = geom if geom is not None else prepare_render(scene)
+    c = scene.n_channels
+    h, w = meas.shape
+    coverage = np.asarray(geom.bulb_coverage, np.float64).ravel()
+    bulb_path = np.asarray(geom.bulb_path, np.float64).ravel()
+    if coverage.sum() <= 0:
+        raise InputError("setup: the bulb is not seen by the camera (no pixel covers it)")
+    # Path of the bulb's light through the water: per pixel on the bulb, the central one
+    # elsewhere (glare and stray light in the reference came along the bulb's line of sight).
+    centre = int(np.argmax(coverage))
+    path = np.where(coverage > 0, bulb_path, bulb_path[centre])
+    bulb_core = coverage >= 0.999
+
+    m, vm = _flat(meas.radiance), _flat(meas.variance)
+    r, vr = _flat(ref.radiance), _flat(ref.variance)
+    dark = _flat(_dark_reference(ref)) > 0.5
+    valid_r = np.isfinite(vr)
+    # Where clear water showed nothing above the noise even in the longest frame, the
+    # reference contributes nothing the measurement could see: zero, with no variance.
+    for ch in range(c):
+        if not valid_r[ch].any():
+            raise InputError(f"{ref.source or 'reference'}: no valid pixel in channel {ref.channels[ch]}")
+        r[ch] = np.where(dark[ch], 0.0, r[ch])
+        vr[ch] = np.where(dark[ch], 0.0, vr[ch])
+    usable_r = np.isfinite(vr)
+    mask = np.isfinite(vm) & usable_r & np.isfinite(m)
+
+    # Source radiance from the bulb's flux in the reference, glare included.
+    _, bulb1 = render_components(geom, Medium.hg(np.zeros(c), np.zeros(c), np.zeros(c)), 1.0)
+    bulb1 = _flat(np.asarray(bulb1, np.float64))
+    rows, cols = np.divmod(np.arange(h * w), w)
+    cy, cx = np.average(rows, weights=coverage), np.average(cols, weights=coverage)
+    r_img = np.sqrt(coverage.sum() / np.pi)
+    disc = (rows - cy) ** 2 + (cols - cx) ** 2 <= max(3 * r_img, r_img + 4) ** 2
+    log_l, log_l_std = np.zeros(c), np.zeros(c)
+    for ch in range(c):
+        use = disc & usable_r[ch]
+        model_flux = bulb1[ch][use].sum()
+        flux = r[ch][use].sum()
+        core = usable_r[ch] & bulb_core
+        background = np.median(r[ch][usable_r[ch] & ~disc]) if np.any(usable_r[ch] & ~disc) else 0.0
+        level = np.median(r[ch][core]) if core.any() else (np.max(r[ch][use]) if use.any() else 0.0)
+        if model_flux <= 0.2 * bulb1[ch].sum() or flux <= 0 or level <= 10 * max(background, 0.0):
+            raise InputError(f"{ref.source or 'reference'}: no bulb where the setup puts it (channel "
+                             f"{ref.channels[ch]}: bulb level {level:.3g}, background {background:.3g})")
+        log_l[ch] = np.log(flux / model_flux)
+        stat = np.sqrt(vr[ch][use].sum()) / flux
+        log_l_std[ch] = np.hypot(stat, BULB_FLUX_ACCURACY)
+    if not mask.any():
+        raise InputError(f"{meas.source or 'measurement'}: no pixel is valid in both images")
+    return FitProblem(scene=scene, geom=geom, channels=tuple(scene.channels), shape=(h, w),
+                      measurement=np.where(mask, m, 0.0), var_measurement=np.where(mask, vm, np.inf),
+                      reference=np.where(usable_r, r, 0.0), var_reference=np.where(usable_r, vr, 0.0), mask=mask,
+                      path=path, bulb_core=bulb_core, near_bulb=disc, log_source=log_l, log_source_std=log_l_std,
+                      model_error=float(model_error))
+
+
+def glow_shape(geom: RenderGeometry, sigma_t, g):
+    """Ĝ for one channel with one HG lobe: the glow per unit σs·L, flat (P,)."""
+    dtype = geom.radiance_factor.dtype
+    return channel_glow(geom, jnp.asarray(sigma_t, dtype), jnp.ones(1, dtype), jnp.asarray(g, dtype)[None])
+
+
+def predict_channel(geom: RenderGeometry, theta, reference, path):
+    """The model of one channel's measurement (P,) at θ = (log σt, logit ϖ, atanh g, log L)."""
+    p = to_physical(theta)
+    glow = glow_shape(geom, p["sigma_t"], p["g"]).astype(jnp.float64)
+    return jnp.exp(-p["sigma_t"] * path) * reference + p["sigma_s"] * p["source"] * glow

@@ -1,0 +1,80 @@
+"""fit.json (DESIGN.md, "Fit result"): estimates with std and 90 % intervals per channel,
+diagnostics, warnings, and the natural-concentration coefficients when the amount of
+material is known (σ scales with the volume fraction c = volume_ml / total_ml; g does not).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .lsq import LsqResult, laplace_draws, summarize_q
+from .problem import FitProblem
+
+__all__ = ["fit_summary", "natural_estimates", "CHI2_WARN", "MS_WARN"]
+
+CHI2_WARN = 2.0  # reduced χ² above which the model misses something the noise does not explain
+MS_WARN = 0.05  # multiple-scattering share of the glow above which single scattering is not enough
+
+
+def natural_estimates(estimates: dict, concentration: float) -> dict:
+    """Scale σa, σs, σt (value, std, interval) by 1/c; g unchanged."""
+    out = {}
+    for ch, est in estimates.items():
+        out[ch] = {}
+        for key, v in est.items():
+            k = 1.0 if key == "g" else 1.0 / concentration
+            out[ch][key] = {"value": v["value"] * k, "std": v["std"] * k, "ci90": [x * k for x in v["ci90"]]}
+    return out
+
+
+def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, method: str = "laplace",
+                ms_fraction: dict | None = None, concentration: dict | None = None, seed: int = 0) -> tuple[dict, list]:
+    """The fit.json dictionary and its warnings.
+
+    ``draws``: per channel (N, 4) posterior samples of q = (σa, σs, atanh g, log L) from
+    MCMC; without them the Laplace approximation is sampled.
+    """
+    estimates, diagnostics, warnings = {}, {}, []
+    for c, ch in enumerate(problem.channels):
+        if draws is not None:
+            samples = draws[ch]
+            est = summarize_q(samples)
+        else:
+            samples = laplace_draws(lsq.q[c], lsq.cov[c], seed=seed + c)
+            est = summarize_q(samples, lsq.q[c])
+        estimates[ch] = est
+        q = lsq.q[c]
+        g = float(np.tanh(q[2]))
+        at_bounds = []
+        if abs(g) > 0.995:
+            at_bounds.append("g")
+        if q[1] <= 1e-12:
+            at_bounds.append("sigma_s")
+        diag = {"converged": bool(lsq.converged[c]), "steps": int(lsq.steps[c]),
+                "chi2_reduced": float(lsq.chi2_reduced[c]), "pixels": int(lsq.n_pixels[c]),
+                "covariance_scaled_by": float(max(lsq.chi2_reduced[c], 1.0)),
+                "source_radiance": float(np.exp(q[3])), "at_bounds": at_bounds,
+                "multiple_scattering_fraction": None if ms_fraction is None else ms_fraction.get(ch)}
+        diagnostics[ch] = diag
+        if not diag["converged"]:
+            warnings.append(f"{ch}: the least-squares fit did not converge in {diag['steps']} steps")
+        if diag["chi2_reduced"] > CHI2_WARN:
+            warnings.append(f"{ch}: reduced chi-square {diag['chi2_reduced']:.2f}: the model misses structure the "
+                            f"noise does not explain; uncertainties scaled by {np.sqrt(diag['chi2_reduced']):.2f}")
+        if at_bounds:
+            warnings.append(f"{ch}: parameters at their bounds: {', '.join(at_bounds)}")
+        sa = est["sigma_a"]
+        if sa["ci90"][0] <= 0.05 * max(sa["ci90"][1], 1e-300) or sa["value"] < 1.645 * sa["std"]:
+            warnings.append(f"{ch}: sigma_a cannot be told apart from 0 (90% interval {sa['ci90'][0]:.3g} to "
+                            f"{sa['ci90'][1]:.3g} 1/mm): read it as an upper limit")
+        ms = diag["multiple_scattering_fraction"]
+        if ms is not None and ms > MS_WARN:
+            warnings.append(f"{ch}: multiple scattering adds {100 * ms:.1f}% to the single-scattered glow at the "
+                            f"fitted parameters (above {100 * MS_WARN:.0f}%): the single-scattering estimates are "
+                            f"biased; dilute further or correct for it")
+    out = {"units": "1/mm", "channels": list(problem.channels), "method": method,
+           "concentration": concentration, "estimates": estimates, "diagnostics": diagnostics,
+           "warnings": warnings}
+    if concentration is not None:
+        out["natural"] = natural_estimates(estimates, concentration["volume_ml"] / concentration["total_ml"])
+    return out, warnings
