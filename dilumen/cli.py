@@ -108,7 +108,7 @@ def cmd_demo(args) -> int:
 
     start = time.time()
     scene = default_scene()
-    scene = dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, resolution=(96, 96)))
+    scene = dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, resolution=(128, 128)))
     material, volume, total = find_material("Lowfat Milk"), 0.3, 23000.0
     c = volume / total
     medium = Medium.hg(np.asarray(material.sigma_a) * c, np.asarray(material.sigma_s) * c, material.g)
@@ -117,11 +117,15 @@ def cmd_demo(args) -> int:
         print(f"1/3 Monte Carlo photographs (all orders) of {material.name}, {volume} ml in {total:.0f} ml")
         work = Path(tempfile.mkdtemp(prefix="dilumen-demo-"))
         try:
-            truth = synthesize(work / "synth", scene, medium, 1.0, SynthOptions(spp=32, seed=args.seed, stack="tiff"),
+            # HDR photographs with their Monte Carlo variance (stack "none"): the exposure-stack
+            # route (stack "tiff" + measure) lost every reference pixel of this scene at 128²
+            # (issue 4, open); until that is fixed the demo measures the HDR images directly.
+            truth = synthesize(work / "synth", scene, medium, 1.0, SynthOptions(spp=64, seed=args.seed, stack="none"),
                                material={"name": material.name}, concentration={"volume_ml": volume, "total_ml": total})
-            print("2/3 measuring the exposure stacks")
+            print("2/3 reading the HDR photographs and their variance")
             for name in ("reference", "measurement"):
-                rad, var, channels, meta = measure_stack(work / "synth" / name)
+                rad, var, channels, meta = measure_stack(work / "synth" / name / "radiance.exr",
+                                                         variance=work / "synth" / name / "variance.exr")
                 write_bundle(tmp / name, rad, var, channels, meta)
                 write_preview(tmp / f"{name}.png", rad)
         finally:
