@@ -30,10 +30,7 @@ SIZE = 256
 
 
 def _truth():
-    from dataclasses import replace
-
-    scene = default_scene()
-    scene = replace(scene, camera=replace(scene.camera, resolution=(SIZE, SIZE)))
+    scene = default_scene(resolution=(SIZE, SIZE))
     medium = Medium.hg([1e-5, 2e-5, 4e-5], [0.002, 0.0025, 0.003], [0.92, 0.9, 0.85])
     return np.asarray(render(prepare_render(scene), medium), np.float64)
 

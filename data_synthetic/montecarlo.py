@@ -169,6 +169,14 @@ class MCResult(eqx.Module):
     def glow(self) -> np.ndarray:
         return self.image - self.direct
 
+    @property
+    def multiple_scattering_fraction(self) -> np.ndarray:
+        """(C,) share that orders above one add to the single-scattered glow, summed over
+        the image: glow / single − 1 (NaN where nothing scattered)."""
+        glow = np.asarray(self.glow).sum(axis=(0, 1))
+        single = np.asarray(self.single).sum(axis=(0, 1))
+        return np.where(single > 0, glow / np.where(single > 0, single, 1.0) - 1.0, np.nan)
+
 
 # ------------------------------------------------------------------------------ geometry
 
@@ -696,6 +704,21 @@ def render_mc(scene: Scene, medium: Medium, source_radiance=1.0, settings: MCSet
     return MCResult(image=mean.reshape(shape), variance=var.reshape(shape), single=single.reshape(shape),
                     single_variance=single_var.reshape(shape), direct=direct.reshape(shape),
                     glow_variance=glow_var.reshape(shape), paths=n_paths, seconds=secs)
+
+
+def multiple_scattering_share(scene: Scene, medium: Medium, source_radiance=1.0, spp: int = 16, size: int = 64,
+                              seed: int = 0) -> dict:
+    """Per channel, the share of the glow that multiple scattering adds, from a quick run
+    at about ``size`` pixels across (the ratio of image sums does not depend on the
+    pixel size); None where nothing scatters."""
+    from model.scene import with_resolution
+
+    width, height = scene.camera.resolution
+    k = max(width, height) / size
+    small = with_resolution(scene, (max(int(round(width / k)), 8), max(int(round(height / k)), 8)))
+    result = render_mc(small, medium, source_radiance, MCSettings(spp=spp, seed=seed))
+    return {ch: (float(f) if np.isfinite(f) else None)
+            for ch, f in zip(scene.channels, result.multiple_scattering_fraction)}
 
 
 def fluence_mc(scene: Scene, medium: Medium, points, source_radiance=1.0, settings: MCSettings | None = None):

@@ -88,6 +88,7 @@ def synthesize(out: str | Path, scene: Scene, medium: Medium, source_radiance=1.
     measurement = render_mc(scene, medium, radiance, mc)
     glow_all = measurement.glow.sum(axis=(0, 1))
     glow_single = measurement.single.sum(axis=(0, 1))
+    ms_fraction = measurement.multiple_scattering_fraction
     truth = {
         "software": "dilumen",
         "kind": "synthetic",
@@ -111,7 +112,7 @@ def synthesize(out: str | Path, scene: Scene, medium: Medium, source_radiance=1.
             "seconds": round(measurement.seconds, 2),
             "glow": {ch: {"all_orders": float(glow_all[i]) if opt.max_order is None else None,
                           "single": float(glow_single[i]),
-                          "multiple_scattering_fraction": (float(glow_all[i] / glow_single[i] - 1.0)
+                          "multiple_scattering_fraction": (float(ms_fraction[i])
                                                            if opt.max_order is None and glow_single[i] > 0 else None)}
                      for i, ch in enumerate(channels)},
         },

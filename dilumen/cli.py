@@ -87,53 +87,46 @@ def cmd_render(args) -> int:
 
 def cmd_demo(args) -> int:
     """The whole pipeline on built-in synthetic data: Monte Carlo photographs (all orders)
-    of a dilute published material as 16-bit exposure stacks, measured, fitted, and the
-    recovered parameters printed beside the truth."""
-    import dataclasses
+    of a dilute published material, fitted, and the recovered parameters printed beside
+    the truth."""
     import json
     import shutil
     import tempfile
     import time
 
-    import numpy as np
-
     from data_synthetic.synth import SynthOptions, synthesize
     from fit import build_problem, fit_least_squares
     from fit.result import fit_summary
-    from measure import measure_stack
-    from model import Medium, default_scene, scene_to_toml
+    from model import default_scene, scene_to_toml
     from model.bundle import read_bundle, write_bundle
     from model.imageio import atomic_directory, write_preview
     from model.materials import find_material
 
     start = time.time()
-    scene = default_scene()
-    scene = dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, resolution=(128, 128)))
+    scene = default_scene(resolution=(128, 128))
     material, volume, total = find_material("Lowfat Milk"), 0.3, 23000.0
-    c = volume / total
-    medium = Medium.hg(np.asarray(material.sigma_a) * c, np.asarray(material.sigma_s) * c, material.g)
+    medium = material.medium(volume, total)
     with atomic_directory(args.out) as tmp:
         (tmp / "setup.toml").write_text(scene_to_toml(scene))
         print(f"1/3 Monte Carlo photographs (all orders) of {material.name}, {volume} ml in {total:.0f} ml")
         work = Path(tempfile.mkdtemp(prefix="dilumen-demo-"))
+        bundles = {}
         try:
-            # HDR photographs with their Monte Carlo variance (stack "none"): the exposure-stack
-            # route (stack "tiff" + measure) lost every reference pixel of this scene at 128²
-            # (issue 4, open); until that is fixed the demo measures the HDR images directly.
+            # HDR photographs with their Monte Carlo variance (stack "none"), which are
+            # bundles already: the exposure-stack route (stack "tiff" + measure) lost every
+            # reference pixel of this scene at 128² (issue 4, open).
             truth = synthesize(work / "synth", scene, medium, 1.0, SynthOptions(spp=64, seed=args.seed, stack="none"),
                                material={"name": material.name}, concentration={"volume_ml": volume, "total_ml": total})
             print("2/3 reading the HDR photographs and their variance")
             for name in ("reference", "measurement"):
-                rad, var, channels, meta = measure_stack(work / "synth" / name / "radiance.exr",
-                                                         variance=work / "synth" / name / "variance.exr")
-                write_bundle(tmp / name, rad, var, channels, meta)
-                write_preview(tmp / f"{name}.png", rad)
+                bundle = bundles[name] = read_bundle(work / "synth" / name)
+                write_bundle(tmp / name, bundle.radiance, bundle.variance, bundle.channels, bundle.meta)
+                write_preview(tmp / f"{name}.png", bundle.radiance)
         finally:
             shutil.rmtree(work, ignore_errors=True)
         (tmp / "truth.json").write_text(json.dumps(truth, indent=2) + "\n")
         print("3/3 fitting (Levenberg-Marquardt, Laplace uncertainty)")
-        problem = build_problem(scene, read_bundle(tmp / "measurement"), read_bundle(tmp / "reference"),
-                                model_error=0.01)
+        problem = build_problem(scene, bundles["measurement"], bundles["reference"], model_error=0.01)
         lsq = fit_least_squares(problem)
         ms = {ch: truth["render"]["glow"][ch]["multiple_scattering_fraction"] for ch in scene.channels}
         result, warnings = fit_summary(problem, lsq, ms_fraction=ms, concentration={"volume_ml": volume,
@@ -303,30 +296,12 @@ def cmd_measure(args) -> int:
     return EXIT_OK
 
 
-def multiple_scattering_fraction(scene, medium, source_radiance, spp: int = 16, size: int = 64, seed: int = 0):
-    """Share of the glow that multiple scattering adds, from a quick Monte Carlo run at a
-    reduced resolution (the ratio of image sums does not depend on the pixel size)."""
-    import dataclasses
-
-    import numpy as np
-
-    from data_synthetic.montecarlo import MCSettings, render_mc
-
-    width, height = scene.camera.resolution
-    k = max(width, height) / size
-    small = dataclasses.replace(scene, camera=dataclasses.replace(
-        scene.camera, resolution=(max(int(round(width / k)), 8), max(int(round(height / k)), 8))))
-    mc = render_mc(small, medium, source_radiance, MCSettings(spp=spp, seed=seed))
-    glow = np.asarray(mc.glow).sum(axis=(0, 1))
-    single = np.asarray(mc.single).sum(axis=(0, 1))
-    return {ch: float(a / b - 1.0) if b > 0 else None for ch, a, b in zip(scene.channels, glow, single)}
-
-
 def cmd_fit(args) -> int:
     import json
 
     import numpy as np
 
+    from data_synthetic.montecarlo import multiple_scattering_share
     from fit import build_problem, fit_least_squares
     from fit.result import fit_summary
     from model import Medium, load_setup
@@ -359,7 +334,7 @@ def cmd_fit(args) -> int:
             bar.update(task, description="multiple-scattering check (Monte Carlo)")
             q = lsq.q
             medium = Medium.hg(np.maximum(q[:, 0], 0), q[:, 1], np.tanh(q[:, 2]))
-            ms = multiple_scattering_fraction(scene, medium, np.exp(q[:, 3]), seed=args.seed)
+            ms = multiple_scattering_share(scene, medium, np.exp(q[:, 3]), seed=args.seed)
     result, warnings = fit_summary(problem, lsq, ms_fraction=ms, concentration=concentration, seed=args.seed)
     result.update(software=f"dilumen {__version__}", measurement=str(args.measurement), reference=str(args.reference),
                   setup=str(args.setup), model_error=args.model_error)

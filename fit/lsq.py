@@ -87,27 +87,22 @@ def initial_guess(problem: FitProblem) -> np.ndarray:
             if 0 < t < 1:
                 sigma_t0[ch] = max(-np.log(t) / centre_path, 1e-6)
     shapes = np.asarray(_scan_g(problem.geom, jnp.asarray(sigma_t0), jnp.asarray(G_SCAN)), np.float64)
-    theta0 = np.zeros((c, 4))
     source = np.exp(problem.log_source)
-    for ch in range(c):
-        t = np.exp(-sigma_t0[ch] * problem.path)
-        d = problem.measurement[ch] - t * problem.reference[ch]
-        w = weights(problem, np.abs(problem.measurement[ch])[None].repeat(c, 0), t[None].repeat(c, 0))[ch]
-        # The glow alone: away from the bulb, whose pixels the guessed T would dominate.
-        w2 = np.where(problem.near_bulb, 0.0, w * w)
-        best = (np.inf, 0.5, 0.0)
-        for k, g in enumerate(G_SCAN):
-            shp = shapes[ch, k]
-            den = np.sum(w2 * shp * shp)
-            amp = max(np.sum(w2 * d * shp) / den, 0.0) if den > 0 else 0.0
-            chi2 = np.sum(w2 * (d - amp * shp) ** 2)
-            if chi2 < best[0]:
-                best = (chi2, g, amp)
-        _, g0, amp = best
-        sigma_s0 = max(amp / source[ch], 1e-7)
-        sigma_t = max(sigma_t0[ch], 1.02 * sigma_s0)
-        albedo = np.clip(sigma_s0 / sigma_t, 0.05, 0.98)
-        theta0[ch] = to_theta(sigma_t, albedo, g0, source[ch])
+    t = np.exp(-sigma_t0[:, None] * problem.path[None])  # (C, P)
+    d = problem.measurement - t * problem.reference  # the glow, if σt0 were right
+    w = weights(problem, np.abs(problem.measurement), t)
+    # The glow alone: away from the bulb, whose pixels the guessed T would dominate.
+    w2 = np.where(problem.near_bulb[None], 0.0, w * w)[:, None]  # (C, 1, P)
+    den = np.sum(w2 * shapes * shapes, axis=-1)  # (C, NG)
+    amp = np.maximum(np.sum(w2 * d[:, None] * shapes, axis=-1) / np.where(den > 0, den, np.inf), 0.0)
+    chi2 = np.sum(w2 * (d[:, None] - amp[..., None] * shapes) ** 2, axis=-1)
+    best = np.argmin(chi2, axis=1)
+    rows = np.arange(c)
+    g0, amp = G_SCAN[best], amp[rows, best]
+    sigma_s0 = np.maximum(amp / source, 1e-7)
+    sigma_t = np.maximum(sigma_t0, 1.02 * sigma_s0)
+    albedo = np.clip(sigma_s0 / sigma_t, 0.05, 0.98)
+    theta0 = to_theta(sigma_t, albedo, g0, source)
     return theta0
 
 

@@ -40,10 +40,9 @@ from model import InputError, Medium, Scene, prepare_render, render_components
 from model.bundle import Bundle
 from model.render import RenderGeometry, channel_glow
 
-__all__ = ["FitProblem", "build_problem", "to_physical", "to_theta", "glow_shape", "predict_channel", "PARAMETERS",
+__all__ = ["FitProblem", "build_problem", "to_physical", "to_theta", "glow_shape", "predict_channel",
            "BULB_FLUX_ACCURACY"]
 
-PARAMETERS = ("log_sigma_t", "logit_albedo", "atanh_g", "log_source")
 BULB_FLUX_ACCURACY = 0.005  # relative; the model's sub-pixel bulb flux (tests/test_render.py)
 
 

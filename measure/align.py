@@ -12,7 +12,7 @@ of the radiance, is information rather than a mask to lock onto. First the integ
 shift, by masked
 normalised cross-correlation (Padfield, "Masked object registration in the Fourier
 domain", IEEE TIP 21, 2012; scikit-image's ``phase_cross_correlation`` with masks), then
-sub-pixel refinement by Gauss–Newton least squares of log A(p) − log B(p − d) − c over
+sub-pixel refinement by Gauss–Newton least squares of A(p) − B(p − d) − c (the views) over
 the pixels valid in both at the trial shift (cubic interpolation of B). Frames are then
 resampled by cubic interpolation. The shift reported for a frame is the one that,
 applied to it, registers it with the reference (``scipy.ndimage.shift`` convention).
@@ -21,7 +21,7 @@ applied to it, registers it with the reference (``scipy.ndimage.shift`` conventi
 from __future__ import annotations
 
 import numpy as np
-from scipy.ndimage import gaussian_filter, map_coordinates, spline_filter
+from scipy.ndimage import gaussian_filter, spline_filter
 from scipy.ndimage import shift as nd_shift
 from skimage.registration import phase_cross_correlation
 
@@ -30,10 +30,6 @@ __all__ = ["estimate_shifts", "apply_shifts", "register", "frame_disagreement"]
 SMOOTH = 1.5  # pixels, Gaussian applied to both images of a pair
 PAIR_SPAN = 3  # frames registered with each of the next PAIR_SPAN frames
 FLOOR = 0.05  # pixels, error floor of one pairwise registration (interpolation, model error)
-
-# Diagnostics of the last network solution (rms residual in px, rejected measurements);
-# read by measure.pipeline to decide whether the shifts are believable.
-LAST_FIT: dict = {}
 
 def register(a, b, mask_a, mask_b, iterations: int = 20, weight_a=None, weight_b=None, max_shift: float = 8.0):
     """The shift d (dy, dx) such that b shifted by d matches a (least squares on the overlap),
@@ -66,7 +62,7 @@ def register(a, b, mask_a, mask_b, iterations: int = 20, weight_a=None, weight_b
         gyv, gxv = np.gradient(bv)
         # The mask and weights vary slowly next to the image: the nearest whole-pixel shift.
         iy, ix = int(np.rint(d[0])), int(np.rint(d[1]))
-        mv = _roll_mask(mask_b, iy, ix)
+        mv = _roll(mask_b, iy, ix)
         inside = ((rows_ - d[0] >= 1) & (rows_ - d[0] <= h - 2)) & ((cols_ - d[1] >= 1) & (cols_ - d[1] <= w_ - 2))
         ok = mask_a & mv & inside
         if ok.sum() < 50:
@@ -138,10 +134,6 @@ def _roll(img: np.ndarray, dy: int, dx: int) -> np.ndarray:
     return img[iy[:, None], ix[None, :]]
 
 
-def _roll_mask(mask: np.ndarray, dy: int, dx: int) -> np.ndarray:
-    return _roll(mask, dy, dx)
-
-
 def _floor(signal: np.ndarray) -> float:
     """Noise floor of a frame (signal units): the robust spread of its darkest tenth."""
     flat = signal.ravel()
@@ -150,19 +142,16 @@ def _floor(signal: np.ndarray) -> float:
     return float(max(mad, 1e-6 * max(np.max(np.abs(flat)), 1e-300)))
 
 
-def estimate_shifts(signals, exposures, usable, saturation=np.inf) -> tuple[list[tuple[float, float]], int]:
-    """Shift (dy, dx) registering every frame with the reference frame, and the reference's index.
+def estimate_shifts(signals, exposures, usable, saturation=np.inf) -> tuple[list[tuple[float, float]], int, dict]:
+    """Shift (dy, dx) registering every frame with the reference frame, the reference's
+    index, and the network's diagnostics (rms residual in px, rejected measurements).
 
-    ``usable`` marks unclipped samples. Adjacent exposures share most of their exposed
-    pixels: each frame is registered to its neighbour and the shifts are chained to the
-    reference. Each pair is compared as asinh(X/X₀), X the radiance estimate and X₀ the
-    pair's noise floor: logarithmic where the frames are bright, linear where they are
-    dark, so that dark regions (and the tank's silhouette against them) take part and
-    only clipped pixels are left out; residuals are weighted by their inverse variance.
+    ``usable`` marks unclipped samples. Every pair of frames up to ``PAIR_SPAN`` apart is
+    registered (see the module's docstring) and the frames' positions are the weighted
+    least-squares solution of all those relative shifts, with outliers set aside.
     """
     lum = [np.sum(s, axis=-1) for s in signals]
     masks_all = [u.all(axis=-1) for u in usable]
-    masks = masks_all
     # Reference: the frame with the most pixels well above its noise floor and unclipped.
     floors = [_floor(x) for x in lum]
     counts = [int((m & (x > 20 * f)).sum()) for m, x, f in zip(masks_all, lum, floors)]
@@ -204,7 +193,7 @@ def estimate_shifts(signals, exposures, usable, saturation=np.inf) -> tuple[list
                 rhs.append(d[axis])
                 weights.append(inv[axis, axis])
     if not rows:
-        return [(0.0, 0.0)] * n, ref
+        return [(0.0, 0.0)] * n, ref, {"rms": np.inf, "outliers": 0, "measurements": 0}
     A = np.array(rows)
     b = np.array(rhs)
     # The normal equations' covariances miss model errors: a floor of 0.05 px per measurement,
@@ -222,8 +211,7 @@ def estimate_shifts(signals, exposures, usable, saturation=np.inf) -> tuple[list
     good = z <= 3.0
     rms = float(np.sqrt(np.mean(resid[good] ** 2))) if good.any() else np.inf
     shifts = [(float(-p[2 * i]), float(-p[2 * i + 1])) for i in range(n)]
-    LAST_FIT.update(rms=rms, outliers=int((~good).sum()), measurements=int(len(b)))
-    return shifts, ref
+    return shifts, ref, {"rms": rms, "outliers": int((~good).sum()), "measurements": int(len(b))}
 
 
 def frame_disagreement(signals, exposures, usable) -> float:

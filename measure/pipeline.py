@@ -101,42 +101,40 @@ def measure_stack(path, response: str | None = None, black_level=None, white_lev
     saturation = float(np.max(resp.linearize(np.full((1, 1, len(channels)), resp.clip_level)))) if np.isfinite(
         resp.clip_level) else np.inf
     # Alignment on every unclipped sample (dark ones included, see measure.align).
-    from . import align as _align
-
+    usable = [(~c) & (~u) for c, u in zip(clipped, unusable)]
     if align == "off":
-        shifts, ref = [(0.0, 0.0)] * len(frames), 0
-        _align.LAST_FIT.clear()
+        shifts, ref, fit = [(0.0, 0.0)] * len(frames), 0, {}
     else:
-        shifts, ref = estimate_shifts(signals, exposures, [(~c) & (~u) for c, u in zip(clipped, unusable)],
-                                      saturation)
-    fit = dict(_align.LAST_FIT)
+        shifts, ref, fit = estimate_shifts(signals, exposures, usable, saturation)
     moved = max(max(abs(dy), abs(dx)) for dy, dx in shifts)
     consistent = fit.get("rms", np.inf) < 0.25
-    improves = None
+    shifted = None
     if align == "auto" and moved > 0.1 and consistent:
         # Shifts are believed only if they make the frames agree better than they did.
-        usable0 = [(~c) & (~u) for c, u in zip(clipped, unusable)]
-        before = frame_disagreement(signals, exposures, usable0)
-        after = frame_disagreement(apply_shifts(signals, shifts), exposures, apply_shifts(usable0, shifts))
-        improves = after < 0.9 * before
-        if not improves and moved > 1.0:
-            meta.setdefault("warnings", []).append(
-                f"frames appear to move by up to {moved:.1f} px, but shifting them makes them disagree more "
-                f"(normalised squared difference {before:.2f} -> {after:.2f}): not aligned; use --align on to force it")
-    applied = align == "on" or (align == "auto" and moved > 0.1 and consistent and bool(improves))
+        shifted = apply_shifts(signals, shifts)
+        before = frame_disagreement(signals, exposures, usable)
+        after = frame_disagreement(shifted, exposures, apply_shifts(usable, shifts))
+        if not after < 0.9 * before:
+            shifted = None
+            if moved > 1.0:
+                meta.setdefault("warnings", []).append(
+                    f"frames appear to move by up to {moved:.1f} px, but shifting them makes them disagree more "
+                    f"(normalised squared difference {before:.2f} -> {after:.2f}): not aligned; use --align on "
+                    f"to force it")
     if align == "auto" and moved > 0.1 and not consistent:
         meta.setdefault("warnings", []).append(
             f"frames appear to move by up to {moved:.1f} px but the registrations disagree "
             f"(rms {fit.get('rms', float('nan')):.2f} px): not aligned; use --align on to force it")
+    applied = align == "on" or shifted is not None
     if applied:
-        signals = apply_shifts(signals, shifts)
+        signals = shifted if shifted is not None else apply_shifts(signals, shifts)
         clipped = apply_shifts(clipped, shifts)
         unusable = apply_shifts(unusable, shifts)
         quant = apply_shifts(quant, shifts, order=0)
     meta["alignment"] = {"applied": bool(applied), "reference_frame": frames[ref].path.name,
                          "network_rms_px": fit.get("rms"), "rejected_pairs": fit.get("outliers"),
                          "shifts_px": [{"file": f.path.name, "dy": dy, "dx": dx} for f, (dy, dx) in
-                                       zip(frames, shifts)], "method": "masked cross-correlation, then Gauss-Newton on log radiance"}
+                                       zip(frames, shifts)], "method": "cross-correlation, then Gauss-Newton on asinh radiance, network of frame pairs"}
     if progress:
         progress("aligned")
     # A pixel clipped at one exposure is clipped at every longer one (frames are sorted; in

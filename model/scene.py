@@ -33,6 +33,7 @@ __all__ = [
     "load_setup",
     "DEFAULT_SETUP_TOML",
     "default_scene",
+    "with_resolution",
     "scene_to_toml",
 ]
 
@@ -325,6 +326,13 @@ def load_setup(path: str | Path) -> Scene:
     except tomllib.TOMLDecodeError as e:
         raise SetupError(f"{path}: not valid TOML ({e})") from None
     return parse_setup(data, str(path))
+
+
+def with_resolution(scene: Scene, resolution: tuple[int, int]) -> Scene:
+    """The same setup with the camera's (width, height) in pixels changed (same sensor)."""
+    import dataclasses
+
+    return dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, resolution=tuple(resolution)))
 
 
 def default_scene(resolution: tuple[int, int] | None = None) -> Scene:

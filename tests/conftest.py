@@ -37,6 +37,23 @@ def make_scene(**overrides):
     return parse_setup(setup_dict(**overrides), "test setup")
 
 
+def write_setup(path, scene=None, **overrides) -> Path:
+    """Write a setup file for the command line: ``scene``, or the DESIGN.md setup with overrides."""
+    from model import scene_to_toml
+
+    path = Path(path)
+    path.write_text(scene_to_toml(scene if scene is not None else make_scene(**overrides)))
+    return path
+
+
+def run_cli(capsys, *argv) -> tuple[int, str]:
+    """Run ``dilumen argv...`` in-process: (exit status, stderr stripped)."""
+    from dilumen.cli import main
+
+    rc = main(list(argv))
+    return rc, capsys.readouterr().err.strip()
+
+
 @pytest.fixture(scope="session")
 def small_scene():
     return make_scene(**{"camera.resolution": [96, 96]})

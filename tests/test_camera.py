@@ -75,7 +75,6 @@ def test_plan_covers_the_dynamic_range():
 
 
 def test_optional_effects():
-    sensor = SensorModel()
     img = np.zeros((64, 64, 1))
     img[32, 32] = 1.0
     halo = glare_halo(img, 0.1, 3.0)

@@ -9,13 +9,12 @@ import pytest
 from dilumen.cli import main
 from model import DEFAULT_SETUP_TOML, Medium, load_setup, prepare_render, render
 from model.imageio import read_image
+from tests.conftest import write_setup
 
 
 @pytest.fixture()
 def setup_file(tmp_path):
-    path = tmp_path / "setup.toml"
-    path.write_text(DEFAULT_SETUP_TOML.replace("[512, 512]", "[48, 40]"))
-    return path
+    return write_setup(tmp_path / "setup.toml", **{"camera.resolution": [48, 40]})
 
 
 def test_render_writes_named_float32_exr_and_preview(setup_file, tmp_path):

@@ -9,17 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dilumen.cli import main
-from fit import build_problem, fit_least_squares, to_theta
+from fit import to_theta
 from fit.problem import predict_channel
 from model import Medium, prepare_render, render_components
-from model.bundle import Bundle, write_bundle
-from tests.conftest import make_scene
-
-
-def _run(capsys, *argv):
-    rc = main(list(argv))
-    return rc, capsys.readouterr().err.strip()
+from model.bundle import write_bundle
+from tests.conftest import make_scene, run_cli, write_setup
 
 
 def test_channels_rendered_apart_equal_channels_rendered_together():
@@ -66,16 +60,17 @@ def milk_mc(tmp_path_factory):
 
     scene = make_scene(**{"camera.resolution": [96, 96]})
     mat = find_material("Lowfat Milk")
-    c = 0.3 / 23000
-    medium = Medium.hg(np.asarray(mat.sigma_a) * c, np.asarray(mat.sigma_s) * c, mat.g)
+    medium = mat.medium(0.3, 23000)
     radiance = 1e6
     clear = Medium.hg([0, 0, 0], [0, 0, 0], [0, 0, 0])
     folder = tmp_path_factory.mktemp("milk")
+    write_setup(folder / "setup.toml", scene)
     for name, med, seed in (("reference", clear, 1), ("measurement", medium, 2)):
         mc = render_mc(scene, med, radiance, MCSettings(spp=64, seed=seed))
         var = variance_floor(mc.image, mc.variance)
         write_bundle(folder / name, np.asarray(mc.image), var, scene.channels, {})
-    truth = {"sigma_a": np.asarray(mat.sigma_a) * c, "sigma_s": np.asarray(mat.sigma_s) * c, "g": np.asarray(mat.g)}
+    sigma_a, sigma_s, g = mat.coefficients(0.3, 23000)
+    truth = {"sigma_a": np.asarray(sigma_a), "sigma_s": np.asarray(sigma_s), "g": np.asarray(g)}
     return scene, folder, truth
 
 
@@ -83,12 +78,9 @@ def milk_mc(tmp_path_factory):
                     "unconstrained in one channel); run with DILUMEN_SLOW=1")
 def test_fit_recovers_monte_carlo_truth(milk_mc, tmp_path, capsys):
     scene, folder, truth = milk_mc
-    setup = tmp_path / "setup.toml"
-    from model import scene_to_toml
-
-    setup.write_text(scene_to_toml(scene))
+    setup = folder / "setup.toml"
     out = tmp_path / "fit"
-    rc, err = _run(capsys, "fit", str(folder / "measurement"), "--reference", str(folder / "reference"), "--setup",
+    rc, err = run_cli(capsys, "fit", str(folder / "measurement"), "--reference", str(folder / "reference"), "--setup",
                    str(setup), "--out", str(out), "--volume-ml", "0.3", "--no-ms-check")
     assert rc == 0, err
     result = json.loads((out / "fit.json").read_text())
@@ -111,12 +103,8 @@ def test_fit_recovers_monte_carlo_truth(milk_mc, tmp_path, capsys):
 
 def test_fit_bad_inputs_exit_2(milk_mc, tmp_path, capsys):
     scene, folder, _ = milk_mc
-    from model import scene_to_toml
-
-    setup = tmp_path / "setup.toml"
-    setup.write_text(scene_to_toml(scene))
-    other = tmp_path / "setup64.toml"
-    other.write_text(scene_to_toml(make_scene(**{"camera.resolution": [64, 64]})))
+    setup = folder / "setup.toml"
+    other = write_setup(tmp_path / "setup64.toml", **{"camera.resolution": [64, 64]})
     meas, ref = str(folder / "measurement"), str(folder / "reference")
     dark = tmp_path / "dark"
     write_bundle(dark, np.full((96, 96, 3), 1.0), np.ones((96, 96, 3)), scene.channels, {})
@@ -135,6 +123,6 @@ def test_fit_bad_inputs_exit_2(milk_mc, tmp_path, capsys):
     ]
     for argv, needle in cases:
         out = tmp_path / "out"
-        rc, err = _run(capsys, *argv, "--out", str(out), "--no-ms-check")
+        rc, err = run_cli(capsys, *argv, "--out", str(out), "--no-ms-check")
         assert rc == 2 and needle in err and len(err.splitlines()) == 1, (argv, rc, err)
         assert not out.exists()

@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 
 from data_synthetic.camera import SensorModel, plan_exposures, simulate_stack, write_stack
-from dilumen.cli import main
 from measure import measure_stack
 from model import Medium, prepare_render, render
 from model.imageio import read_image, write_exr, write_image
-from tests.conftest import make_scene
+from tests.conftest import make_scene, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -215,11 +214,6 @@ def _tiny_frames(folder, sizes=((20, 16),) * 3, exposures=(0.01, 0.04, 0.16), fm
         write_image(folder / f"f{k}.{ext}", pix, None, attrs, fmt, atomic=False)
 
 
-def _run(capsys, *argv):
-    rc = main(list(argv))
-    return rc, capsys.readouterr().err.strip()
-
-
 def test_bad_stacks_exit_2_naming_the_file(tmp_path, capsys):
     out = tmp_path / "out"
     cases = {}
@@ -258,7 +252,7 @@ def test_bad_stacks_exit_2_naming_the_file(tmp_path, capsys):
                     "uint16", atomic=False)
     cases["clipped"] = "clipped"
     for name, needle in cases.items():
-        rc, err = _run(capsys, "measure", str(tmp_path / name), "--out", str(out))
+        rc, err = run_cli(capsys, "measure", str(tmp_path / name), "--out", str(out))
         assert rc == 2 and needle in err and len(err.splitlines()) == 1, f"{name}: {rc} {err!r}"
         assert not out.exists()
 
@@ -267,13 +261,13 @@ def test_hdr_inputs(tmp_path, capsys, truth_image):
     _, radiance = truth_image
     # One HDR EXR is a valid stack of one frame; its variance is estimated or given.
     write_exr(tmp_path / "hdr.exr", radiance, ("R", "G", "B"))
-    rc, err = _run(capsys, "measure", str(tmp_path / "hdr.exr"), "--out", str(tmp_path / "b1"))
+    rc, err = run_cli(capsys, "measure", str(tmp_path / "hdr.exr"), "--out", str(tmp_path / "b1"))
     assert rc == 0, err
     rad, _ = read_image(tmp_path / "b1" / "radiance.exr")
     np.testing.assert_allclose(rad, radiance, rtol=1e-6)
     var = np.full(radiance.shape, 1e-12)
     write_exr(tmp_path / "var.exr", var, ("R", "G", "B"))
-    rc, err = _run(capsys, "measure", str(tmp_path / "hdr.exr"), "--variance", str(tmp_path / "var.exr"), "--out",
+    rc, err = run_cli(capsys, "measure", str(tmp_path / "hdr.exr"), "--variance", str(tmp_path / "var.exr"), "--out",
                    str(tmp_path / "b2"))
     assert rc == 0, err
     v2, _ = read_image(tmp_path / "b2" / "variance.exr")
@@ -284,5 +278,5 @@ def test_hdr_inputs(tmp_path, capsys, truth_image):
     bad = radiance.copy()
     bad[5, 5, 1] = np.nan
     write_exr(tmp_path / "nan.exr", bad, ("R", "G", "B"))
-    rc, err = _run(capsys, "measure", str(tmp_path / "nan.exr"), "--out", str(tmp_path / "b3"))
+    rc, err = run_cli(capsys, "measure", str(tmp_path / "nan.exr"), "--out", str(tmp_path / "b3"))
     assert rc == 2 and "nan.exr" in err and "NaN" in err and not (tmp_path / "b3").exists()

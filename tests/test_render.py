@@ -9,7 +9,6 @@ from scipy.integrate import quad
 
 from data_synthetic.brute_force import single_scatter_ray
 from model import Medium, prepare_render, render, render_components
-from model.optics import front_wall_reflectance
 from model.render import RenderSettings, prepare_points, trace_points
 from tests.conftest import make_scene, rays_at_impact
 

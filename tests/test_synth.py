@@ -7,15 +7,13 @@ import numpy as np
 import pytest
 
 from dilumen.cli import main
-from model import DEFAULT_SETUP_TOML
 from model.imageio import read_image
+from tests.conftest import write_setup
 
 
 @pytest.fixture()
 def setup_file(tmp_path):
-    path = tmp_path / "setup.toml"
-    path.write_text(DEFAULT_SETUP_TOML.replace("[512, 512]", "[40, 40]"))
-    return path
+    return write_setup(tmp_path / "setup.toml", **{"camera.resolution": [40, 40]})
 
 
 def test_synth_material_as_hdr(setup_file, tmp_path):
