@@ -164,6 +164,7 @@ class MCResult(eqx.Module):
     glow_variance: np.ndarray  # variance of image − direct
     paths: int = eqx.field(static=True)
     seconds: float = eqx.field(static=True)
+    spp: int = eqx.field(static=True, default=0)  # paths per pixel and channel
 
     @property
     def glow(self) -> np.ndarray:
@@ -235,10 +236,12 @@ def _wall_reflection(cos_w, geo: _Geometry):
 
 
 class CameraRays(eqx.Module):
-    """Camera paths: pixel (flat index into the valid-pixel list) jittered uniformly in the pixel."""
+    """Camera paths: pixel (flat index into the valid-pixel list), start points spread over the
+    pixel by a randomly rotated low-discrepancy sequence (``_stratified_start``)."""
 
     scene: Scene
     pixels: Array  # (N,) flat pixel indices (row-major) that see the tank
+    stratified: bool = eqx.field(static=True, default=True)  # low-discrepancy points in each pixel
 
     def __call__(self, pixel_slot, u1, u2):
         pix = self.pixels[pixel_slot]
@@ -254,6 +257,7 @@ class ProbeRays(eqx.Module):
     """Rays from fixed points in the water in uniformly random directions (weight 4π: fluence)."""
 
     points: Array  # (N, 3)
+    stratified: bool = eqx.field(static=True, default=False)  # iid directions
 
     def __call__(self, slot, u1, u2):
         cos_t = 1.0 - 2.0 * u1
@@ -302,16 +306,40 @@ _RESET = ("pos", "dir", "beta", "beta0", "order", "mirror", "mirror_prob", "pdf_
           "pdf_mirror2", "total", "single", "direct", "channel", "pixel", "alive", "path_id", "event")
 
 
+# Roberts' R2 sequence (the plastic number ρ, ρ³ = ρ + 1): a 2D low-discrepancy sequence
+# that needs no sample count in advance; its steps 1/ρ and 1/ρ² as 32-bit fixed point, so
+# that k·α mod 1 is an exact wrapping integer product for any k.
+_R2_FIXED = (3242174889, 2447445414)  # round(2³² / ρ), round(2³² / ρ²)
+
+
+def _stratified_start(seed, source, k, dtype):
+    """The k-th start point (u1, u2) of a source (a pixel): the R2 sequence shifted by a random
+    rotation per source and seed (Cranley–Patterson), so each point is uniform in the pixel
+    (the estimate stays unbiased) while a pixel's points cover it evenly. A pixel the bulb
+    covers partly then gets its coverage nearly right at a few dozen paths (error ~1/N, not
+    1/√N), and every channel and every medium rendered with the same seed sees the same
+    points: the same sensor. (The paths' sample variance overstates that error; see
+    data_synthetic.synth.hdr_variance.)"""
+    rot = uniforms(seed, source, jnp.full_like(source, 0x7FFFFFFF), 2, dtype)
+    step = k.astype(jnp.uint32)[:, None] * jnp.asarray(_R2_FIXED, jnp.uint32)[None]
+    frac = (step >> 8).astype(dtype) * jnp.asarray(2.0**-24, dtype)
+    return jnp.mod(frac + rot, 1.0)
+
+
 def _start_paths(st: _State, mask, rays, n_paths, n_channels, n_sources):
     """Start new paths in the slots given by ``mask`` (dead slots) while paths remain."""
     rank = jnp.cumsum(mask) - 1
     index = st.next_path + rank
     start = mask & (index < n_paths)
     index = jnp.where(start, index, 0)
-    u = uniforms(st.seed, index, jnp.zeros_like(index), 2, st.pos.dtype)
     channel = (index % n_channels).astype(jnp.int32)
     sample = index // n_channels
-    o, d, w, pix = rays(sample % n_sources, u[:, 0], u[:, 1])
+    source = sample % n_sources
+    if rays.stratified:
+        u = _stratified_start(st.seed, source, sample // n_sources, st.pos.dtype)
+    else:
+        u = uniforms(st.seed, index, jnp.zeros_like(index), 2, st.pos.dtype)
+    o, d, w, pix = rays(source, u[:, 0], u[:, 1])
     dtype = st.pos.dtype
     zero = jnp.zeros_like(st.beta)
     fresh = dict(pos=o.astype(dtype), dir=d.astype(dtype), beta=w.astype(dtype),
@@ -703,7 +731,7 @@ def render_mc(scene: Scene, medium: Medium, source_radiance=1.0, settings: MCSet
     shape = (ny, nx, medium.n_channels)
     return MCResult(image=mean.reshape(shape), variance=var.reshape(shape), single=single.reshape(shape),
                     single_variance=single_var.reshape(shape), direct=direct.reshape(shape),
-                    glow_variance=glow_var.reshape(shape), paths=n_paths, seconds=secs)
+                    glow_variance=glow_var.reshape(shape), paths=n_paths, seconds=secs, spp=settings.spp)
 
 
 def multiple_scattering_share(scene: Scene, medium: Medium, source_radiance=1.0, spp: int = 16, size: int = 64,

@@ -48,22 +48,36 @@ def estimates_dict(channels, sigma_a, sigma_s, g) -> dict:
 def _write_hdr(folder: Path, result: MCResult, channels) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     write_exr(folder / "radiance.exr", result.image, channels, {"dilumen:content": "radiance"})
-    write_exr(folder / "variance.exr", variance_floor(result.image, result.variance), channels,
+    write_exr(folder / "variance.exr", variance_floor(result.image, hdr_variance(result)), channels,
               {"dilumen:content": "Monte Carlo variance"})
 
 
-def variance_floor(image, variance, relative: float = 1e-4) -> np.ndarray:
+def hdr_variance(result: MCResult) -> np.ndarray:
+    """The variance of a Monte Carlo image as the fit should see it.
+
+    Camera paths start at low-discrepancy points of each pixel (data_synthetic.montecarlo),
+    so the part of a pixel the bulb covers is integrated with an error ~ B/N (B the
+    bulb's level, N paths per pixel), far below the iid sample variance p(1−p)B²/N that
+    the per-pixel variance of the paths reports for it. The unscattered light is
+    otherwise deterministic, so: the glow's sample variance, plus (B/N)² where the bulb
+    covers a pixel partly."""
+    direct = np.asarray(result.direct, np.float64)
+    top = np.max(direct, axis=(0, 1), keepdims=True)
+    n = result.spp
+    partial = (direct > 0) & (direct < 0.999 * top)
+    return np.asarray(result.glow_variance, np.float64) + np.where(partial, (top / max(n, 1.0)) ** 2, 0.0)
+
+
+def variance_floor(image, variance, relative: float = 1e-4, absolute: float = 1e-8) -> np.ndarray:
     """Monte Carlo variance with a floor, so that pixels every path agreed on (outside the
-    tank, inside the bulb) carry a positive variance as a bundle requires: (10⁻⁴ · value)²,
-    and at least the smallest positive variance of the channel."""
+    tank, inside the bulb, the dark water of the reference) carry a positive variance as a
+    bundle requires: at least (10⁻⁴ · value)² and (10⁻⁸ · the channel's maximum)², both far
+    below any noise a camera has. (A floor tied to the channel's largest variances instead
+    would give the reference's empty pixels the noise of the bulb's rim.)"""
     image = np.asarray(image, np.float64)
     variance = np.asarray(variance, np.float64)
-    out = np.maximum(variance, (relative * image) ** 2)
-    for c in range(out.shape[-1]):
-        pos = out[..., c][out[..., c] > 0]
-        smallest = float(pos.min()) if pos.size else 1e-30
-        out[..., c] = np.maximum(out[..., c], smallest)
-    return out
+    top = np.max(np.abs(image), axis=(0, 1), keepdims=True)
+    return np.maximum(np.maximum(variance, (relative * image) ** 2), np.maximum((absolute * top) ** 2, 1e-300))
 
 
 def synthesize(out: str | Path, scene: Scene, medium: Medium, source_radiance=1.0, options: SynthOptions | None = None,
@@ -83,8 +97,12 @@ def synthesize(out: str | Path, scene: Scene, medium: Medium, source_radiance=1.
     radiance = np.broadcast_to(np.asarray(source_radiance, float), (c,))
     mc = MCSettings(spp=opt.spp, max_order=opt.max_order, seed=opt.seed, progress=opt.progress)
     clear = Medium.hg(np.zeros(c), np.zeros(c), np.zeros(c))
-    reference = render_mc(scene, clear, radiance, MCSettings(spp=max(opt.spp, 16), seed=opt.seed + 1,
-                                                             progress=opt.progress))
+    # The same seed and paths per pixel as the measurement: camera paths then start at the
+    # same points of each pixel, so the bulb covers the pixels alike in both images, as it
+    # does for a real sensor that did not move between the photos. (Other seeds would add
+    # Monte Carlo noise to the bulb's partial pixels that no camera has and that the
+    # camera's noise model in the merged stack cannot know about.)
+    reference = render_mc(scene, clear, radiance, MCSettings(spp=opt.spp, seed=opt.seed, progress=opt.progress))
     measurement = render_mc(scene, medium, radiance, mc)
     glow_all = measurement.glow.sum(axis=(0, 1))
     glow_single = measurement.single.sum(axis=(0, 1))

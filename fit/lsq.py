@@ -41,8 +41,9 @@ import optimistix as optx
 from .problem import FitProblem, glow_shape, predict_channel, to_physical, to_theta
 
 __all__ = ["LsqResult", "initial_guess", "fit_least_squares", "weights", "laplace_draws", "summarize_q", "to_q",
-           "G_SCAN"]
+           "G_SCAN", "estimate_excess_noise", "stated_variance", "local_mean"]
 
+EXCESS_CHI2 = 1.5  # reduced χ² with the stated variances above which excess noise is estimated
 G_SCAN = np.array([-0.3, 0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.92, 0.94, 0.96, 0.975])
 
 
@@ -60,12 +61,70 @@ class LsqResult:
     model: np.ndarray  # (C, P) model image at θ̂
     weights: np.ndarray  # (C, P) 1/σ per pixel (0 where masked)
     theta0: np.ndarray
+    excess_noise: np.ndarray  # (C, P) excess variance the weights include (0: none)
+    chi2_reduced_stated: np.ndarray  # (C,) reduced χ² with the stated variances only
 
 
-def weights(problem: FitProblem, model: np.ndarray, transmittance: np.ndarray) -> np.ndarray:
-    """1/σ per pixel: measurement, reference (× T²) and the relative model-error floor."""
-    var = problem.var_measurement + transmittance**2 * problem.var_reference + (problem.model_error * model) ** 2
+def local_mean(values: np.ndarray, guide: np.ndarray, mask: np.ndarray, shape: tuple[int, int], window: int = 7,
+               ratio: float = 2.0) -> np.ndarray:
+    """Mean of ``values`` (C, P) over each pixel's ``window`` × ``window`` neighbours that take
+    part (``mask``) and whose ``guide`` level lies within a factor ``ratio`` of its own
+    (a bilateral box filter): smooth within the glow, never across the bulb's edge."""
+    h, w = shape
+    c = values.shape[0]
+    v = np.where(mask, values, 0.0).reshape(c, h, w)
+    lg = np.log(np.maximum(np.abs(guide), 1e-300)).reshape(c, h, w)
+    ok = mask.reshape(c, h, w)
+    half = window // 2
+    pad = ((0, 0), (half, half), (half, half))
+    vp, lp, op = np.pad(v, pad), np.pad(lg, pad), np.pad(ok, pad)
+    total, count = np.zeros_like(v), np.zeros_like(v)
+    for dy in range(window):
+        for dx in range(window):
+            sl = (slice(None), slice(dy, dy + h), slice(dx, dx + w))
+            near = op[sl] & (np.abs(lp[sl] - lg) <= np.log(ratio))
+            total += np.where(near, vp[sl], 0.0)
+            count += near
+    return np.where(ok, total / np.maximum(count, 1), values.reshape(c, h, w)).reshape(c, -1)
+
+
+def stated_variance(problem: FitProblem, model: np.ndarray, transmittance: np.ndarray) -> np.ndarray:
+    """Per pixel: measurement, reference (× T²) and the relative model-error floor.
+
+    The measurement's variance enters as its local mean over pixels of like model level
+    (``local_mean``): a variance estimated from a pixel's own samples — a Monte Carlo
+    image's, or any HDR tool's — is correlated with its value (a pixel that came out low
+    also shows a low variance), and weighting by it biases a fit low. Averaged over ~50
+    neighbours of the same level, the weight no longer depends on the pixel's own noise,
+    while a variance that follows the signal (a merged stack's) is left as it is."""
+    var_m = local_mean(problem.var_measurement, model, problem.mask, problem.shape)
+    return var_m + transmittance**2 * problem.var_reference + (problem.model_error * model) ** 2
+
+
+def weights(problem: FitProblem, model: np.ndarray, transmittance: np.ndarray,
+            excess: np.ndarray | None = None) -> np.ndarray:
+    """1/σ per pixel: the stated variance plus, if given, an excess variance (C, P)."""
+    var = stated_variance(problem, model, transmittance)
+    if excess is not None:
+        var = var + excess
     return np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
+
+
+def estimate_excess_noise(problem: FitProblem, residual: np.ndarray, variance: np.ndarray, model: np.ndarray,
+                          window: int = 9) -> np.ndarray:
+    """Noise the stated variances do not hold, from the residuals of a fit: (C, P).
+
+    The local mean of r² − var_stated over a ``window`` × ``window`` neighbourhood of
+    pixels of like model level (``local_mean``), floored at 0: each pixel's unexplained
+    variance from ~80 of its neighbours, so that its own residual hardly sets its own
+    weight. It covers what the stated variance misses: the Monte Carlo noise of synthetic
+    photographs, a merge noise model that is too optimistic, speckle of dust or
+    turbulence. Smooth structure the model misses shows as excess too and is downweighted
+    where it is — the fit reports the χ² with the stated variances beside it, and warns,
+    so that it is never hidden.
+    """
+    y = residual**2 - variance
+    return np.where(problem.mask, np.maximum(local_mean(y, model, problem.mask, problem.shape, window), 0.0), 0.0)
 
 
 @eqx.filter_jit
@@ -156,18 +215,31 @@ def _predict(geom, theta, r, path):
 
 
 def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rtol: float = 1e-7,
-                      atol: float = 1e-9, max_steps: int = 256, passes: int = 2) -> LsqResult:
-    """Levenberg–Marquardt on every channel at once, then the Laplace approximation."""
+                      atol: float = 1e-9, max_steps: int = 256, passes: int = 3,
+                      excess_noise: bool = True) -> LsqResult:
+    """Levenberg–Marquardt on every channel at once, then the Laplace approximation.
+
+    ``passes`` reweighted solves; from the second on, with ``excess_noise``, a channel whose
+    residuals scatter more than their stated variance (χ²_red > EXCESS_CHI2) is reweighted
+    with the excess noise estimated from them (``estimate_excess_noise``)."""
     theta0 = initial_guess(problem) if theta0 is None else np.asarray(theta0, float)
     theta = theta0
     geom, path = problem.geom, jnp.asarray(problem.path)
     m, r = jnp.asarray(problem.measurement), jnp.asarray(problem.reference)
     ll, lls = jnp.asarray(problem.log_source), jnp.asarray(problem.log_source_std)
     converged = steps = None
-    for _ in range(passes):
+    excess = np.zeros_like(problem.measurement)
+    for k in range(passes):
         model = np.asarray(_predict(geom, jnp.asarray(theta), r, path))
         t = np.exp(-to_physical(theta)["sigma_t"][:, None] * problem.path[None])
-        w = weights(problem, model, t)
+        if k > 0 and excess_noise:
+            # Weights from the noise the residuals show, when they scatter more than stated.
+            var = stated_variance(problem, model, t)
+            resid = problem.measurement - model
+            chi2_stated = np.sum(np.where(problem.mask, resid**2 / var, 0.0), axis=1) / np.maximum(
+                problem.mask.sum(axis=1) - 4, 1)
+            excess = np.where((chi2_stated > EXCESS_CHI2)[:, None], estimate_excess_noise(problem, resid, var, model), 0.0)
+        w = weights(problem, model, t, excess)
         theta, converged, steps = _solve(geom, jnp.asarray(theta), m, jnp.asarray(w), r, path, ll, lls, rtol, atol,
                                          max_steps)
         theta = np.asarray(theta)
@@ -184,9 +256,13 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     birge = np.maximum(chi2_red, 1.0)[:, None, None]
     cov = np.linalg.pinv(hess_data / birge + hess_prior)
     model = np.asarray(_predict(geom, jnp.asarray(theta), r, path))
+    t = np.exp(-to_physical(theta)["sigma_t"][:, None] * problem.path[None])
+    var = stated_variance(problem, model, t)
+    chi2_stated = np.sum(np.where(problem.mask, (problem.measurement - model) ** 2 / var, 0.0), axis=1) / np.maximum(
+        n_pix - 4, 1)
     return LsqResult(theta=theta, q=q, cov=cov, cov_unscaled=cov_u, chi2=chi2, n_pixels=n_pix, chi2_reduced=chi2_red,
                      converged=np.asarray(converged), steps=np.asarray(steps), model=model, weights=w,
-                     theta0=theta0)
+                     theta0=theta0, excess_noise=excess, chi2_reduced_stated=chi2_stated)
 
 
 def laplace_draws(q: np.ndarray, cov: np.ndarray, n: int = 20000, seed: int = 0) -> np.ndarray:

@@ -68,14 +68,29 @@ def _binned_regression(z, xs, y, bins=60):
     return nnls(X * w[:, None], Y * w)[0]
 
 
-def predicted_rate(signals, exposures, usable) -> np.ndarray:
-    """A spatially smoothed radiance estimate (ratio of sums, 5×5 median): the regressor of the
-    noise fit and the guide of the sample selection, nearly free of each pixel's own noise."""
+def predicted_rate(signals, exposures, usable, noise: "NoiseModel | None" = None, quant=None,
+                   feature_sigma: float = 5.0) -> np.ndarray:
+    """A spatially smoothed radiance estimate: the regressor of the noise fit and the guide of
+    the sample selection, nearly free of each pixel's own noise.
+
+    The ratio of sums Σ s_i / Σ t_i over usable samples is median-filtered (5 × 5). A median
+    erases features smaller than the window, such as the image of a bulb 1–2 pixels across,
+    so with a ``noise`` model a pixel keeps its own estimate where it differs from the median
+    by more than ``feature_sigma`` of its own standard deviation: there it is a feature, not
+    noise, and selecting its samples by it biases nothing that matters.
+    """
     s = np.stack(signals)
     t = np.asarray(exposures, float)[:, None, None, None]
     ok = np.stack(usable)
-    x = np.sum(np.where(ok, s, 0.0), axis=0) / np.maximum(np.sum(np.where(ok, t, 0.0), axis=0), 1e-300)
-    return np.stack([median_filter(x[..., ch], size=5, mode="nearest") for ch in range(x.shape[-1])], -1)
+    tsum = np.maximum(np.sum(np.where(ok, t, 0.0), axis=0), 1e-300)
+    x = np.sum(np.where(ok, s, 0.0), axis=0) / tsum
+    med = np.stack([median_filter(x[..., ch], size=5, mode="nearest") for ch in range(x.shape[-1])], -1)
+    if noise is None:
+        return med
+    q = np.zeros_like(s) if quant is None else np.stack(quant)
+    var_x = np.sum(np.where(ok, noise.variance(np.maximum(x, med)[None] * t, q), 0.0), axis=0) / tsum ** 2
+    feature = np.abs(x - med) > feature_sigma * np.sqrt(var_x)
+    return np.where(feature, x, med)
 
 
 def estimate_noise(signals, exposures, usable, quant, saturation=np.inf, max_samples=8_000_000, seed=0,
@@ -167,8 +182,7 @@ def merge_exposures(signals, exposures, clipped, quant, noise: NoiseModel, dark_
     # Start from the ratio of sums over unclipped samples (the Poisson MLE).
     x = np.sum(np.where(ok, s, 0.0), axis=0) / np.maximum(np.sum(np.where(ok, t, 0.0), axis=0), 1e-300)
     floor = np.sqrt(b + q)
-    smooth = rate if rate is not None else np.stack(
-        [median_filter(x[..., ch], size=5, mode="nearest") for ch in range(x.shape[-1])], -1)
+    smooth = rate if rate is not None else predicted_rate(signals, exposures, list(ok), noise, quant)
     mu = np.maximum(smooth[None] * t, 0.0)
     use = ok & (mu > dark_sigma * floor) & (mu < 0.96 * np.asarray(saturation, float))
     for _ in range(iterations):

@@ -141,10 +141,10 @@ def measure_stack(path, response: str | None = None, black_level=None, white_lev
     # the aligned frames, where a pixel is one point of the scene).
     clipped = list(np.logical_or.accumulate(np.stack(clipped), axis=0))
     usable = [(~c) & (~u) for c, u in zip(clipped, unusable)]
-    rate = predicted_rate(signals, exposures, usable)
     noise = estimate_noise(signals, exposures, usable, quant, saturation, relative=resp.kind in ("srgb", "calibrate"))
     if not np.all(noise.alpha + noise.beta > 0):
         noise = NoiseModel(np.maximum(noise.alpha, 1e-12), np.maximum(noise.beta, 1e-12), noise.kappa, noise.method)
+    rate = predicted_rate(signals, exposures, usable, noise, quant)
     meta["noise_model"] = noise.to_dict(UNITS[resp.kind].replace(" per second", ""))
     result = merge_exposures(signals, exposures, clipped, quant, noise, saturation=saturation, unusable=unusable,
                              rate=rate)

@@ -2,7 +2,6 @@
 orders of scattering, not the fit's own model), fit.json, and bad input."""
 
 import json
-import os
 
 import jax
 import jax.numpy as jnp
@@ -53,29 +52,19 @@ def test_model_gradient_matches_finite_differences():
 @pytest.fixture(scope="module")
 def milk_mc(tmp_path_factory):
     """Lowfat milk at 0.3 ml in 23 l (multiple scattering ≈ 1–2 % of the glow), Monte
-    Carlo with all orders, its per-pixel variance as the bundle's; a 96×96 tank."""
-    from data_synthetic.montecarlo import MCSettings, render_mc
-    from data_synthetic.synth import variance_floor
+    Carlo with all orders (dilumen synth, HDR with its variance); a 96×96 tank."""
+    from data_synthetic.synth import SynthOptions, synthesize
     from model.materials import find_material
 
     scene = make_scene(**{"camera.resolution": [96, 96]})
     mat = find_material("Lowfat Milk")
-    medium = mat.medium(0.3, 23000)
-    radiance = 1e6
-    clear = Medium.hg([0, 0, 0], [0, 0, 0], [0, 0, 0])
-    folder = tmp_path_factory.mktemp("milk")
-    write_setup(folder / "setup.toml", scene)
-    for name, med, seed in (("reference", clear, 1), ("measurement", medium, 2)):
-        mc = render_mc(scene, med, radiance, MCSettings(spp=64, seed=seed))
-        var = variance_floor(mc.image, mc.variance)
-        write_bundle(folder / name, np.asarray(mc.image), var, scene.channels, {})
+    folder = tmp_path_factory.mktemp("milk") / "synth"
+    synthesize(folder, scene, mat.medium(0.3, 23000), 1e6, SynthOptions(spp=64, seed=2, stack="none", progress=False))
     sigma_a, sigma_s, g = mat.coefficients(0.3, 23000)
     truth = {"sigma_a": np.asarray(sigma_a), "sigma_s": np.asarray(sigma_s), "g": np.asarray(g)}
     return scene, folder, truth
 
 
-@pytest.mark.skipif(not os.environ.get("DILUMEN_SLOW"), reason="known failure at 96x96 (issue 5 open: sigma_s "
-                    "unconstrained in one channel); run with DILUMEN_SLOW=1")
 def test_fit_recovers_monte_carlo_truth(milk_mc, tmp_path, capsys):
     scene, folder, truth = milk_mc
     setup = folder / "setup.toml"
@@ -86,13 +75,15 @@ def test_fit_recovers_monte_carlo_truth(milk_mc, tmp_path, capsys):
     result = json.loads((out / "fit.json").read_text())
     for c, ch in enumerate(scene.channels):
         est = result["estimates"][ch]
-        # The Monte Carlo image's own noise (64 paths per pixel) limits the accuracy here:
-        # within 2.5 standard deviations, and those below 10 % (σs) and 0.01 (g).
-        for key in ("sigma_s", "g"):
-            v = est[key]
-            assert abs(v["value"] - (truth[key][c])) < 2.5 * v["std"], (ch, key, v, truth[key][c])
-        assert est["sigma_s"]["std"] < 0.1 * truth["sigma_s"][c]
-        assert abs(est["g"]["value"] - truth["g"][c]) < 0.015, ch
+        # The Monte Carlo image's own noise (64 paths per pixel) and its 1-2 % of multiple
+        # scattering limit the accuracy here: σs within 3 standard deviations and 5 % (its
+        # std below 5 %), g within 0.01. Multiple scattering widens the glow, which pulls g
+        # low by ~0.005 at 1.8 % (channel B), more than g's std: the bias issue 7 corrects.
+        v = est["sigma_s"]
+        assert abs(v["value"] - truth["sigma_s"][c]) < 3 * v["std"], (ch, v, truth["sigma_s"][c])
+        assert est["sigma_s"]["std"] < 0.05 * truth["sigma_s"][c]
+        assert abs(est["sigma_s"]["value"] / truth["sigma_s"][c] - 1) < 0.05, (ch, est["sigma_s"])
+        assert abs(est["g"]["value"] - truth["g"][c]) < 0.01, (ch, est["g"])
         lo, hi = est["sigma_a"]["ci90"]
         assert lo <= truth["sigma_a"][c] <= hi or truth["sigma_a"][c] < hi, ch
         nat = result["natural"][ch]["sigma_s"]["value"]
