@@ -87,8 +87,8 @@ def cmd_render(args) -> int:
 
 def cmd_demo(args) -> int:
     """The whole pipeline on built-in synthetic data: Monte Carlo photographs (all orders)
-    of a dilute published material, fitted, and the recovered parameters printed beside
-    the truth."""
+    of a dilute published material taken as exposure stacks by the camera simulator,
+    merged, fitted, and the recovered parameters printed beside the truth."""
     import json
     import shutil
     import tempfile
@@ -97,8 +97,9 @@ def cmd_demo(args) -> int:
     from data_synthetic.synth import SynthOptions, synthesize
     from fit import build_problem, fit_least_squares
     from fit.result import fit_summary
+    from measure import measure_stack
     from model import default_scene, scene_to_toml
-    from model.bundle import read_bundle, write_bundle
+    from model.bundle import Bundle, write_bundle
     from model.imageio import atomic_directory, write_preview
     from model.materials import find_material
 
@@ -108,20 +109,20 @@ def cmd_demo(args) -> int:
     medium = material.medium(volume, total)
     with atomic_directory(args.out) as tmp:
         (tmp / "setup.toml").write_text(scene_to_toml(scene))
-        print(f"1/3 Monte Carlo photographs (all orders) of {material.name}, {volume} ml in {total:.0f} ml")
+        print(f"1/3 Monte Carlo photographs (all orders) of {material.name}, {volume} ml in {total:.0f} ml, "
+              f"as 16-bit exposure stacks")
         work = Path(tempfile.mkdtemp(prefix="dilumen-demo-"))
         bundles = {}
         try:
-            # HDR photographs with their Monte Carlo variance (stack "none"), which are
-            # bundles already: the exposure-stack route (stack "tiff" + measure) lost every
-            # reference pixel of this scene at 128² (issue 4, open).
-            truth = synthesize(work / "synth", scene, medium, 1.0, SynthOptions(spp=64, seed=args.seed, stack="none"),
+            truth = synthesize(work / "synth", scene, medium, 1.0, SynthOptions(spp=64, seed=args.seed, stack="tiff"),
                                material={"name": material.name}, concentration={"volume_ml": volume, "total_ml": total})
-            print("2/3 reading the HDR photographs and their variance")
+            print("2/3 merging the stacks (noise model from the frames, variance per pixel)")
             for name in ("reference", "measurement"):
-                bundle = bundles[name] = read_bundle(work / "synth" / name)
-                write_bundle(tmp / name, bundle.radiance, bundle.variance, bundle.channels, bundle.meta)
-                write_preview(tmp / f"{name}.png", bundle.radiance)
+                radiance, variance, channels, meta = measure_stack(work / "synth" / name)
+                write_bundle(tmp / name, radiance, variance, channels, meta)
+                bundles[name] = Bundle(radiance=radiance, variance=variance, channels=tuple(channels), meta=meta,
+                                       source=str(tmp / name))
+                write_preview(tmp / f"{name}.png", radiance)
         finally:
             shutil.rmtree(work, ignore_errors=True)
         (tmp / "truth.json").write_text(json.dumps(truth, indent=2) + "\n")

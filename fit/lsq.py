@@ -149,9 +149,17 @@ def initial_guess(problem: FitProblem) -> np.ndarray:
     source = np.exp(problem.log_source)
     t = np.exp(-sigma_t0[:, None] * problem.path[None])  # (C, P)
     d = problem.measurement - t * problem.reference  # the glow, if σt0 were right
-    w = weights(problem, np.abs(problem.measurement), t)
-    # The glow alone: away from the bulb, whose pixels the guessed T would dominate.
-    w2 = np.where(problem.near_bulb[None], 0.0, w * w)[:, None]  # (C, 1, P)
+    # Weights with a 5 % relative floor: the scan must not hang on the few brightest pixels
+    # when the stated variances miss noise (estimate_excess_noise comes later).
+    w = np.where(problem.mask, 1.0 / np.sqrt(stated_variance(problem, np.abs(problem.measurement), t)
+                                             + (0.05 * problem.measurement) ** 2), 0.0)
+    # The glow alone: away from the bulb, whose pixels the guessed T would dominate, and
+    # where the model has glow to compare (not the tank's edge pixels, whose few per mille
+    # of glow a long exposure can measure to a precision that would outweigh the image).
+    positive = np.where(shapes > 0, shapes, np.nan)
+    typical = np.nanmedian(positive, axis=-1, keepdims=True)
+    has_glow = np.all(shapes >= 0.01 * typical, axis=1)  # (C, P), for every scanned g
+    w2 = np.where(problem.near_bulb[None] | ~has_glow, 0.0, w * w)[:, None]  # (C, 1, P)
     den = np.sum(w2 * shapes * shapes, axis=-1)  # (C, NG)
     amp = np.maximum(np.sum(w2 * d[:, None] * shapes, axis=-1) / np.where(den > 0, den, np.inf), 0.0)
     chi2 = np.sum(w2 * (d[:, None] - amp[..., None] * shapes) ** 2, axis=-1)
@@ -214,8 +222,8 @@ def _predict(geom, theta, r, path):
     return jax.lax.map(lambda a: predict_channel(geom, a[0], a[1], path), (theta, r))
 
 
-def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rtol: float = 1e-7,
-                      atol: float = 1e-9, max_steps: int = 256, passes: int = 3,
+def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rtol: float = 1e-5,
+                      atol: float = 1e-7, max_steps: int = 256, passes: int = 3,
                       excess_noise: bool = True) -> LsqResult:
     """Levenberg–Marquardt on every channel at once, then the Laplace approximation.
 
@@ -240,8 +248,17 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
                 problem.mask.sum(axis=1) - 4, 1)
             excess = np.where((chi2_stated > EXCESS_CHI2)[:, None], estimate_excess_noise(problem, resid, var, model), 0.0)
         w = weights(problem, model, t, excess)
-        theta, converged, steps = _solve(geom, jnp.asarray(theta), m, jnp.asarray(w), r, path, ll, lls, rtol, atol,
-                                         max_steps)
+        tol = (rtol, atol)
+        if k == 0 and passes > 1:
+            # A robust first pass: a 5 % relative floor and loose tolerances, so that noise
+            # the stated variances miss cannot steer it far; the passes after it weigh the
+            # pixels by what the residuals show.
+            var = stated_variance(problem, model, t) + excess + (0.05 * model) ** 2
+            w = np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
+            tol = (1e-4, 1e-6)
+        # Tolerances as arrays: one compiled solve for every pass.
+        theta, converged, steps = _solve(geom, jnp.asarray(theta), m, jnp.asarray(w), r, path, ll, lls,
+                                         jnp.asarray(tol[0]), jnp.asarray(tol[1]), max_steps)
         theta = np.asarray(theta)
     q = to_q(theta)
     res, jac = _jacobian_physical(geom, jnp.asarray(q), m, jnp.asarray(w), r, path, ll, lls)

@@ -22,7 +22,7 @@ and the model's 0.5 % bulb-flux accuracy, issue 2), so its uncertainty reaches �
 Weights: 1 / (var_measurement + T² var_reference + (f · model)²), f an optional relative
 model-error floor. Pixels invalid in the measurement (clipped, dark) are masked; pixels
 dark in the reference (no light of clear water reaches them) count as zero with the
-reference's noise floor as variance.
+reference's noise floor as variance; pixels on the tank's outline are left out.
 
 Parameters per channel, unconstrained: θ = (log σt, logit ϖ, atanh g, log L), so that
 σa = σt (1 − ϖ) ≥ 0, σs = σt ϖ > 0 and |g| < 1.
@@ -41,7 +41,7 @@ from model.bundle import Bundle
 from model.render import RenderGeometry, channel_glow
 
 __all__ = ["FitProblem", "build_problem", "to_physical", "to_theta", "glow_shape", "predict_channel",
-           "BULB_FLUX_ACCURACY"]
+           "BULB_FLUX_ACCURACY", "inside_tank"]
 
 BULB_FLUX_ACCURACY = 0.005  # relative; the model's sub-pixel bulb flux (tests/test_render.py)
 
@@ -126,6 +126,20 @@ def _check_inputs(scene: Scene, meas: Bundle, ref: Bundle) -> None:
                          f"measurement's {', '.join(meas.channels)}")
 
 
+def inside_tank(scene: Scene) -> np.ndarray:
+    """(P,) bool: pixels whose whole footprint (all four corners) looks into the water.
+
+    Pixels on the tank's outline are left out of the fit: in a photograph the glass edge,
+    the meniscus and the frame dominate them, and the model's sub-pixel outline is an
+    approximation that a long exposure can resolve far below its error."""
+    from model.render import trace_points
+
+    w, h = scene.camera.resolution
+    ii, jj = np.meshgrid(np.arange(h + 1), np.arange(w + 1), indexing="ij")
+    ok = trace_points(scene, ii.ravel().astype(float), jj.ravel().astype(float))["valid"].reshape(h + 1, w + 1)
+    return (ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]).ravel()
+
+
 def build_problem(scene: Scene, meas: Bundle, ref: Bundle, model_error: float = 0.0,
                   geom: RenderGeometry | None = None) -> FitProblem:
     """Check the images against each other and the setup, and set up the measurement model."""
@@ -155,7 +169,7 @@ def build_problem(scene: Scene, meas: Bundle, ref: Bundle, model_error: float = 
         r[ch] = np.where(dark[ch], 0.0, r[ch])
         vr[ch] = np.where(dark[ch], 0.0, vr[ch])
     usable_r = np.isfinite(vr)
-    mask = np.isfinite(vm) & usable_r & np.isfinite(m)
+    mask = np.isfinite(vm) & usable_r & np.isfinite(m) & inside_tank(scene)[None]
 
     # Source radiance from the bulb's flux in the reference, glare included.
     _, bulb1 = render_components(geom, Medium.hg(np.zeros(c), np.zeros(c), np.zeros(c)), 1.0)
@@ -187,10 +201,40 @@ def build_problem(scene: Scene, meas: Bundle, ref: Bundle, model_error: float = 
                       model_error=float(model_error))
 
 
-def glow_shape(geom: RenderGeometry, sigma_t, g):
-    """Ĝ for one channel with one HG lobe: the glow per unit σs·L, flat (P,)."""
+def _glow(geom: RenderGeometry, sigma_t, g):
     dtype = geom.radiance_factor.dtype
     return channel_glow(geom, jnp.asarray(sigma_t, dtype), jnp.ones(1, dtype), jnp.asarray(g, dtype)[None])
+
+
+@jax.custom_jvp
+def _glow_shape(geom, sigma_t, g):
+    return _glow(geom, sigma_t, g)
+
+
+@_glow_shape.defjvp
+def _glow_shape_jvp(primals, tangents):
+    # Ĝ depends on two numbers only: its two partial derivatives are computed once, by
+    # forward mode, and every tangent the fit asks for (four parameters, Levenberg–
+    # Marquardt's linearisation) is their combination, instead of one pass through the
+    # renderer per tangent.
+    geom, sigma_t, g = primals
+    _, dst, dg = tangents
+    x = jnp.stack([jnp.asarray(sigma_t, jnp.result_type(float)), jnp.asarray(g, jnp.result_type(float))])
+    value, (d_st, d_g) = _glow_and_partials(geom, x)
+    return value, d_st * dst.astype(value.dtype) + d_g * dg.astype(value.dtype)
+
+
+def _glow_and_partials(geom, x):
+    f = lambda v: _glow(geom, v[0], v[1])  # noqa: E731
+    value, d_st = jax.jvp(f, (x,), (jnp.array([1.0, 0.0], x.dtype),))
+    _, d_g = jax.jvp(f, (x,), (jnp.array([0.0, 1.0], x.dtype),))
+    return value, (d_st, d_g)
+
+
+def glow_shape(geom: RenderGeometry, sigma_t, g):
+    """Ĝ for one channel with one HG lobe: the glow per unit σs·L, flat (P,), with a
+    forward derivative that costs two renderer passes whatever the number of tangents."""
+    return _glow_shape(geom, sigma_t, g)
 
 
 def predict_channel(geom: RenderGeometry, theta, reference, path):

@@ -52,12 +52,20 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
             at_bounds.append("sigma_s")
         diag = {"converged": bool(lsq.converged[c]), "steps": int(lsq.steps[c]),
                 "chi2_reduced": float(lsq.chi2_reduced[c]), "pixels": int(lsq.n_pixels[c]),
+                "chi2_reduced_stated_variance": float(lsq.chi2_reduced_stated[c]),
+                "excess_noise_reweighted": bool(np.any(lsq.excess_noise[c] > 0)),
                 "covariance_scaled_by": float(max(lsq.chi2_reduced[c], 1.0)),
                 "source_radiance": float(np.exp(q[3])), "at_bounds": at_bounds,
                 "multiple_scattering_fraction": None if ms_fraction is None else ms_fraction.get(ch)}
         diagnostics[ch] = diag
         if not diag["converged"]:
             warnings.append(f"{ch}: the least-squares fit did not converge in {diag['steps']} steps")
+        if diag["excess_noise_reweighted"] and diag["chi2_reduced_stated_variance"] > CHI2_WARN:
+            warnings.append(f"{ch}: the residuals scatter {np.sqrt(diag['chi2_reduced_stated_variance']):.1f}x more "
+                            f"than the stated variances allow (reduced chi-square "
+                            f"{diag['chi2_reduced_stated_variance']:.1f}): pixels were reweighted by the noise the "
+                            f"residuals show (Monte Carlo noise of synthetic photographs, an optimistic noise "
+                            f"model, or structure the model misses: look at the residual image)")
         if diag["chi2_reduced"] > CHI2_WARN:
             warnings.append(f"{ch}: reduced chi-square {diag['chi2_reduced']:.2f}: the model misses structure the "
                             f"noise does not explain; uncertainties scaled by {np.sqrt(diag['chi2_reduced']):.2f}")
