@@ -96,6 +96,7 @@ def cmd_demo(args) -> int:
 
     from data_synthetic.synth import SynthOptions, synthesize
     from fit import build_problem, fit_least_squares
+    from fit.mcmc import McmcSettings, run_mcmc
     from fit.result import fit_summary
     from measure import measure_stack
     from model import default_scene, scene_to_toml
@@ -126,19 +127,24 @@ def cmd_demo(args) -> int:
         finally:
             shutil.rmtree(work, ignore_errors=True)
         (tmp / "truth.json").write_text(json.dumps(truth, indent=2) + "\n")
-        print("3/3 fitting (Levenberg-Marquardt, Laplace uncertainty)")
+        print("3/3 fitting (Levenberg-Marquardt, then a short emcee run)")
         problem = build_problem(scene, bundles["measurement"], bundles["reference"], model_error=0.01)
         lsq = fit_least_squares(problem)
+        mcmc = run_mcmc(problem, lsq, McmcSettings(walkers=32, steps=1000, seed=args.seed, chains=tmp / "chains.h5"))
         ms = {ch: truth["render"]["glow"][ch]["multiple_scattering_fraction"] for ch in scene.channels}
-        result, warnings = fit_summary(problem, lsq, ms_fraction=ms, concentration={"volume_ml": volume,
-                                                                                     "total_ml": total})
+        result, warnings = fit_summary(problem, lsq, draws=mcmc.draws, method="emcee", ms_fraction=ms,
+                                       concentration={"volume_ml": volume, "total_ml": total})
+        for ch, diag in mcmc.diagnostics.items():
+            result["diagnostics"][ch]["mcmc"] = diag
+        warnings = warnings + mcmc.warnings
+        result["warnings"] = warnings
         (tmp / "fit.json").write_text(json.dumps(result, indent=2) + "\n")
         h, w = problem.shape
         write_preview(tmp / "model.png", lsq.model.T.reshape(h, w, -1))
     _print_estimates(result, truth["tank"])
     for line in warnings:
         print(f"warning: {line}")
-    print(f"wrote {args.out}/ (fit.json, truth.json, bundles, previews) in {time.time() - start:.0f} s")
+    print(f"wrote {args.out}/ (fit.json, chains.h5, truth.json, bundles, previews) in {time.time() - start:.0f} s")
     return EXIT_OK
 
 
@@ -299,6 +305,7 @@ def cmd_measure(args) -> int:
 
 def cmd_fit(args) -> int:
     import json
+    import shutil
 
     import numpy as np
 
@@ -336,7 +343,25 @@ def cmd_fit(args) -> int:
             q = lsq.q
             medium = Medium.hg(np.maximum(q[:, 0], 0), q[:, 1], np.tanh(q[:, 2]))
             ms = multiple_scattering_share(scene, medium, np.exp(q[:, 3]), seed=args.seed)
-    result, warnings = fit_summary(problem, lsq, ms_fraction=ms, concentration=concentration, seed=args.seed)
+    mcmc = None
+    chains = out.parent / f".{out.name}.chains.h5"  # kept beside --out until the run completes: resumable
+    if args.mcmc:
+        from fit.mcmc import McmcSettings, run_mcmc
+
+        if args.walkers < 8 or args.steps < 1:
+            raise UsageError(f"--walkers must be at least 8 and --steps at least 1 (got {args.walkers}, {args.steps})")
+        mcmc = run_mcmc(problem, lsq, McmcSettings(walkers=args.walkers, steps=args.steps, seed=args.seed,
+                                                   chains=chains))
+    result, warnings = fit_summary(problem, lsq, draws=None if mcmc is None else mcmc.draws,
+                                   method="laplace" if mcmc is None else "emcee", ms_fraction=ms,
+                                   concentration=concentration, seed=args.seed)
+    if mcmc is not None:
+        laplace, _ = fit_summary(problem, lsq, seed=args.seed)
+        result["laplace"] = laplace["estimates"]
+        for ch, diag in mcmc.diagnostics.items():
+            result["diagnostics"][ch]["mcmc"] = diag
+        warnings.extend(mcmc.warnings)
+        result["warnings"] = warnings
     result.update(software=f"dilumen {__version__}", measurement=str(args.measurement), reference=str(args.reference),
                   setup=str(args.setup), model_error=args.model_error)
     h, w = problem.shape
@@ -347,6 +372,8 @@ def cmd_fit(args) -> int:
                   {"dilumen:content": "fitted model of the measurement"})
         write_exr(tmp / "residual.exr", resid.T.reshape(h, w, -1), problem.channels,
                   {"dilumen:content": "(measurement - model) / sigma; NaN where masked"})
+        if mcmc is not None:
+            shutil.move(str(chains), str(tmp / "chains.h5"))
     _print_estimates(result)
     for line in warnings:
         print(f"warning: {line}", file=sys.stderr)
@@ -393,6 +420,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="relative model-error floor added to each pixel's standard deviation (default 0.01)")
     p.add_argument("--no-ms-check", dest="ms_check", action="store_false",
                    help="skip the Monte Carlo estimate of the multiple-scattering share")
+    p.add_argument("--mcmc", action="store_true", help="sample the posterior with emcee (chains in OUT/chains.h5; "
+                   "an interrupted run resumes)")
+    p.add_argument("--walkers", type=int, default=32, help="emcee walkers per channel (default 32)")
+    p.add_argument("--steps", type=int, default=2000, help="emcee steps (default 2000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the Monte Carlo check and the draws")
     p.set_defaults(func=cmd_fit)
 
