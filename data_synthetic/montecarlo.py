@@ -717,10 +717,9 @@ def render_mc(scene: Scene, medium: Medium, source_radiance=1.0, settings: MCSet
     settings = settings or MCSettings()
     nx, ny = scene.camera.resolution
     # Only pixels whose footprint can see the tank get paths.
-    from model.render import trace_points
+    from model.render import pixel_corners_valid, trace_points
 
-    ii, jj = np.meshgrid(np.arange(ny + 1), np.arange(nx + 1), indexing="ij")
-    corners = trace_points(scene, ii.ravel().astype(float), jj.ravel().astype(float))["valid"].reshape(ny + 1, nx + 1)
+    corners = pixel_corners_valid(scene)
     centres = trace_points(scene, (np.arange(ny)[:, None] + 0.5 + 0 * np.arange(nx)).ravel(),
                            (np.arange(nx)[None, :] + 0.5 + 0 * np.arange(ny)[:, None]).ravel())["valid"]
     seen = centres.reshape(ny, nx) | corners[:-1, :-1] | corners[1:, :-1] | corners[:-1, 1:] | corners[1:, 1:]

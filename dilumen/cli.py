@@ -132,12 +132,8 @@ def cmd_demo(args) -> int:
         lsq = fit_least_squares(problem)
         mcmc = run_mcmc(problem, lsq, McmcSettings(walkers=32, steps=1000, seed=args.seed, chains=tmp / "chains.h5"))
         ms = {ch: truth["render"]["glow"][ch]["multiple_scattering_fraction"] for ch in scene.channels}
-        result, warnings = fit_summary(problem, lsq, draws=mcmc.draws, method="emcee", ms_fraction=ms,
+        result, warnings = fit_summary(problem, lsq, mcmc=mcmc, ms_fraction=ms,
                                        concentration={"volume_ml": volume, "total_ml": total})
-        for ch, diag in mcmc.diagnostics.items():
-            result["diagnostics"][ch]["mcmc"] = diag
-        warnings = warnings + mcmc.warnings
-        result["warnings"] = warnings
         (tmp / "fit.json").write_text(json.dumps(result, indent=2) + "\n")
         h, w = problem.shape
         write_preview(tmp / "model.png", lsq.model.T.reshape(h, w, -1))
@@ -352,16 +348,11 @@ def cmd_fit(args) -> int:
             raise UsageError(f"--walkers must be at least 8 and --steps at least 1 (got {args.walkers}, {args.steps})")
         mcmc = run_mcmc(problem, lsq, McmcSettings(walkers=args.walkers, steps=args.steps, seed=args.seed,
                                                    chains=chains))
-    result, warnings = fit_summary(problem, lsq, draws=None if mcmc is None else mcmc.draws,
-                                   method="laplace" if mcmc is None else "emcee", ms_fraction=ms,
-                                   concentration=concentration, seed=args.seed)
+    result, warnings = fit_summary(problem, lsq, mcmc=mcmc, ms_fraction=ms, concentration=concentration,
+                                   seed=args.seed)
     if mcmc is not None:
         laplace, _ = fit_summary(problem, lsq, seed=args.seed)
         result["laplace"] = laplace["estimates"]
-        for ch, diag in mcmc.diagnostics.items():
-            result["diagnostics"][ch]["mcmc"] = diag
-        warnings.extend(mcmc.warnings)
-        result["warnings"] = warnings
     result.update(software=f"dilumen {__version__}", measurement=str(args.measurement), reference=str(args.reference),
                   setup=str(args.setup), model_error=args.model_error)
     h, w = problem.shape

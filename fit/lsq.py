@@ -16,8 +16,10 @@ differentiation, started close to the answer by a data-driven guess:
   linear in it), the best of the scan kept.
 
 The weights 1/variance depend on the model (the reference's variance scales with T², a
-relative model-error floor with the model), so the fit is repeated once with weights
-from the first solution (iteratively reweighted least squares).
+relative model-error floor with the model), so the fit is repeated with weights from
+the previous solution (iteratively reweighted least squares): a robust first pass with a
+5 % floor, then passes weighted by the stated variance plus any excess noise the
+residuals show (``estimate_excess_noise``).
 
 Uncertainty: the Laplace approximation N(q̂, (JᵀJ)⁻¹) of the weighted residual's
 Gauss–Newton Hessian in q = (σa, σs, atanh g, log L) — linear in the coefficients, so
@@ -40,7 +42,7 @@ import optimistix as optx
 
 from .problem import FitProblem, glow_shape, predict_channel, to_physical, to_theta
 
-__all__ = ["LsqResult", "initial_guess", "fit_least_squares", "weights", "laplace_draws", "summarize_q", "to_q",
+__all__ = ["LsqResult", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q", "to_q",
            "G_SCAN", "estimate_excess_noise", "stated_variance", "local_mean"]
 
 EXCESS_CHI2 = 1.5  # reduced χ² with the stated variances above which excess noise is estimated
@@ -99,15 +101,6 @@ def stated_variance(problem: FitProblem, model: np.ndarray, transmittance: np.nd
     while a variance that follows the signal (a merged stack's) is left as it is."""
     var_m = local_mean(problem.var_measurement, model, problem.mask, problem.shape)
     return var_m + transmittance**2 * problem.var_reference + (problem.model_error * model) ** 2
-
-
-def weights(problem: FitProblem, model: np.ndarray, transmittance: np.ndarray,
-            excess: np.ndarray | None = None) -> np.ndarray:
-    """1/σ per pixel: the stated variance plus, if given, an excess variance (C, P)."""
-    var = stated_variance(problem, model, transmittance)
-    if excess is not None:
-        var = var + excess
-    return np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
 
 
 def estimate_excess_noise(problem: FitProblem, residual: np.ndarray, variance: np.ndarray, model: np.ndarray,
@@ -222,6 +215,19 @@ def _predict(geom, theta, r, path):
     return jax.lax.map(lambda a: predict_channel(geom, a[0], a[1], path), (theta, r))
 
 
+def _model_at(problem: FitProblem, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The model image (C, P) at θ and the bulb light's transmittance exp(−σt ℓ) (C, P)."""
+    model = np.asarray(_predict(problem.geom, jnp.asarray(theta), jnp.asarray(problem.reference),
+                                jnp.asarray(problem.path)))
+    return model, np.exp(-to_physical(theta)["sigma_t"][:, None] * problem.path[None])
+
+
+def _reduced_chi2(problem: FitProblem, model: np.ndarray, variance: np.ndarray) -> np.ndarray:
+    """(C,) Σ (measurement − model)² / variance over the fitted pixels, per degree of freedom."""
+    chi2 = np.sum(np.where(problem.mask, (problem.measurement - model) ** 2 / variance, 0.0), axis=1)
+    return chi2 / np.maximum(problem.mask.sum(axis=1) - 4, 1)
+
+
 def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rtol: float = 1e-5,
                       atol: float = 1e-7, max_steps: int = 256, passes: int = 3,
                       excess_noise: bool = True) -> LsqResult:
@@ -238,24 +244,22 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     converged = steps = None
     excess = np.zeros_like(problem.measurement)
     for k in range(passes):
-        model = np.asarray(_predict(geom, jnp.asarray(theta), r, path))
-        t = np.exp(-to_physical(theta)["sigma_t"][:, None] * problem.path[None])
+        model, t = _model_at(problem, theta)
+        var = stated_variance(problem, model, t)
+        tol = (rtol, atol)
         if k > 0 and excess_noise:
             # Weights from the noise the residuals show, when they scatter more than stated.
-            var = stated_variance(problem, model, t)
-            resid = problem.measurement - model
-            chi2_stated = np.sum(np.where(problem.mask, resid**2 / var, 0.0), axis=1) / np.maximum(
-                problem.mask.sum(axis=1) - 4, 1)
-            excess = np.where((chi2_stated > EXCESS_CHI2)[:, None], estimate_excess_noise(problem, resid, var, model), 0.0)
-        w = weights(problem, model, t, excess)
-        tol = (rtol, atol)
+            chi2_stated = _reduced_chi2(problem, model, var)
+            excess = np.where((chi2_stated > EXCESS_CHI2)[:, None],
+                              estimate_excess_noise(problem, problem.measurement - model, var, model), 0.0)
+        var = var + excess
         if k == 0 and passes > 1:
             # A robust first pass: a 5 % relative floor and loose tolerances, so that noise
             # the stated variances miss cannot steer it far; the passes after it weigh the
             # pixels by what the residuals show.
-            var = stated_variance(problem, model, t) + excess + (0.05 * model) ** 2
-            w = np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
+            var = var + (0.05 * model) ** 2
             tol = (1e-4, 1e-6)
+        w = np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
         # Tolerances as arrays: one compiled solve for every pass.
         theta, converged, steps = _solve(geom, jnp.asarray(theta), m, jnp.asarray(w), r, path, ll, lls,
                                          jnp.asarray(tol[0]), jnp.asarray(tol[1]), max_steps)
@@ -272,11 +276,8 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     # Only the data's part is scaled: the prior on L is what it is.
     birge = np.maximum(chi2_red, 1.0)[:, None, None]
     cov = np.linalg.pinv(hess_data / birge + hess_prior)
-    model = np.asarray(_predict(geom, jnp.asarray(theta), r, path))
-    t = np.exp(-to_physical(theta)["sigma_t"][:, None] * problem.path[None])
-    var = stated_variance(problem, model, t)
-    chi2_stated = np.sum(np.where(problem.mask, (problem.measurement - model) ** 2 / var, 0.0), axis=1) / np.maximum(
-        n_pix - 4, 1)
+    model, t = _model_at(problem, theta)
+    chi2_stated = _reduced_chi2(problem, model, stated_variance(problem, model, t))
     return LsqResult(theta=theta, q=q, cov=cov, cov_unscaled=cov_u, chi2=chi2, n_pixels=n_pix, chi2_reduced=chi2_red,
                      converged=np.asarray(converged), steps=np.asarray(steps), model=model, weights=w,
                      theta0=theta0, excess_noise=excess, chi2_reduced_stated=chi2_stated)

@@ -173,8 +173,7 @@ def run_mcmc(problem: FitProblem, lsq: LsqResult, settings: McmcSettings | None 
         if remaining:
             sampler.run_mcmc(start, remaining, progress=settings.progress,
                              progress_kwargs={"desc": f"MCMC {ch}"} if settings.progress else None)
-        chain = sampler.get_chain()
-        n_steps = chain.shape[0]
+        n_steps = sampler.iteration
         tau = np.asarray(sampler.get_autocorr_time(tol=0), float)
         tau = np.where(np.isfinite(tau) & (tau > 0), tau, n_steps)
         burn = int(min(np.ceil(2 * tau.max()), n_steps // 2))

@@ -38,7 +38,7 @@ import numpy as np
 
 from model import InputError, Medium, Scene, prepare_render, render_components
 from model.bundle import Bundle
-from model.render import RenderGeometry, channel_glow
+from model.render import RenderGeometry, channel_glow, pixel_corners_valid
 
 __all__ = ["FitProblem", "build_problem", "to_physical", "to_theta", "glow_shape", "predict_channel",
            "BULB_FLUX_ACCURACY", "inside_tank"]
@@ -132,11 +132,7 @@ def inside_tank(scene: Scene) -> np.ndarray:
     Pixels on the tank's outline are left out of the fit: in a photograph the glass edge,
     the meniscus and the frame dominate them, and the model's sub-pixel outline is an
     approximation that a long exposure can resolve far below its error."""
-    from model.render import trace_points
-
-    w, h = scene.camera.resolution
-    ii, jj = np.meshgrid(np.arange(h + 1), np.arange(w + 1), indexing="ij")
-    ok = trace_points(scene, ii.ravel().astype(float), jj.ravel().astype(float))["valid"].reshape(h + 1, w + 1)
+    ok = pixel_corners_valid(scene)
     return (ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]).ravel()
 
 

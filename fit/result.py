@@ -28,12 +28,17 @@ def natural_estimates(estimates: dict, concentration: float) -> dict:
 
 
 def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, method: str = "laplace",
-                ms_fraction: dict | None = None, concentration: dict | None = None, seed: int = 0) -> tuple[dict, list]:
+                ms_fraction: dict | None = None, concentration: dict | None = None, seed: int = 0,
+                mcmc=None) -> tuple[dict, list]:
     """The fit.json dictionary and its warnings.
 
     ``draws``: per channel (N, 4) posterior samples of q = (σa, σs, atanh g, log L) from
-    MCMC; without them the Laplace approximation is sampled.
+    MCMC; without them the Laplace approximation is sampled. ``mcmc``: a fit.mcmc.McmcResult,
+    whose draws are then summarised (method "emcee") and whose diagnostics and warnings
+    join the fit's.
     """
+    if mcmc is not None:
+        draws, method = mcmc.draws, "emcee"
     estimates, diagnostics, warnings = {}, {}, []
     for c, ch in enumerate(problem.channels):
         if draws is not None:
@@ -80,6 +85,10 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
             warnings.append(f"{ch}: multiple scattering adds {100 * ms:.1f}% to the single-scattered glow at the "
                             f"fitted parameters (above {100 * MS_WARN:.0f}%): the single-scattering estimates are "
                             f"biased; dilute further or correct for it")
+    if mcmc is not None:
+        for ch, diag in mcmc.diagnostics.items():
+            diagnostics[ch]["mcmc"] = diag
+        warnings.extend(mcmc.warnings)
     out = {"units": "1/mm", "channels": list(problem.channels), "method": method,
            "concentration": concentration, "estimates": estimates, "diagnostics": diagnostics,
            "warnings": warnings}

@@ -77,6 +77,7 @@ __all__ = [
     "prepare_render",
     "prepare_points",
     "trace_points",
+    "pixel_corners_valid",
     "render",
     "render_components",
     "channel_glow",
@@ -277,6 +278,13 @@ def _trace_jit(scene: Scene, rows: Array, cols: Array) -> dict[str, Array]:
     t0, b, t_hit, hit = intersect_sphere(wr.origin, wr.direction, scene.source.position, scene.source.radius)
     return dict(origin=wr.origin, direction=wr.direction, factor=wr.radiance_factor, valid=wr.valid,
                 t_exit=t_exit, t0=t0, b=b, hit=hit, t_hit=t_hit)
+
+
+def pixel_corners_valid(scene: Scene) -> np.ndarray:
+    """(H + 1, W + 1) bool: whether the camera ray through each pixel corner enters the water."""
+    w, h = scene.camera.resolution
+    ii, jj = np.meshgrid(np.arange(h + 1), np.arange(w + 1), indexing="ij")
+    return trace_points(scene, ii.ravel().astype(float), jj.ravel().astype(float))["valid"].reshape(h + 1, w + 1)
 
 
 def trace_points(scene: Scene, rows: ArrayLike, cols: ArrayLike) -> dict[str, np.ndarray]:
