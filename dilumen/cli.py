@@ -103,6 +103,7 @@ def cmd_demo(args) -> int:
     from model.bundle import Bundle, write_bundle
     from model.imageio import atomic_directory, write_preview
     from model.materials import find_material
+    from reports.report import build_report
 
     start = time.time()
     scene = default_scene(resolution=(128, 128))
@@ -134,13 +135,15 @@ def cmd_demo(args) -> int:
         ms = {ch: truth["render"]["glow"][ch]["multiple_scattering_fraction"] for ch in scene.channels}
         result, warnings = fit_summary(problem, lsq, mcmc=mcmc, ms_fraction=ms,
                                        concentration={"volume_ml": volume, "total_ml": total})
-        (tmp / "fit.json").write_text(json.dumps(result, indent=2) + "\n")
+        write_fit_folder(tmp, problem, lsq, result, mcmc=mcmc, seed=args.seed)
         h, w = problem.shape
         write_preview(tmp / "model.png", lsq.model.T.reshape(h, w, -1))
+        (tmp / "report.html").write_text(build_report(tmp))
     _print_estimates(result, truth["tank"])
     for line in warnings:
         print(f"warning: {line}")
-    print(f"wrote {args.out}/ (fit.json, chains.h5, truth.json, bundles, previews) in {time.time() - start:.0f} s")
+    print(f"wrote {args.out}/ (report.html, fit.json, posterior, chains.h5, truth.json, bundles, previews) in "
+          f"{time.time() - start:.0f} s")
     return EXIT_OK
 
 
@@ -299,8 +302,35 @@ def cmd_measure(args) -> int:
     return EXIT_OK
 
 
-def cmd_fit(args) -> int:
+def write_fit_folder(folder: Path, problem, lsq, result: dict, mcmc=None, seed: int = 0) -> None:
+    """fit.json, posterior.npz (draws of sigma_a, sigma_s, g per channel), measured.exr,
+    model.exr and residual.exr (measurement - model over sigma) into ``folder``."""
     import json
+
+    import numpy as np
+
+    from fit.result import physical_draws, posterior_samples
+    from model.imageio import write_exr
+
+    h, w = problem.shape
+
+    def image(x):
+        return np.asarray(x).T.reshape(h, w, -1)
+
+    resid = np.where(problem.mask, (problem.measurement - lsq.model) * lsq.weights, np.nan)
+    draws = physical_draws(posterior_samples(problem, lsq, mcmc=mcmc, seed=seed))
+    (folder / "fit.json").write_text(json.dumps(result, indent=2) + "\n")
+    with open(folder / "posterior.npz", "wb") as fh:
+        np.savez(fh, **{ch: d[:: max(1, len(d) // 4000)].astype(np.float64) for ch, d in draws.items()})
+    content = {"measured.exr": (np.where(problem.mask, problem.measurement, np.nan),
+                                "the measurement as fitted; NaN where masked"),
+               "model.exr": (lsq.model, "fitted model of the measurement"),
+               "residual.exr": (resid, "(measurement - model) / sigma; NaN where masked")}
+    for name, (data, text) in content.items():
+        write_exr(folder / name, image(data), problem.channels, {"dilumen:content": text})
+
+
+def cmd_fit(args) -> int:
     import shutil
 
     import numpy as np
@@ -310,7 +340,7 @@ def cmd_fit(args) -> int:
     from fit.result import fit_summary
     from model import Medium, load_setup
     from model.bundle import read_bundle
-    from model.imageio import atomic_directory, write_exr
+    from model.imageio import atomic_directory
 
     scene = load_setup(args.setup)
     if args.model_error < 0:
@@ -355,14 +385,8 @@ def cmd_fit(args) -> int:
         result["laplace"] = laplace["estimates"]
     result.update(software=f"dilumen {__version__}", measurement=str(args.measurement), reference=str(args.reference),
                   setup=str(args.setup), model_error=args.model_error)
-    h, w = problem.shape
-    resid = np.where(problem.mask, (problem.measurement - lsq.model) * lsq.weights, np.nan)
     with atomic_directory(out) as tmp:
-        (tmp / "fit.json").write_text(json.dumps(result, indent=2) + "\n")
-        write_exr(tmp / "model.exr", lsq.model.T.reshape(h, w, -1), problem.channels,
-                  {"dilumen:content": "fitted model of the measurement"})
-        write_exr(tmp / "residual.exr", resid.T.reshape(h, w, -1), problem.channels,
-                  {"dilumen:content": "(measurement - model) / sigma; NaN where masked"})
+        write_fit_folder(tmp, problem, lsq, result, mcmc=mcmc, seed=args.seed)
         if mcmc is not None:
             shutil.move(str(chains), str(tmp / "chains.h5"))
     _print_estimates(result)
@@ -382,6 +406,151 @@ def _print_estimates(result: dict, truth: dict | None = None) -> None:
                 text += f" (true {truth[ch][key]:.4g})"
             parts.append(text)
         print(f"{ch}: " + ", ".join(parts))
+
+# --------------------------------------------------------------------------- reports
+
+
+def _write_text(path: str, text: str, option: str = "--out") -> None:
+    from model.imageio import atomic_path
+
+    if Path(path).exists() and Path(path).is_dir():
+        raise UsageError(f"{option}: {path!r} is a folder")
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def _parse_add(text: str) -> tuple[str, float]:
+    name, sep, amount = str(text).rpartition(":")
+    if not sep or not name.strip():
+        raise UsageError(f"--add: expected NAME_OR_FIT:ML, got {text!r}")
+    try:
+        ml = float(amount)
+    except ValueError:
+        raise UsageError(f"--add {text!r}: the amount {amount!r} is not a number of ml") from None
+    if not math.isfinite(ml) or ml <= 0:
+        raise UsageError(f"--add {text!r}: the amount must be a positive number of ml")
+    return name.strip(), ml
+
+
+def cmd_predict(args) -> int:
+    import json
+
+    import numpy as np
+
+    from model.estimates import load_estimate
+    from reports.predict import Component, format_prediction, predict, predicted_medium
+
+    if not args.add:
+        raise UsageError("predict: give at least one --add NAME_OR_FIT:ML")
+    if not (math.isfinite(args.total_ml) and args.total_ml > 0):
+        raise UsageError(f"--total-ml: must be a positive number, got {args.total_ml}")
+    if (args.render is None) != (args.image is None):
+        raise UsageError("--render SETUP and --image FILE.exr go together")
+    out = _output_path("--out", args.out, (".json",)) if args.out else None
+    image = _output_path("--image", args.image, (".exr",)) if args.image else None
+    comps = []
+    for i, text in enumerate(args.add):
+        name, ml = _parse_add(text)
+        comps.append(Component(load_estimate(name, seed=args.seed + i), ml))
+    pred = predict(comps, args.total_ml)
+    pred["software"] = f"dilumen {__version__}"
+    scene = None
+    if image is not None:
+        from model import load_setup
+
+        scene = load_setup(args.render)
+        if scene.n_channels != len(pred["channels"]):
+            raise UsageError(f"--render {args.render}: {scene.n_channels} channels, the prediction has "
+                             f"{len(pred['channels'])}")
+    print(format_prediction(pred))
+    if out is not None:
+        _write_text(str(out), json.dumps(pred, indent=2) + "\n")
+        print(f"wrote {out}")
+    if image is not None:
+        from model import prepare_render, render
+        from model.imageio import atomic_path, write_exr
+
+        naturals = [c.estimate.natural() for c in comps]
+        fractions = [c.volume_ml / args.total_ml for c in comps]
+        medium = predicted_medium(naturals, fractions)
+        img = np.asarray(render(prepare_render(scene), medium, np.ones(scene.n_channels)))
+        with atomic_path(image) as tmp:
+            write_exr(tmp, img, scene.channels, {"dilumen:content": f"predicted photograph: {pred['name']}"})
+        print(f"wrote {image}")
+    return EXIT_OK
+
+
+def cmd_table(args) -> int:
+    from model.estimates import load_estimate
+    from reports.table import format_table, table_rows
+
+    if not (math.isfinite(args.eta) and args.eta > 0):
+        raise UsageError(f"--eta: must be a positive number, got {args.eta}")
+    ests = [load_estimate(f, seed=args.seed + i) for i, f in enumerate(args.fits)]
+    text = format_table(table_rows(ests, natural=args.natural, eta=args.eta), args.format, eta=args.eta)
+    if args.out:
+        _write_text(args.out, text)
+        print(f"wrote {args.out}")
+    else:
+        sys.stdout.write(text)
+    return EXIT_OK
+
+
+def cmd_export(args) -> int:
+    from model.estimates import load_estimate
+    from reports.export import export_mitsuba, export_pbrt
+
+    est = load_estimate(args.fit, seed=args.seed)
+    if args.natural:
+        est = est.natural()
+    text = (export_mitsuba if args.format == "mitsuba" else export_pbrt)(est, units=args.units)
+    if args.out:
+        _write_text(args.out, text)
+        print(f"wrote {args.out}")
+    else:
+        sys.stdout.write(text)
+    return EXIT_OK
+
+
+
+def cmd_series(args) -> int:
+    import json
+
+    from fit.series import SeriesMember, fit_series, plot_series
+    from model.estimates import load_estimate
+    from model.imageio import atomic_directory
+
+    members = []
+    for i, f in enumerate(args.fits):
+        est = load_estimate(f, seed=args.seed + i)
+        if not est.source.endswith(".json") or "phase" in json.loads(Path(est.source).read_text()):
+            raise UsageError(f"{f}: not a fit (series takes fit folders or fit.json files)")
+        diag = json.loads(Path(est.source).read_text()).get("diagnostics") or {}
+        ms = {ch: d.get("multiple_scattering_fraction") for ch, d in diag.items() if isinstance(d, dict)}
+        members.append(SeriesMember(est, ms))
+    result = fit_series(members)
+    result["software"] = f"dilumen {__version__}"
+    with atomic_directory(args.out) as tmp:
+        (tmp / "series.json").write_text(json.dumps(result, indent=2) + "\n")
+        plot_series(result, tmp / "series.png")
+    for ch in result["channels"]:
+        nat, lin = result["natural"][ch], result["linearity"][ch]
+        print(f"{ch}: natural sigma_s {nat['sigma_s']['value']:.4g} ± {nat['sigma_s']['std']:.2g}, "
+              f"sigma_a {nat['sigma_a']['value']:.3g} ± {nat['sigma_a']['std']:.2g}, g {nat['g']['value']:.4f} ± "
+              f"{nat['g']['std']:.2g} from {lin['members_used']} of {len(result['members'])} fits")
+    for line in result["warnings"]:
+        print(f"warning: {line}", file=sys.stderr)
+    print(f"wrote {args.out}/series.json and series.png")
+    return EXIT_OK
+
+
+def cmd_report(args) -> int:
+    from reports.report import build_report
+
+    out = _output_path("--out", args.out, (".html", ".htm"))
+    _write_text(str(out), build_report(args.fit))
+    print(f"wrote {out}")
+    return EXIT_OK
 
 
 # --------------------------------------------------------------------------- parser
@@ -475,6 +644,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", nargs="?", help="show one material (case-insensitive)")
     p.add_argument("--json", action="store_true", help="JSON instead of a table")
     p.set_defaults(func=cmd_materials)
+
+    p = sub.add_parser("predict", help="dilution and mixture predictions with uncertainty")
+    p.add_argument("--add", action="append", metavar="NAME_OR_FIT:ML",
+                   help="a database material or a fit (folder or fit.json) and its amount in ml; repeat for a blend")
+    p.add_argument("--total-ml", type=float, default=23000.0, help="total liquid, ml (default 23000)")
+    p.add_argument("--out", help="write the prediction as JSON (DESIGN.md, Predictions)")
+    p.add_argument("--render", metavar="SETUP", help="render the predicted photograph of this setup (with --image)")
+    p.add_argument("--image", metavar="FILE.exr", help="where to write the predicted photograph")
+    p.add_argument("--seed", type=int, default=0, help="seed of the draws")
+    p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("table", help="material table (Table 1 of the paper) with BSSRDF quantities")
+    p.add_argument("fits", nargs="+", metavar="FIT", help="fit folders, fit.json or prediction files, or materials")
+    p.add_argument("--format", choices=("csv", "md", "latex", "json"), default="md")
+    p.add_argument("--natural", action="store_true", help="natural (undiluted) concentration")
+    p.add_argument("--eta", type=float, default=1.3, help="relative index for the dipole's Rd (default 1.3)")
+    p.add_argument("--out", help="output file (default: print)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_table)
+
+    p = sub.add_parser("export", help="renderer-ready medium: Mitsuba 3 or pbrt-v4")
+    p.add_argument("fit", metavar="FIT_OR_MATERIAL", help="fit folder or fit.json, prediction, or a material name")
+    p.add_argument("--format", choices=("mitsuba", "pbrt"), required=True)
+    p.add_argument("--natural", action="store_true", help="natural (undiluted) concentration")
+    p.add_argument("--units", choices=("mm", "m"), default="mm", help="scene length unit (default mm)")
+    p.add_argument("--out", help="output file (default: print)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("series", help="joint fit of a dilution series, linearity check")
+    p.add_argument("fits", nargs="+", metavar="FIT", help="fit folders or fit.json files (each with --volume-ml)")
+    p.add_argument("--out", required=True, help="output folder (series.json, series.png)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_series)
+
+    p = sub.add_parser("report", help="one HTML page with the images, residuals, profiles, posterior and warnings")
+    p.add_argument("fit", metavar="FIT", help="fit folder (as dilumen fit --out wrote it)")
+    p.add_argument("--out", required=True, help="FILE.html")
+    p.set_defaults(func=cmd_report)
     return parser
 
 

@@ -10,7 +10,7 @@ import numpy as np
 from .lsq import LsqResult, laplace_draws, summarize_q
 from .problem import FitProblem
 
-__all__ = ["fit_summary", "natural_estimates", "CHI2_WARN", "MS_WARN"]
+__all__ = ["fit_summary", "natural_estimates", "posterior_samples", "physical_draws", "CHI2_WARN", "MS_WARN"]
 
 CHI2_WARN = 2.0  # reduced χ² above which the model misses something the noise does not explain
 MS_WARN = 0.05  # multiple-scattering share of the glow above which single scattering is not enough
@@ -27,6 +27,19 @@ def natural_estimates(estimates: dict, concentration: float) -> dict:
     return out
 
 
+def posterior_samples(problem: FitProblem, lsq: LsqResult, mcmc=None, seed: int = 0) -> dict:
+    """Per channel (N, 4) draws of q = (σa, σs, atanh g, log L): the MCMC chains when there are
+    any, otherwise the Laplace approximation (Gaussian about the least-squares point)."""
+    if mcmc is not None:
+        return dict(mcmc.draws)
+    return {ch: laplace_draws(lsq.q[c], lsq.cov[c], seed=seed + c) for c, ch in enumerate(problem.channels)}
+
+
+def physical_draws(samples: dict) -> dict:
+    """(N, 3) draws of (σa, σs, g) per channel from draws of q."""
+    return {ch: np.stack([q[:, 0], q[:, 1], np.tanh(q[:, 2])], axis=-1) for ch, q in samples.items()}
+
+
 def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, method: str = "laplace",
                 ms_fraction: dict | None = None, concentration: dict | None = None, seed: int = 0,
                 mcmc=None) -> tuple[dict, list]:
@@ -39,7 +52,7 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
     """
     if mcmc is not None:
         draws, method = mcmc.draws, "emcee"
-    estimates, diagnostics, warnings = {}, {}, []
+    estimates, diagnostics, warnings, covariance = {}, {}, [], {}
     for c, ch in enumerate(problem.channels):
         if draws is not None:
             samples = draws[ch]
@@ -48,6 +61,8 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
             samples = laplace_draws(lsq.q[c], lsq.cov[c], seed=seed + c)
             est = summarize_q(samples, lsq.q[c])
         estimates[ch] = est
+        phys = physical_draws({ch: samples})[ch]
+        covariance[ch] = {"params": ["sigma_a", "sigma_s", "g"], "matrix": np.cov(phys, rowvar=False).tolist()}
         q = lsq.q[c]
         g = float(np.tanh(q[2]))
         at_bounds = []
@@ -90,8 +105,8 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
             diagnostics[ch]["mcmc"] = diag
         warnings.extend(mcmc.warnings)
     out = {"units": "1/mm", "channels": list(problem.channels), "method": method,
-           "concentration": concentration, "estimates": estimates, "diagnostics": diagnostics,
-           "warnings": warnings}
+           "concentration": concentration, "estimates": estimates, "covariance": covariance,
+           "diagnostics": diagnostics, "warnings": warnings}
     if concentration is not None:
         out["natural"] = natural_estimates(estimates, concentration["volume_ml"] / concentration["total_ml"])
     return out, warnings

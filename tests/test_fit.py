@@ -90,6 +90,55 @@ def test_fit_recovers_monte_carlo_truth(milk_mc, tmp_path, capsys):
         assert nat == pytest.approx(est["sigma_s"]["value"] * 23000 / 0.3, rel=1e-9)
         assert result["diagnostics"][ch]["converged"]
         assert est["sigma_s"]["ci90"][0] < est["sigma_s"]["value"] < est["sigma_s"]["ci90"][1]
+    # the folder later stages read: posterior draws agreeing with fit.json, the images
+    draws = np.load(out / "posterior.npz")
+    for ch in scene.channels:
+        d = draws[ch]
+        assert d.shape[1] == 3 and len(d) >= 1000
+        assert np.std(d[:, 1]) == pytest.approx(result["estimates"][ch]["sigma_s"]["std"], rel=0.1)
+    for name in ("measured.exr", "model.exr", "residual.exr"):
+        assert (out / name).is_file()
+    (tmp_path / "report").mkdir()
+    rc, err = run_cli(capsys, "report", str(out), "--out", str(tmp_path / "report" / "r.html"))
+    assert rc == 0, err
+    check_report((tmp_path / "report" / "r.html").read_text(), result, n_channels=len(scene.channels))
+
+
+def check_report(page: str, result: dict, n_channels: int) -> None:
+    """The page parses, every embedded image decodes as a PNG, every warning is shown."""
+    import base64
+    import io
+    from html.parser import HTMLParser
+
+    import matplotlib.image
+
+    class Collect(HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.images, self.text = [], []
+
+        def handle_starttag(self, tag, attrs):
+            if tag == "img":
+                self.images.append(dict(attrs))
+
+        def handle_data(self, data):
+            self.text.append(data)
+
+    parser = Collect()
+    parser.feed(page)
+    parser.close()
+    # measured/model, residuals, profiles, and one corner plot per channel
+    assert len(parser.images) == 3 + n_channels
+    for img in parser.images:
+        src = img["src"]
+        assert src.startswith("data:image/png;base64,") and img["alt"]
+        pixels = matplotlib.image.imread(io.BytesIO(base64.b64decode(src.split(",", 1)[1])), format="png")
+        assert pixels.ndim == 3 and min(pixels.shape[:2]) > 100 and np.ptp(pixels) > 0
+    text = " ".join(parser.text)
+    for w in result["warnings"]:
+        assert w in text
+    for ch in result["channels"]:
+        assert f"{result['estimates'][ch]['sigma_s']['value']:.5g}" in text
 
 
 def test_fit_bad_inputs_exit_2(milk_mc, tmp_path, capsys):
@@ -117,3 +166,48 @@ def test_fit_bad_inputs_exit_2(milk_mc, tmp_path, capsys):
         rc, err = run_cli(capsys, *argv, "--out", str(out), "--no-ms-check")
         assert rc == 2 and needle in err and len(err.splitlines()) == 1, (argv, rc, err)
         assert not out.exists()
+
+
+@pytest.mark.slow
+def test_fit_of_a_monte_carlo_blend_agrees_with_predict(tmp_path, capsys):
+    """Issue 6: espresso and lowfat milk stirred into the tank, rendered with all orders of
+    scattering (a two-lobe phase function, multiple scattering ≈ 1-2 % of the glow), fitted
+    with one HG lobe per channel; `dilumen predict` of the recipe lies inside the fit's 90 %
+    intervals of σs and g. σt is only loosely pinned at this dilution (3-4 % attenuation of
+    the bulb over 125 mm) and its Laplace interval under-covers (issue 5: channel B lies
+    3.7 std from the truth here, the fit's σa at 0): asserted within 4 std only."""
+    from data_synthetic.synth import SynthOptions, synthesize
+    from model.estimates import load_estimate
+    from reports.predict import Component, predict, predicted_medium
+
+    scene = make_scene(**{"camera.resolution": [96, 96]})
+    recipe = [("Espresso", 0.25), ("Lowfat Milk", 0.15)]
+    comps = [Component(load_estimate(name), ml) for name, ml in recipe]
+    medium = predicted_medium([c.estimate for c in comps], [ml / 23000 for _, ml in recipe])
+    assert medium.lobe_g.shape == (3, 2)
+    folder = tmp_path / "synth"
+    truth = synthesize(folder, scene, medium, 1e6, SynthOptions(spp=64, seed=4, stack="none", progress=False))
+    ms = [truth["render"]["glow"][ch]["multiple_scattering_fraction"] for ch in scene.channels]
+    assert max(ms) < 0.03, ms
+    out = tmp_path / "fit"
+    rc, err = run_cli(capsys, "fit", str(folder / "measurement"), "--reference", str(folder / "reference"),
+                      "--setup", str(folder / "setup.toml"), "--out", str(out), "--no-ms-check")
+    assert rc == 0, err
+    fit = json.loads((out / "fit.json").read_text())
+    pred_file = tmp_path / "pred.json"
+    rc, err = run_cli(capsys, "predict", *[a for name, ml in recipe for a in ("--add", f"{name}:{ml}")],
+                      "--total-ml", "23000", "--out", str(pred_file))
+    assert rc == 0, err
+    pred = json.loads(pred_file.read_text())
+    api = predict(comps, 23000.0)["estimates"]
+    for ch in scene.channels:
+        for key in ("sigma_a", "sigma_s", "g"):
+            assert pred["estimates"][ch][key]["value"] == pytest.approx(api[ch][key]["value"], rel=1e-12)
+    for ch in scene.channels:
+        est, want = fit["estimates"][ch], pred["estimates"][ch]
+        for key in ("sigma_s", "g"):
+            lo, hi = est[key]["ci90"]
+            assert lo <= want[key]["value"] <= hi, (ch, key, est[key], want[key]["value"])
+        assert abs(est["sigma_s"]["value"] / want["sigma_s"]["value"] - 1) < 0.03
+        assert abs(est["g"]["value"] - want["g"]["value"]) < 0.01
+        assert abs(est["sigma_t"]["value"] - want["sigma_t"]["value"]) < 4 * est["sigma_t"]["std"], (ch, est)
