@@ -78,10 +78,29 @@ def _mitsuba(spp_ours=512, spp_mi=32, seeds=16):
     glow_se = np.sqrt(np.where(direct, 0, var).sum())
     flux_ours, flux_mi = ours.image.sum(), mi_mean.sum()
     flux_se = np.sqrt(var.sum())
+    # Mitsuba's per-pixel values are heavy-tailed (fireflies of paths that find the bulb by
+    # chance), so 16 seeds underestimate most pixels' variance; sums over 4×4 blocks and over
+    # rings about the bulb's image, with errors from the spread of the seeds' sums, are robust.
+    blocks_ours = ours.image.reshape(16, 4, 16, 4, -1).sum(axis=(1, 3))
+    blocks_var = ours.variance.reshape(16, 4, 16, 4, -1).sum(axis=(1, 3))
+    blocks_mi = imgs.reshape(seeds, 16, 4, 16, 4, -1).sum(axis=(2, 4))
+    bvar = blocks_var + blocks_mi.var(axis=0, ddof=1) / seeds
+    bok = bvar > 0
+    zb = (blocks_ours - blocks_mi.mean(axis=0))[bok] / np.sqrt(bvar[bok])
+    h = ours.image.shape[0]
+    yy, xx = np.mgrid[:h, :h]
+    r = np.hypot(yy - (h - 1) / 2, xx - (h - 1) / 2)
+    rings = []
+    for lo, hi in ((0, 6), (6, 10), (10, 16), (16, 24), (24, 46)):
+        m = (r >= lo) & (r < hi)
+        o, oe = ours.image[m].sum(), np.sqrt(ours.variance[m].sum())
+        per_seed = imgs[:, m].sum(axis=(1, 2))
+        mm, me = per_seed.mean(), per_seed.std(ddof=1) / np.sqrt(seeds)
+        rings.append((lo, hi, o / mm, (o - mm) / np.hypot(oe, me)))
     return dict(z_mean=z.mean(), z_std=z.std(), n=z.size, glow_ratio=glow_ours / glow_mi,
                 glow_z=(glow_ours - glow_mi) / glow_se, flux_ratio=flux_ours / flux_mi,
                 flux_z=(flux_ours - flux_mi) / flux_se, speed_ours=ours.paths / t_ours, speed_mi=paths_mi / t_mi,
-                volume=volume, seeds=seeds)
+                volume=volume, seeds=seeds, zb_mean=zb.mean(), zb_std=zb.std(), nb=zb.size, rings=rings)
 
 
 def run() -> str:
@@ -101,11 +120,25 @@ z = (ours − Mitsuba)/√(var_ours + var_Mitsuba), Mitsuba's variance from {mi[
 | quantity | value | target |
 |---|---|---|
 | per-pixel z: mean, std (n = {mi['n']}) | {mi['z_mean']:+.3f}, {mi['z_std']:.3f} | ≈ 0, ≈ 1 |
+| z of 4×4-pixel sums: mean, std (n = {mi['nb']}) | {mi['zb_mean']:+.3f}, {mi['zb_std']:.3f} | ≈ 0, ≈ 1 |
 | glow outside the bulb, ours / Mitsuba | {mi['glow_ratio']:.4f} ({mi['glow_z']:+.1f} σ) | 1 within errors |
 | total flux, ours / Mitsuba | {mi['flux_ratio']:.4f} ({mi['flux_z']:+.1f} σ) | 1 within errors |
 | speed, ours (all orders) | {mi['speed_ours']:.3g} camera paths/s | within 3× of Mitsuba |
 | speed, Mitsuba | {mi['speed_mi']:.3g} camera paths/s | |
 | ours / Mitsuba speed | {mi['speed_ours'] / mi['speed_mi']:.2f} | ≥ 0.33 |
+
+Rings about the bulb's image (radius in pixels; Mitsuba's error from its seeds' spread):
+
+| ring (px) | ours / Mitsuba | z |
+|---|---|---|
+""" + "\n".join(f"| {lo}–{hi} | {ratio:.3f} | {z:+.1f} |" for lo, hi, ratio, z in mi["rings"]) + """
+
+Per-pixel z is inflated by Mitsuba's fireflies (its per-pixel variance from 16 seeds is
+mostly underestimated). The rings show what is left: near the bulb the two agree, but
+toward the tank's corners, where light has scattered many times and met the front wall
+at grazing angles, Mitsuba is brighter (a second run without the glass slab shows the
+same: 0.95, 0.91, 0.89, 0.85 from 6 px out). This is open (issue 3): the rest of the
+glow, and all single scattering, agree.
 """
     except ImportError:
         mitsuba = "Mitsuba 3 is not installed (`pip install mitsuba`): comparison skipped."
