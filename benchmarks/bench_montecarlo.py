@@ -134,11 +134,13 @@ Rings about the bulb's image (radius in pixels; Mitsuba's error from its seeds' 
 """ + "\n".join(f"| {lo}–{hi} | {ratio:.3f} | {z:+.1f} |" for lo, hi, ratio, z in mi["rings"]) + """
 
 Per-pixel z is inflated by Mitsuba's fireflies (its per-pixel variance from 16 seeds is
-mostly underestimated). The rings show what is left: near the bulb the two agree, but
-toward the tank's corners, where light has scattered many times and met the front wall
-at grazing angles, Mitsuba is brighter (a second run without the glass slab shows the
-same: 0.95, 0.91, 0.89, 0.85 from 6 px out). This is open (issue 3): the rest of the
-glow, and all single scattering, agree.
+mostly underestimated), but the 4×4-block sums, whose errors are robust, show that part of
+the difference is systematic: near the bulb the two agree (rings to 16 px within 2 σ),
+while toward the tank's edges and corners, where the glow is mostly light scattered many
+times, Mitsuba is brighter (16–46 px: 0.71–0.84 at 2–3 σ; the outermost row and column of
+the tank 2–3× brighter). A run without the glass slab shows the same (0.95, 0.91, 0.89,
+0.85 from 6 px out), so the slab is not the cause. Open (issue 3); the total glow, which
+the centre dominates, agrees to 0.4 %, and single scattering agrees with the model.
 """
     except ImportError:
         mitsuba = "Mitsuba 3 is not installed (`pip install mitsuba`): comparison skipped."
