@@ -419,6 +419,15 @@ def _write_text(path: str, text: str, option: str = "--out") -> None:
         tmp.write_text(text)
 
 
+def _emit(text: str, out: str | None) -> None:
+    """Write ``text`` to ``out`` (atomically) or, without it, print it."""
+    if out:
+        _write_text(out, text)
+        print(f"wrote {out}")
+    else:
+        sys.stdout.write(text)
+
+
 def _parse_add(text: str) -> tuple[str, float]:
     name, sep, amount = str(text).rpartition(":")
     if not sep or not name.strip():
@@ -470,9 +479,7 @@ def cmd_predict(args) -> int:
         from model import prepare_render, render
         from model.imageio import atomic_path, write_exr
 
-        naturals = [c.estimate.natural() for c in comps]
-        fractions = [c.volume_ml / args.total_ml for c in comps]
-        medium = predicted_medium(naturals, fractions)
+        medium = predicted_medium(comps, args.total_ml)
         img = np.asarray(render(prepare_render(scene), medium, np.ones(scene.n_channels)))
         with atomic_path(image) as tmp:
             write_exr(tmp, img, scene.channels, {"dilumen:content": f"predicted photograph: {pred['name']}"})
@@ -488,11 +495,7 @@ def cmd_table(args) -> int:
         raise UsageError(f"--eta: must be a positive number, got {args.eta}")
     ests = [load_estimate(f, seed=args.seed + i) for i, f in enumerate(args.fits)]
     text = format_table(table_rows(ests, natural=args.natural, eta=args.eta), args.format, eta=args.eta)
-    if args.out:
-        _write_text(args.out, text)
-        print(f"wrote {args.out}")
-    else:
-        sys.stdout.write(text)
+    _emit(text, args.out)
     return EXIT_OK
 
 
@@ -504,11 +507,7 @@ def cmd_export(args) -> int:
     if args.natural:
         est = est.natural()
     text = (export_mitsuba if args.format == "mitsuba" else export_pbrt)(est, units=args.units)
-    if args.out:
-        _write_text(args.out, text)
-        print(f"wrote {args.out}")
-    else:
-        sys.stdout.write(text)
+    _emit(text, args.out)
     return EXIT_OK
 
 
@@ -523,9 +522,10 @@ def cmd_series(args) -> int:
     members = []
     for i, f in enumerate(args.fits):
         est = load_estimate(f, seed=args.seed + i)
-        if not est.source.endswith(".json") or "phase" in json.loads(Path(est.source).read_text()):
+        data = json.loads(Path(est.source).read_text()) if est.source.endswith(".json") else {}
+        if "estimates" not in data or "phase" in data:
             raise UsageError(f"{f}: not a fit (series takes fit folders or fit.json files)")
-        diag = json.loads(Path(est.source).read_text()).get("diagnostics") or {}
+        diag = data.get("diagnostics") or {}
         ms = {ch: d.get("multiple_scattering_fraction") for ch, d in diag.items() if isinstance(d, dict)}
         members.append(SeriesMember(est, ms))
     result = fit_series(members)

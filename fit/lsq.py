@@ -40,6 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from model.estimates import summarize_draws
+
 from .problem import FitProblem, glow_shape, predict_channel, to_physical, to_theta
 
 __all__ = ["LsqResult", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q", "to_q",
@@ -299,16 +301,12 @@ def laplace_draws(q: np.ndarray, cov: np.ndarray, n: int = 20000, seed: int = 0)
 
 
 def summarize_q(draws: np.ndarray, point: np.ndarray | None = None) -> dict:
-    """value/std/ci90 of σa, σs, σt, g from draws of q = (σa, σs, atanh g, log L)."""
-    phys = {"sigma_a": draws[:, 0], "sigma_s": draws[:, 1], "sigma_t": draws[:, 0] + draws[:, 1],
-            "g": np.tanh(draws[:, 2])}
-    at = None
+    """value/std/ci90 of σa, σs, σt, g from draws of q = (σa, σs, atanh g, log L); the value is
+    the draws' median, or ``point`` (with σa clipped at 0) when given."""
+    out = summarize_draws(np.stack([draws[:, 0], draws[:, 1], np.tanh(draws[:, 2])], axis=-1))
     if point is not None:
         sa = max(float(point[0]), 0.0)
         at = {"sigma_a": sa, "sigma_s": float(point[1]), "sigma_t": sa + float(point[1]), "g": float(np.tanh(point[2]))}
-    out = {}
-    for key, x in phys.items():
-        value = at[key] if at is not None else float(np.median(x))
-        lo, hi = np.percentile(x, [5, 95])
-        out[key] = {"value": value, "std": float(np.std(x)), "ci90": [float(lo), float(hi)]}
+        for key, value in at.items():
+            out[key]["value"] = value
     return out

@@ -52,17 +52,15 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
     """
     if mcmc is not None:
         draws, method = mcmc.draws, "emcee"
+    laplace = draws is None
+    samples = posterior_samples(problem, lsq, seed=seed) if laplace else draws
+    phys = physical_draws(samples)
     estimates, diagnostics, warnings, covariance = {}, {}, [], {}
     for c, ch in enumerate(problem.channels):
-        if draws is not None:
-            samples = draws[ch]
-            est = summarize_q(samples)
-        else:
-            samples = laplace_draws(lsq.q[c], lsq.cov[c], seed=seed + c)
-            est = summarize_q(samples, lsq.q[c])
+        # the Laplace summary is centred on the least-squares point, an MCMC one on the median
+        est = summarize_q(samples[ch], lsq.q[c] if laplace else None)
         estimates[ch] = est
-        phys = physical_draws({ch: samples})[ch]
-        covariance[ch] = {"params": ["sigma_a", "sigma_s", "g"], "matrix": np.cov(phys, rowvar=False).tolist()}
+        covariance[ch] = {"params": ["sigma_a", "sigma_s", "g"], "matrix": np.cov(phys[ch], rowvar=False).tolist()}
         q = lsq.q[c]
         g = float(np.tanh(q[2]))
         at_bounds = []

@@ -61,8 +61,10 @@ def _gls(ys, covs, cs):
         rhs += a.T @ w @ y
     cov_t = np.linalg.inv(info)
     theta = cov_t @ rhs
-    chi2 = sum(float((y - np.diag([c, c, 1.0]) @ theta) @ np.linalg.solve(cov, y - np.diag([c, c, 1.0]) @ theta))
-               for y, cov, c in zip(ys, covs, cs))
+    chi2 = 0.0
+    for y, cov, c in zip(ys, covs, cs):
+        r = y - np.diag([c, c, 1.0]) @ theta
+        chi2 += float(r @ np.linalg.solve(cov, r))
     return theta, cov_t, chi2
 
 

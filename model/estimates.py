@@ -21,10 +21,16 @@ import numpy as np
 from .errors import InputError
 from .materials import PUBLISHED_TOTAL_ML, find_material
 
-__all__ = ["MediumEstimate", "load_estimate", "summarize_draws", "N_DRAWS"]
+__all__ = ["MediumEstimate", "load_estimate", "summarize_draws", "draw_std", "N_DRAWS"]
 
 N_DRAWS = 4000
 PARAMS = ("sigma_a", "sigma_s", "g")
+
+
+def draw_std(x: np.ndarray, center: float) -> float:
+    """Standard deviation of draws; exactly 0 for equal draws (published values), not rounding."""
+    std = float(np.std(x)) if np.size(x) > 1 else 0.0
+    return 0.0 if std <= 1e-12 * abs(center) else std
 
 
 def summarize_draws(draws: np.ndarray) -> dict:
@@ -33,10 +39,8 @@ def summarize_draws(draws: np.ndarray) -> dict:
     out = {}
     for key, x in phys.items():
         lo, hi = np.percentile(x, [5, 95])
-        std = float(np.std(x))
-        if std <= 1e-12 * abs(float(np.median(x))):  # equal draws (published values): exactly 0, not rounding
-            std = 0.0
-        out[key] = {"value": float(np.median(x)), "std": std, "ci90": [float(lo), float(hi)]}
+        value = float(np.median(x))
+        out[key] = {"value": value, "std": draw_std(x, value), "ci90": [float(lo), float(hi)]}
     return out
 
 

@@ -35,9 +35,8 @@ def _natural(comp: Component) -> MediumEstimate:
         raise InputError(f"--add {comp.estimate.name}: {exc}") from None
 
 
-def predict(components: list[Component], total_ml: float) -> dict:
-    """The prediction dictionary of DESIGN.md ("Predictions"): units, channels, estimates with
-    std and 90 % intervals, the exact phase function as HG lobes per channel, the recipe."""
+def _recipe(components: list[Component], total_ml: float) -> tuple[list[MediumEstimate], list[float]]:
+    """The components at natural concentration and their volume fractions, checked."""
     if not components:
         raise InputError("--add: give at least one material")
     fractions = [concentration(float(c.volume_ml), float(total_ml)) for c in components]
@@ -45,17 +44,24 @@ def predict(components: list[Component], total_ml: float) -> dict:
         raise InputError(f"--add: the amounts ({sum(c.volume_ml for c in components):g} ml) exceed --total-ml "
                          f"{total_ml:g}")
     naturals = [_natural(c) for c in components]
-    channels = naturals[0].channels
     for n in naturals[1:]:
-        if n.channels != channels:
-            raise InputError(f"--add {n.name}: channels {list(n.channels)} differ from {list(channels)}")
+        if n.channels != naturals[0].channels:
+            raise InputError(f"--add {n.name}: channels {list(n.channels)} differ from {list(naturals[0].channels)}")
+    return naturals, fractions
+
+
+def predict(components: list[Component], total_ml: float) -> dict:
+    """The prediction dictionary of DESIGN.md ("Predictions"): units, channels, estimates with
+    std and 90 % intervals, the exact phase function as HG lobes per channel, the recipe."""
+    naturals, fractions = _recipe(components, total_ml)
+    channels = naturals[0].channels
     # Joint draws: the mixture rule applied draw by draw.
     sigma_a = sum(f * n.draws[..., 0] for f, n in zip(fractions, naturals))
     sigma_s = sum(f * n.draws[..., 1] for f, n in zip(fractions, naturals))
     mean_cos = sum(f * n.draws[..., 1] * n.draws[..., 2] for f, n in zip(fractions, naturals))
     g = np.where(sigma_s > 0, mean_cos / np.where(sigma_s > 0, sigma_s, 1.0), 0.0)
     draws = np.stack([sigma_a, sigma_s, g], axis=-1)  # (C, N, 3)
-    medium = predicted_medium(naturals, fractions)
+    medium = _blend(naturals, fractions)
     lobe_w, lobe_g = np.asarray(medium.lobe_weights), np.asarray(medium.lobe_g)
     lobe_names = [n.name for n in naturals for _ in range(n.lobes()[0].shape[1])]
     estimates, phase = {}, {}
@@ -82,8 +88,12 @@ def predict(components: list[Component], total_ml: float) -> dict:
     }
 
 
-def predicted_medium(naturals: list[MediumEstimate], fractions: list[float]) -> Medium:
+def predicted_medium(components: list[Component], total_ml: float) -> Medium:
     """The point estimate of the blend as a Medium with every component's lobes."""
+    return _blend(*_recipe(components, total_ml))
+
+
+def _blend(naturals: list[MediumEstimate], fractions: list[float]) -> Medium:
     parts = []
     for n in naturals:
         w, g = n.lobes()

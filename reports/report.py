@@ -108,7 +108,6 @@ def _profiles(measured, model, channels):
 
 def _corner(draws: dict, channels):
     import corner
-    import matplotlib.pyplot as plt
 
     out = []
     for ch in channels:
@@ -121,7 +120,6 @@ def _corner(draws: dict, channels):
                             show_titles=True, title_fmt=".3g", title_kwargs={"fontsize": 8})
         fig.suptitle(f"posterior, channel {ch}", y=1.02)
         out.append((ch, _png(fig)))
-        plt.close("all")
     return out
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from model.errors import InputError
-from model.estimates import MediumEstimate
+from model.estimates import MediumEstimate, draw_std
 
 from .quantities import QUANTITIES, bssrdf_quantities
 
@@ -50,9 +50,7 @@ def table_rows(estimates: list[MediumEstimate], natural: bool = False, eta: floa
                 x = np.asarray(q[key], float)
                 finite = x[np.isfinite(x)]
                 row[key] = float(np.median(finite)) if finite.size else math.inf
-                std = float(np.std(finite)) if finite.size > 1 else 0.0
-                # equal draws (published values without uncertainty): exactly 0, not rounding
-                row[f"{key}_std"] = 0.0 if std <= 1e-12 * abs(row[key]) else std
+                row[f"{key}_std"] = draw_std(finite, row[key])
             rows.append(row)
     return rows
 

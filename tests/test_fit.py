@@ -183,7 +183,7 @@ def test_fit_of_a_monte_carlo_blend_agrees_with_predict(tmp_path, capsys):
     scene = make_scene(**{"camera.resolution": [96, 96]})
     recipe = [("Espresso", 0.25), ("Lowfat Milk", 0.15)]
     comps = [Component(load_estimate(name), ml) for name, ml in recipe]
-    medium = predicted_medium([c.estimate for c in comps], [ml / 23000 for _, ml in recipe])
+    medium = predicted_medium(comps, 23000.0)
     assert medium.lobe_g.shape == (3, 2)
     folder = tmp_path / "synth"
     truth = synthesize(folder, scene, medium, 1e6, SynthOptions(spp=64, seed=4, stack="none", progress=False))
