@@ -120,9 +120,10 @@ def run() -> str:
         lines.append(f"| {stack_name} | {name} | {100 * common_err:.2f} % | {100 * own_err:.2f} % | {elapsed:.2f} |")
     lines += ["", f"16-bit TIFF in absolute units (no scale fitted): median error {100 * abs_err:.3f} %, "
               f"(merged − truth)/σ standard deviation {z.std():.3f} over {z.size} valid samples."]
-    lines += ["", "Most of dilumen's time is the alignment test (`--align auto` registers every pair of "
-              "frames up to three apart, then keeps the shifts only if they make the frames agree better); "
-              "`--align off` shows the merge alone."]
+    lines += ["", "The rest of dilumen's time is the alignment test, which OpenCV's merges do not make: "
+              "`--align auto` registers neighbouring frames, and only if they seem to move every pair up to "
+              "three apart, keeping the shifts only if they make the frames agree better; `--align off` is the "
+              "merge alone, the like-for-like comparison with OpenCV."]
     return "\n".join(lines)
 
 

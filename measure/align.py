@@ -85,7 +85,9 @@ def register(a, b, mask_a, mask_b, iterations: int = 20, weight_a=None, weight_b
             break
         step[:2] = np.clip(step[:2], -1.0, 1.0)
         d = d + step[:2]
-        if np.max(np.abs(d)) > max_shift:
+        # The cross-correlation's whole-pixel peak is within a pixel of the optimum: a
+        # refinement that wanders farther has no signal to lock onto (a failure, found early).
+        if np.max(np.abs(d)) > max_shift or np.max(np.abs(d - shift0)) > 1.5:
             return (0.0, 0.0), None
         if np.max(np.abs(step[:2])) < 1e-3:
             break
@@ -142,14 +144,18 @@ def _floor(signal: np.ndarray) -> float:
     return float(max(mad, 1e-6 * max(np.max(np.abs(flat)), 1e-300)))
 
 
-def estimate_shifts(signals, exposures, usable, saturation=np.inf) -> tuple[list[tuple[float, float]], int, dict]:
+def estimate_shifts(signals, exposures, usable, saturation=np.inf, span: int = PAIR_SPAN, registrations=None
+                    ) -> tuple[list[tuple[float, float]], int, dict]:
     """Shift (dy, dx) registering every frame with the reference frame, the reference's
     index, and the network's diagnostics (rms residual in px, rejected measurements).
 
-    ``usable`` marks unclipped samples. Every pair of frames up to ``PAIR_SPAN`` apart is
+    ``usable`` marks unclipped samples. Every pair of frames up to ``span`` apart is
     registered (see the module's docstring) and the frames' positions are the weighted
     least-squares solution of all those relative shifts, with outliers set aside.
+    ``registrations``: a dict of pair registrations {(k, l): (d, cov)} already made for
+    these frames (it is filled in, so a later call with a wider span reuses them).
     """
+    registrations = {} if registrations is None else registrations
     lum = [np.sum(s, axis=-1) for s in signals]
     masks_all = [u.all(axis=-1) for u in usable]
     # Reference: the frame with the most pixels well above its noise floor and unclipped.
@@ -172,16 +178,18 @@ def estimate_shifts(signals, exposures, usable, saturation=np.inf) -> tuple[list
     n = len(lum)
     rows, rhs, weights = [], [], []
     for k in range(n - 1):
-        for l in range(k + 1, min(n, k + 1 + PAIR_SPAN)):
-            x0 = max(floors[k] / t[k], floors[l] / t[l])
-            cap = 0.97 * sat / max(t[k], t[l]) if np.isfinite(sat) else np.inf
-            a, wa = view(l, x0, cap)
-            b, wb = view(k, x0, cap)
-            # The same smoothing on both does not move the optimum; it tames the noisy edges
-            # of the capped plateau for the interpolation.
-            a, b = gaussian_filter(a, SMOOTH), gaussian_filter(b, SMOOTH)
-            everywhere = np.ones(a.shape, bool)
-            d, cov = register(a, b, everywhere, everywhere, weight_a=wa, weight_b=wb)
+        for l in range(k + 1, min(n, k + 1 + span)):
+            if (k, l) not in registrations:
+                x0 = max(floors[k] / t[k], floors[l] / t[l])
+                cap = 0.97 * sat / max(t[k], t[l]) if np.isfinite(sat) else np.inf
+                a, wa = view(l, x0, cap)
+                b, wb = view(k, x0, cap)
+                # The same smoothing on both does not move the optimum; it tames the noisy
+                # edges of the capped plateau for the interpolation.
+                a, b = gaussian_filter(a, SMOOTH), gaussian_filter(b, SMOOTH)
+                everywhere = np.ones(a.shape, bool)
+                registrations[(k, l)] = register(a, b, everywhere, everywhere, weight_a=wa, weight_b=wb)
+            d, cov = registrations[(k, l)]
             if cov is None or not np.all(np.isfinite(cov)) or np.linalg.det(cov) <= 0:
                 continue
             inv = np.linalg.inv(cov)

@@ -82,14 +82,14 @@ def predicted_rate(signals, exposures, usable, noise: "NoiseModel | None" = None
     s = np.stack(signals)
     t = np.asarray(exposures, float)[:, None, None, None]
     ok = np.stack(usable)
-    tsum = np.maximum(np.sum(np.where(ok, t, 0.0), axis=0), 1e-300)
+    tsum = np.maximum(np.sum(np.where(ok, t, 0.0), axis=0), 1e-30)
     x = np.sum(np.where(ok, s, 0.0), axis=0) / tsum
     med = np.stack([median_filter(x[..., ch], size=5, mode="nearest") for ch in range(x.shape[-1])], -1)
     if noise is None:
         return med
     q = np.zeros_like(s) if quant is None else np.stack(quant)
     var_x = np.sum(np.where(ok, noise.variance(np.maximum(x, med)[None] * t, q), 0.0), axis=0) / tsum ** 2
-    feature = np.abs(x - med) > feature_sigma * np.sqrt(var_x)
+    feature = np.abs(x - med) > feature_sigma * np.sqrt(np.maximum(var_x, 0.0))
     return np.where(feature, x, med)
 
 
@@ -173,28 +173,49 @@ def merge_exposures(signals, exposures, clipped, quant, noise: NoiseModel, dark_
     saturation : signal at which clipping starts; samples predicted above 96 % of it are
         skipped too (noise would otherwise truncate them at the clip)
     """
-    s = np.stack(signals)  # (P, H, W, C)
-    t = np.asarray(exposures, float)[:, None, None, None]
+    # float32 throughout (noise is ≥ 1e-4 of the signal, float32 rounds at 6e-8); the sums
+    # and the variance are returned in float64.
+    f32 = np.float32
+    s = np.stack(signals).astype(f32, copy=False)  # (P, H, W, C)
+    t = np.asarray(exposures, f32)[:, None, None, None]
     clip = np.stack(clipped)
     ok = ~clip if unusable is None else ~clip & ~np.stack(unusable)
-    q = np.stack(quant)
-    b = noise.beta[None, None, None, :]
-    # Start from the ratio of sums over unclipped samples (the Poisson MLE).
-    x = np.sum(np.where(ok, s, 0.0), axis=0) / np.maximum(np.sum(np.where(ok, t, 0.0), axis=0), 1e-300)
+    q = np.stack(quant).astype(f32, copy=False)
+    b = noise.beta.astype(f32)[None, None, None, :]
     floor = np.sqrt(b + q)
     smooth = rate if rate is not None else predicted_rate(signals, exposures, list(ok), noise, quant)
-    mu = np.maximum(smooth[None] * t, 0.0)
-    use = ok & (mu > dark_sigma * floor) & (mu < 0.96 * np.asarray(saturation, float))
+    mu = np.maximum(smooth.astype(f32)[None] * t, 0.0)
+    use = ok & (mu > dark_sigma * floor) & (mu < 0.96 * np.asarray(saturation, f32))
+    del floor
+    # Start from the ratio of sums over unclipped samples (the Poisson MLE), which is also
+    # the best guess where no sample is usable.
+    rate_i = s / t  # each frame's radiance estimate
+    okf = ok.astype(f32)
+    x = np.einsum("phwc,phwc->hwc", okf, s) / np.maximum(np.einsum("phwc,p->hwc", okf, t.ravel()), 1e-30)
+    del okf
+    # Var(s_i) = α μ_i + β + q_i (+ κ² μ_i²) at μ_i = x t_i; weights t_i² / Var(s_i).
+    alpha_t = (noise.alpha.astype(f32) * t)  # (P, 1, 1, C)
+    kappa_t2 = None if noise.kappa is None else (noise.kappa.astype(f32) * t) ** 2
+    base = b + q
+    tt = np.where(use, t * t, f32(0.0))
+    w = np.empty_like(s)
     for _ in range(iterations):
-        var_s = noise.variance(x[None] * t, q)
-        w = np.where(use, t * t / var_s, 0.0)
-        wsum = w.sum(axis=0)
-        x_new = np.sum(w * s / t, axis=0) / np.maximum(wsum, 1e-300)
-        x = np.where(wsum > 0, x_new, x)
-    clipped_all = clip[0] | (mu[0] >= 0.96 * np.asarray(saturation, float))  # even in the shortest frame
+        xp = np.maximum(x, 0.0)[None]
+        np.multiply(alpha_t, xp, out=w)
+        w += base
+        if kappa_t2 is not None:
+            w += kappa_t2 * xp * xp
+        np.maximum(w, 1e-30, out=w)  # unused samples (tt = 0) may have no variance
+        np.divide(tt, w, out=w)
+        wsum = w.sum(axis=0, dtype=np.float64)
+        x_new = np.einsum("phwc,phwc->hwc", w, rate_i, dtype=np.float64) / np.maximum(wsum, 1e-300)
+        x = np.where(wsum > 0, x_new, x).astype(f32)
+    x = x.astype(np.float64)
+    s0, t0 = s[0].astype(np.float64), float(t[0].ravel()[0])
+    clipped_all = clip[0] | (mu[0] >= 0.96 * np.asarray(saturation, f32))  # even in the shortest frame
     dark = (~clipped_all) & (wsum <= 0)
     variance = np.where(wsum > 0, 1.0 / np.maximum(wsum, 1e-300), np.inf)
     # Invalid pixels: a lower bound for the clipped (the shortest frame), the best guess for the dark.
-    shortest = s[0] / t[0]
+    shortest = s0 / t0
     radiance = np.where(clipped_all, shortest, x)
     return MergeResult(radiance=radiance, variance=variance, clipped=clipped_all, dark=dark, samples=use.sum(axis=0))

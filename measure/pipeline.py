@@ -105,7 +105,13 @@ def measure_stack(path, response: str | None = None, black_level=None, white_lev
     if align == "off":
         shifts, ref, fit = [(0.0, 0.0)] * len(frames), 0, {}
     else:
-        shifts, ref, fit = estimate_shifts(signals, exposures, usable, saturation)
+        # auto: first the chain of neighbouring frames (a third of the registrations); the
+        # redundant network, whose consistency decides, only if that chain finds motion.
+        pairs = {}
+        shifts, ref, fit = estimate_shifts(signals, exposures, usable, saturation, span=1 if align == "auto" else 3,
+                                           registrations=pairs)
+        if align == "auto" and max(max(abs(dy), abs(dx)) for dy, dx in shifts) > 0.05:
+            shifts, ref, fit = estimate_shifts(signals, exposures, usable, saturation, registrations=pairs)
     moved = max(max(abs(dy), abs(dx)) for dy, dx in shifts)
     consistent = fit.get("rms", np.inf) < 0.25
     shifted = None

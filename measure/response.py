@@ -52,7 +52,37 @@ class Response:
         compression dominate there)."""
         return 4.0 * self.code_step if self.kind in ("srgb", "calibrate") else -np.inf
 
+    def _table(self, values: np.ndarray):
+        """For encoded frames of whole codes, (linear signal, quantisation variance) of every
+        code per channel, computed once: two lookups then replace the decoding per sample."""
+        if self.kind not in ("srgb", "calibrate") or self.max_code > 65535:
+            return None
+        v = np.asarray(values)
+        if v.ndim != 3 or (v.dtype.kind == "f" and not np.array_equal(v, np.round(v))):
+            return None
+        key = v.shape[-1]
+        cache = self.__dict__.setdefault("_tables", {})
+        if key not in cache:
+            codes = np.broadcast_to(np.arange(int(self.max_code) + 1, dtype=float)[:, None, None], (
+                int(self.max_code) + 1, 1, key))
+            cache[key] = (self._decode(codes)[:, 0, :], self._quantization(codes)[:, 0, :])
+        return cache[key]
+
+    @staticmethod
+    def _lookup(table: np.ndarray, values: np.ndarray) -> np.ndarray:
+        codes = np.clip(np.asarray(values), 0, table.shape[0] - 1).astype(np.intp)
+        return np.take_along_axis(table, codes.reshape(-1, codes.shape[-1]), axis=0).reshape(codes.shape)
+
     def linearize(self, values: np.ndarray) -> np.ndarray:
+        table = self._table(values)
+        return self._decode(values) if table is None else self._lookup(table[0], values)
+
+    def quantization_variance(self, values: np.ndarray) -> np.ndarray:
+        """(d signal / d code)² / 12: the variance a rounded code adds, in signal units²."""
+        table = self._table(values)
+        return self._quantization(values) if table is None else self._lookup(table[1], values)
+
+    def _decode(self, values: np.ndarray) -> np.ndarray:
         v = np.asarray(values, float)
         if self.kind in ("linear", "float"):
             return v - self.black_level
@@ -61,15 +91,14 @@ class Response:
         levels = np.clip((v // self.code_step).astype(int), 0, self.curve.shape[0] - 1)
         return np.take_along_axis(self.curve, levels.reshape(-1, v.shape[-1]), axis=0).reshape(v.shape)
 
-    def quantization_variance(self, values: np.ndarray) -> np.ndarray:
-        """(d signal / d code)² / 12: the variance a rounded code adds, in signal units²."""
+    def _quantization(self, values: np.ndarray) -> np.ndarray:
         v = np.asarray(values, float)
         if self.kind == "float":
             return np.zeros_like(v)
         if self.kind == "linear":
             return np.full_like(v, 1.0 / 12.0)
-        lo = self.linearize(np.clip(v - 0.5 * self.code_step, 0, self.max_code))
-        hi = self.linearize(np.clip(v + 0.5 * self.code_step, 0, self.max_code))
+        lo = self._decode(np.clip(v - 0.5 * self.code_step, 0, self.max_code))
+        hi = self._decode(np.clip(v + 0.5 * self.code_step, 0, self.max_code))
         return ((hi - lo) / self.code_step) ** 2 / 12.0
 
     def to_dict(self) -> dict:
