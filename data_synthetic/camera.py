@@ -20,6 +20,7 @@ OpenImageIO; ``stack.toml`` (DESIGN.md) lists the frames.
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -195,8 +196,39 @@ def _to_srgb8(dn: np.ndarray, sensor: SensorModel) -> np.ndarray:
     return np.round(255.0 * srgb_encode(linear)).astype(np.uint8)
 
 
+def write_dng(path: str | Path, dn: np.ndarray, exposure: float, sensor: SensorModel) -> None:
+    """A frame (H, W, 3) as a camera raw DNG with an RGGB Bayer mosaic: site (i, j) keeps
+    channel (R, G, G, B)[2 (i mod 2) + (j mod 2)] of the frame, as a sensor with a colour
+    filter array records it; black and white levels and ExposureTime in its tags.
+
+    (Adobe, *Digital Negative Specification* 1.4; written with tifffile.)
+    """
+    import tifffile
+
+    h, w = dn.shape[0] // 2 * 2, dn.shape[1] // 2 * 2
+    rows, cols = np.mgrid[:h, :w]
+    channel = np.array([[0, 1], [1, 2]])[rows % 2, cols % 2]
+    mosaic = np.take_along_axis(dn[:h, :w], channel[..., None], axis=-1)[..., 0].astype(np.uint16)
+    # The closest rational with both terms in 32 bits (numerator ≤ 2³² − 1 too).
+    ratio = Fraction(float(exposure)).limit_denominator(max(1, int(0xFFFFFFFF / max(float(exposure), 1.0))))
+    num, den = ratio.numerator, ratio.denominator
+    tags = [(50706, "B", 4, (1, 4, 0, 0), True),  # DNGVersion
+            (50707, "B", 4, (1, 1, 0, 0), True),  # DNGBackwardVersion
+            (50708, "s", 0, "dilumen camera simulator", True),  # UniqueCameraModel
+            (33421, "H", 2, (2, 2), True),  # CFARepeatPatternDim
+            (33422, "B", 4, (0, 1, 1, 2), True),  # CFAPattern: R G / G B
+            (50714, "H", 1, (int(round(sensor.black_level)),), True),  # BlackLevel
+            (50717, "H", 1, (int(sensor.saturation_dn),), True),  # WhiteLevel
+            (33434, "2I", 1, (num, max(den, 1)), True),  # ExposureTime
+            (50721, "2i", 9, (1, 1, 0, 1, 0, 1, 0, 1, 1, 1, 0, 1, 0, 1, 0, 1, 1, 1), True)]  # ColorMatrix1
+    tifffile.imwrite(path, mosaic, photometric=32803, extratags=tags, metadata=None)
+
+
 def write_stack(folder: str | Path, stack: Stack, channels, fmt: str = "tiff", stack_toml: bool = True) -> list[Path]:
-    """Write the frames (EXIF ExposureTime in each) and, optionally, ``stack.toml``."""
+    """Write the frames (EXIF ExposureTime in each) and, optionally, ``stack.toml``.
+
+    fmt: ``tiff`` (linear 16-bit), ``jpeg`` (8-bit sRGB) or ``dng`` (camera raw, an RGGB
+    mosaic of the frames: see ``write_dng``)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -210,11 +242,14 @@ def write_stack(folder: str | Path, stack: Stack, channels, fmt: str = "tiff", s
             attrs["CompressionQuality"] = int(stack.sensor.jpeg_quality)
             attrs["jpeg:subsampling"] = "4:4:4"
             write_image(path, _to_srgb8(dn, stack.sensor), None, attrs, "uint8", atomic=False)
+        elif fmt == "dng":
+            path = folder / f"exp_{k:03d}.dng"
+            write_dng(path, dn, t, stack.sensor)
         else:
-            raise InputError(f"unknown stack format {fmt!r} (tiff or jpeg)")
+            raise InputError(f"unknown stack format {fmt!r} (tiff, jpeg or dng)")
         paths.append(path)
     if stack_toml:
-        lines = [f'response = "{"linear" if fmt == "tiff" else "srgb"}"']
+        lines = [f'response = "{"srgb" if fmt == "jpeg" else "linear"}"']
         if fmt == "tiff":
             lines.append(f"black_level = {stack.sensor.black_level:g}")
             lines.append(f"white_level = {stack.sensor.saturation_dn:g}  # extra key: the saturated level")

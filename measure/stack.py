@@ -39,6 +39,8 @@ class Frame:
     format: str  # uint8, uint16, float, ... ; "raw" for camera raw
     bits: int
     channels: tuple[str, ...] = ()
+    black_level: float | None = None  # from the file itself (camera raw)
+    white_level: float | None = None
 
 
 @dataclass
@@ -65,25 +67,82 @@ class Stack:
         return self.frames[0].bits
 
 
+def bayer_superpixels(mosaic: np.ndarray, pattern: np.ndarray, color_desc: str, black: np.ndarray,
+                      white: float) -> tuple[np.ndarray, float, float]:
+    """R, G, B from a Bayer mosaic by 2×2 superpixels: no interpolation, no white balance,
+    no colour matrix, so every output value is a sum of the sensor's own digital numbers
+    and keeps their Poisson-plus-read noise (the two greens are averaged).
+
+    Parameters
+    ----------
+    mosaic : (H, W) raw digital numbers
+    pattern : (2, 2) colour index of each site of the repeating tile (into ``color_desc``)
+    color_desc : the colour of each index, e.g. "RGBG"
+    black : black level per colour index (DN)
+    white : saturation level (DN)
+
+    Returns
+    -------
+    rgb : (H // 2, W // 2, 3) float64 in DN, each channel's black level shifted to the
+        smallest one (so one black level serves the frame)
+    black : that black level (DN)
+    white : the white level; a superpixel channel with any site at or above it is set to
+        it, so that the merge sees it as clipped
+    """
+    h, w = (mosaic.shape[0] // 2) * 2, (mosaic.shape[1] // 2) * 2
+    raw = mosaic[:h, :w].astype(np.float64)
+    black = np.asarray(black, np.float64)
+    base = float(black.min())
+    sums = {c: [] for c in "RGB"}
+    clipped = {c: np.zeros((h // 2, w // 2), bool) for c in "RGB"}
+    for i in range(2):
+        for j in range(2):
+            index = int(pattern[i, j])
+            colour = color_desc[index]
+            if colour not in sums:
+                raise InputError(f"camera raw with colour {colour!r} in its mosaic (only RGB Bayer sensors)")
+            site = raw[i::2, j::2]
+            clipped[colour] |= site >= white
+            sums[colour].append(site - (black[index] - base))
+    if any(len(v) == 0 for v in sums.values()):
+        raise InputError(f"camera raw mosaic {color_desc!r} is not a Bayer pattern")
+    rgb = np.stack([np.where(clipped[c], white, np.mean(sums[c], axis=0)) for c in "RGB"], axis=-1)
+    return rgb, base, float(white)
+
+
 def _read_raw(path: Path) -> tuple[np.ndarray, dict]:
+    """A camera raw frame as 2×2 superpixels in the sensor's digital numbers (rawpy)."""
     try:
         import rawpy
     except ImportError:
         raise InputError(f"{path}: camera raw needs rawpy (pip install 'dilumen[raw]')") from None
     try:
         with rawpy.imread(str(path)) as raw:
-            rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=False,
-                                  user_wb=[1.0, 1.0, 1.0, 1.0], output_color=rawpy.ColorSpace.raw, user_flip=0)
+            if raw.raw_type != rawpy.RawType.Flat:
+                raise InputError(f"{path}: camera raw without a Bayer mosaic (e.g. Foveon) is not supported")
+            mosaic = raw.raw_image_visible.copy()
+            pattern = np.asarray(raw.raw_pattern)
+            desc = raw.color_desc.decode("ascii")
+            black = np.asarray(raw.black_level_per_channel, np.float64)
+            white = float(raw.white_level)
+    except InputError:
+        raise
     except Exception as e:  # noqa: BLE001 - rawpy raises many kinds
         raise InputError(f"{path}: cannot read camera raw ({e})") from None
-    meta = {"channels": ("R", "G", "B"), "format": "raw", "bits": 16}
-    try:  # EXIF through OpenImageIO where it understands the file
+    if pattern.shape != (2, 2):
+        raise InputError(f"{path}: camera raw with a {pattern.shape[0]}×{pattern.shape[1]} colour tile "
+                         "(only 2×2 Bayer mosaics)")
+    rgb, base, white = bayer_superpixels(mosaic, pattern, desc, black, white)
+    meta = {"channels": ("R", "G", "B"), "format": "raw", "bits": 16, "black_level": base, "white_level": white}
+    try:  # EXIF through OpenImageIO (a DNG, and most raw formats, carry ExposureTime)
         _, m = read_image(path)
-        if "ExposureTime" in m:
-            meta["ExposureTime"] = m["ExposureTime"]
+        for key in ("ExposureTime", "Exif:ExposureTime", "exif:ExposureTime"):
+            if key in m:
+                meta["ExposureTime"] = m[key]
+                break
     except InputError:
         pass
-    return rgb.astype(np.float64), meta
+    return rgb, meta
 
 
 def _read_frame(path: Path) -> tuple[np.ndarray, dict]:
@@ -154,8 +213,11 @@ def read_stack(folder: str | Path, progress=None) -> Stack:
             raise InputError(f"{folder}: {int(np.sum(~np.isfinite(pixels)))} pixel values are NaN or infinite")
         t = float(meta.get("ExposureTime", 1.0)) if meta["format"] in ("float", "half", "double") else _exposure_of(
             folder, meta)
-        frames = [Frame(folder, t, pixels, meta["format"], int(meta["bits"]), tuple(meta["channels"]))]
-        stack = Stack(folder=folder.parent, frames=frames, channels=tuple(meta["channels"]))
+        frames = [Frame(folder, t, pixels, meta["format"], int(meta["bits"]), tuple(meta["channels"]),
+                        meta.get("black_level"), meta.get("white_level"))]
+        black, white = _levels(frames, {})
+        stack = Stack(folder=folder.parent, frames=frames, channels=tuple(meta["channels"]), black_level=black,
+                      white_level=white)
         _check(stack)
         return stack
     manifest = (folder / "stack.toml").exists()
@@ -177,14 +239,25 @@ def read_stack(folder: str | Path, progress=None) -> Stack:
             t = _exposure_of(p, meta)
         if meta["format"] in ("float", "half", "double") and np.isnan(pixels).any():
             raise InputError(f"{p}: {int(np.isnan(pixels).sum())} pixel values are NaN")
-        frames.append(Frame(p, t, pixels, meta["format"], int(meta["bits"]), tuple(meta["channels"])))
+        frames.append(Frame(p, t, pixels, meta["format"], int(meta["bits"]), tuple(meta["channels"]),
+                            meta.get("black_level"), meta.get("white_level")))
         if progress is not None:
             progress()
+    black, white = _levels(frames, data)
     stack = Stack(folder=folder, frames=sorted(frames, key=lambda f: f.exposure),
                   channels=_channel_names(frames), response=data.get("response"),
-                  black_level=data.get("black_level"), white_level=data.get("white_level"), manifest=manifest)
+                  black_level=black, white_level=white, manifest=manifest)
     _check(stack)
     return stack
+
+
+def _levels(frames, manifest: dict) -> tuple[float | None, float | None]:
+    """Black and white levels: stack.toml's, else (camera raw) the files' own."""
+    black, white = manifest.get("black_level"), manifest.get("white_level")
+    if frames[0].format == "raw":
+        black = black if black is not None else max(f.black_level for f in frames)
+        white = white if white is not None else min(f.white_level for f in frames)
+    return black, white
 
 
 def _channel_names(frames) -> tuple[str, ...]:

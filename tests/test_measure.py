@@ -60,7 +60,7 @@ def test_linear_merge_is_accurate_and_its_variance_calibrated(tmp_path, truth_im
     rel = np.abs(rad[valid] / truth_dn[valid] - 1)
     z = (rad[valid] - truth_dn[valid]) / np.sqrt(var[valid])
     optimal = np.median(_expected_error(truth_dn, st.exposures, sensor)[valid])
-    assert np.median(rel) < 1.15 * optimal * 0.6745 / 0.6745 + 1e-4, f"median error {np.median(rel):.4f}"
+    assert np.median(rel) < 1.15 * optimal + 1e-4, f"median error {np.median(rel):.4f}"
     assert 0.9 <= z.std() <= 1.1, f"z std {z.std():.3f}"
     assert abs(np.median(z)) < 0.05
     assert truth_dn[valid].max() / truth_dn[valid].min() > 1e6  # the bulb and the faint glow, both measured
@@ -69,6 +69,49 @@ def test_linear_merge_is_accurate_and_its_variance_calibrated(tmp_path, truth_im
     nm = meta["noise_model"]
     assert nm["alpha"][0] == pytest.approx(1 / sensor.gain, rel=0.05)
     assert np.sqrt(nm["beta"][0]) == pytest.approx(np.hypot(sensor.read_noise / sensor.gain, 0), rel=0.1, abs=0.3)
+
+
+def test_camera_raw_stack(tmp_path, truth_image):
+    """DNG files with an RGGB mosaic (14-bit, black level 512), exposure times only in
+    their EXIF: read through rawpy as 2×2 superpixels, merged to within the optimal error
+    with a calibrated variance; levels from the files."""
+    pytest.importorskip("rawpy")
+    sensor = SensorModel(gain=0.8, full_well=12000, read_noise=3.0, black_level=512, bit_depth=14)
+    _, radiance = truth_image
+    fine = np.repeat(np.repeat(radiance, 2, axis=0), 2, axis=1)  # each superpixel's four sites see its radiance
+    exposures = plan_exposures(radiance, sensor, stops=1.5)
+    st = simulate_stack(fine, exposures, sensor, seed=3)
+    write_stack(tmp_path / "raw", st, ("R", "G", "B"), "dng", stack_toml=False)
+    rad, var, channels, meta = measure_stack(tmp_path / "raw")
+    assert rad.shape == radiance.shape and channels == ("R", "G", "B")
+    assert meta["response"]["black_level"] == 512 and meta["response"]["white_level"] == sensor.saturation_dn
+    assert [f["exposure"] for f in meta["frames"]] == pytest.approx(exposures, rel=1e-6)
+    truth_dn = radiance * sensor.sensitivity / sensor.gain
+    valid = np.isfinite(var) & (truth_dn > 0)
+    assert truth_dn[valid].max() / truth_dn[valid].min() > 1e6
+    # The green superpixel averages two sites: half the variance of one.
+    optimal = _expected_error(truth_dn, st.exposures, sensor) / np.sqrt([1.0, 2.0, 1.0])
+    rel = np.abs(rad[valid] / truth_dn[valid] - 1)
+    assert np.median(rel) < 1.15 * np.median(optimal[valid]) + 1e-4, f"median error {np.median(rel):.4f}"
+    z = (rad[valid] - truth_dn[valid]) / np.sqrt(var[valid])
+    assert 0.9 <= z.std() <= 1.1 and abs(np.median(z)) < 0.05, f"z {np.median(z):.3f} ± {z.std():.3f}"
+
+
+def test_bayer_superpixels_follow_the_pattern():
+    """GBRG and BGGR tiles, per-colour black levels and one clipped green site."""
+    from measure.stack import bayer_superpixels
+
+    r, g1, g2, b = 100.0, 200.0, 220.0, 300.0
+    gbrg = np.tile(np.array([[g1, b], [r, g2]]), (1, 3))
+    rgb, black, white = bayer_superpixels(gbrg, np.array([[1, 2], [0, 3]]), "RGBG", np.array([10, 12, 14, 12]), 1000)
+    assert rgb.shape == (1, 3, 3) and black == 10 and white == 1000
+    assert rgb[0, 0] == pytest.approx([r, (g1 + g2) / 2 - 2, b - 4])
+    clipped = gbrg.copy()
+    clipped[0, 0] = 1000
+    rgb, _, _ = bayer_superpixels(clipped, np.array([[1, 2], [0, 3]]), "RGBG", np.zeros(4), 1000)
+    assert rgb[0, 0, 1] == 1000 and rgb[0, 1, 1] == (g1 + g2) / 2  # any clipped site clips the superpixel
+    with pytest.raises(Exception, match="Bayer"):
+        bayer_superpixels(gbrg, np.array([[1, 1], [1, 1]]), "RGBG", np.zeros(4), 1000)
 
 
 def test_stack_without_manifest_reads_exif(tmp_path, truth_image):
