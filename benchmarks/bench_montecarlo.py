@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import time
 
+import dataclasses
 import numpy as np
 
 from data_synthetic.montecarlo import MCSettings, render_mc
@@ -50,16 +51,15 @@ def _speed():
     return out
 
 
-def _mitsuba(spp_ours=512, spp_mi=32, seeds=16):
+def _mitsuba_case(sigma_a, sigma_s, g, spp_ours, spp_mi, seeds=16):
+    """Ours and Mitsuba on the default tank at 64×64, compared pixel by pixel, in 4×4
+    blocks, in rings about the bulb's image and in the tank's outermost rows and columns."""
     import mitsuba_tank
 
-    scene = default_scene(resolution=(64, 64))
-    m = find_material("Lowfat Milk")
-    volume = 4.0
-    sigma_a, sigma_s, g = m.coefficients(volume)
     medium = Medium.hg(sigma_a, sigma_s, g)
+    scene = default_scene(resolution=(64, 64))
+    scene = dataclasses.replace(scene, channels=tuple(f"C{i}" for i in range(medium.n_channels)))
     ours = render_mc(scene, medium, settings=MCSettings(spp=spp_ours, seed=5, progress=False))
-    t_ours = ours.seconds
     imgs, t_mi = [], 0.0
     for s in range(seeds):
         img, secs = mitsuba_tank.render(scene, sigma_a, sigma_s, g, 1.0, spp=spp_mi, seed=100 + 10 * s)
@@ -67,40 +67,124 @@ def _mitsuba(spp_ours=512, spp_mi=32, seeds=16):
         t_mi += secs
     imgs = np.stack(imgs)
     mi_mean = imgs.mean(axis=0)
-    mi_var = imgs.var(axis=0, ddof=1) / seeds
-    paths_mi = seeds * spp_mi * 64 * 64 * 3
-    var = ours.variance + mi_var
+    var = ours.variance + imgs.var(axis=0, ddof=1) / seeds
     ok = var > 0
     z = (ours.image - mi_mean)[ok] / np.sqrt(var[ok])
     direct = ours.direct > 0
-    glow_ours = np.where(direct, 0, ours.image).sum()
-    glow_mi = np.where(direct, 0, mi_mean).sum()
-    glow_se = np.sqrt(np.where(direct, 0, var).sum())
-    flux_ours, flux_mi = ours.image.sum(), mi_mean.sum()
-    flux_se = np.sqrt(var.sum())
-    # Mitsuba's per-pixel values are heavy-tailed (fireflies of paths that find the bulb by
-    # chance), so 16 seeds underestimate most pixels' variance; sums over 4×4 blocks and over
-    # rings about the bulb's image, with errors from the spread of the seeds' sums, are robust.
-    blocks_ours = ours.image.reshape(16, 4, 16, 4, -1).sum(axis=(1, 3))
-    blocks_var = ours.variance.reshape(16, 4, 16, 4, -1).sum(axis=(1, 3))
-    blocks_mi = imgs.reshape(seeds, 16, 4, 16, 4, -1).sum(axis=(2, 4))
+
+    def compare(mask):
+        """ours / Mitsuba and z of the sum over ``mask`` (H, W, C); Mitsuba's error from the
+        spread of the seeds' sums, which is robust to its heavy-tailed pixels."""
+        o, oe = ours.image[mask].sum(), np.sqrt(ours.variance[mask].sum())
+        per_seed = imgs[:, mask].sum(axis=1)
+        mm, me = per_seed.mean(), per_seed.std(ddof=1) / np.sqrt(seeds)
+        return o / mm, (o - mm) / np.hypot(oe, me)
+
+    c = imgs.shape[-1]
+    blocks_ours = ours.image.reshape(16, 4, 16, 4, c).sum(axis=(1, 3))
+    blocks_var = ours.variance.reshape(16, 4, 16, 4, c).sum(axis=(1, 3))
+    blocks_mi = imgs.reshape(seeds, 16, 4, 16, 4, c).sum(axis=(2, 4))
     bvar = blocks_var + blocks_mi.var(axis=0, ddof=1) / seeds
     bok = bvar > 0
-    zb = (blocks_ours - blocks_mi.mean(axis=0))[bok] / np.sqrt(bvar[bok])
+    zb_all = (blocks_ours - blocks_mi.mean(axis=0)) / np.sqrt(np.where(bok, bvar, 1.0))
+    zb = zb_all[bok]
     h = ours.image.shape[0]
+    seen = ours.image.sum(axis=-1) > 0
+    rows, cols = np.flatnonzero(seen.any(axis=1)), np.flatnonzero(seen.any(axis=0))
+    # Blocks at least two pixels inside the tank's image: away from the rim, whose pixels
+    # only Mitsuba's rare paths light (see below).
+    inner = np.zeros((h, h), bool)
+    inner[rows[2]:rows[-2], cols[2]:cols[-2]] = True
+    inner_blocks = np.repeat(inner.reshape(16, 4, 16, 4).all(axis=(1, 3))[..., None], c, axis=-1) & bok
+    zb_inner = zb_all[inner_blocks]
+    block_sums = blocks_mi.reshape(seeds, -1)[:, bok.ravel()]
+    centred = block_sums - block_sums.mean(axis=0)
+    m2, m3 = (centred**2).mean(axis=0), (centred**3).mean(axis=0)
+    skew = np.median(m3[m2 > 0] / m2[m2 > 0] ** 1.5)
     yy, xx = np.mgrid[:h, :h]
     r = np.hypot(yy - (h - 1) / 2, xx - (h - 1) / 2)
-    rings = []
-    for lo, hi in ((0, 6), (6, 10), (10, 16), (16, 24), (24, 46)):
-        m = (r >= lo) & (r < hi)
-        o, oe = ours.image[m].sum(), np.sqrt(ours.variance[m].sum())
-        per_seed = imgs[:, m].sum(axis=(1, 2))
-        mm, me = per_seed.mean(), per_seed.std(ddof=1) / np.sqrt(seeds)
-        rings.append((lo, hi, o / mm, (o - mm) / np.hypot(oe, me)))
-    return dict(z_mean=z.mean(), z_std=z.std(), n=z.size, glow_ratio=glow_ours / glow_mi,
-                glow_z=(glow_ours - glow_mi) / glow_se, flux_ratio=flux_ours / flux_mi,
-                flux_z=(flux_ours - flux_mi) / flux_se, speed_ours=ours.paths / t_ours, speed_mi=paths_mi / t_mi,
-                volume=volume, seeds=seeds, zb_mean=zb.mean(), zb_std=zb.std(), nb=zb.size, rings=rings)
+    rings = [(lo, hi) + compare(np.repeat(((r >= lo) & (r < hi))[..., None], c, axis=-1))
+             for lo, hi in ((0, 6), (6, 10), (10, 16), (16, 24), (24, 30), (30, 46))]
+    # The tank's outermost rows and columns of pixels, k = 0, 1, 2 in from the first that
+    # sees the tank at all (k = 0 is often a sliver: its light is tiny and noisy).
+    rims = []
+    for k in range(3):
+        rim = np.zeros((h, h), bool)
+        rim[[rows[k], rows[-1 - k]], :] = True
+        rim[:, [cols[k], cols[-1 - k]]] = True
+        mask = np.repeat((rim & seen)[..., None], c, axis=-1)
+        rims.append((ours.image[mask].sum() / ours.image.sum(),) + compare(mask))
+    return dict(z_mean=z.mean(), z_std=z.std(), n=z.size, zb_mean=zb.mean(), zb_std=zb.std(), nb=zb.size,
+                zi_mean=zb_inner.mean(), zi_std=zb_inner.std(), skew=skew,
+                glow=compare(~direct), flux=compare(np.ones_like(direct)), rings=rings,
+                rims=rims,
+                speed_ours=ours.paths / ours.seconds, speed_mi=seeds * spp_mi * h * h * c / t_mi, seeds=seeds,
+                spp=(spp_ours, spp_mi))
+
+
+def _mitsuba():
+    m = find_material("Lowfat Milk")
+    milk = _mitsuba_case(*m.coefficients(4.0), spp_ours=1024, spp_mi=96)
+    # An isotropic medium of the same extinction and albedo 0.89, where orders above one
+    # carry more light farther from the bulb: the sharper test of the walls.
+    iso = _mitsuba_case([0.0005], [0.004], [0.0], spp_ours=2048, spp_mi=256)
+    return milk, iso
+
+
+def _mitsuba_text(milk, iso) -> str:
+    def col(k, fmt):
+        return " | ".join(fmt(case[k]) for case in (milk, iso))
+
+    def col2(k1, k2, fmt):
+        return " | ".join(f"{fmt(case[k1])}, {fmt(case[k2])}" for case in (milk, iso))
+
+    ratio = lambda v: f"{v[0]:.4f} ({v[1]:+.1f} σ)"  # noqa: E731
+    rings = "\n".join(f"| {a[0]}–{a[1]} | {a[2]:.3f} ({a[3]:+.1f} σ) | {b[2]:.3f} ({b[3]:+.1f} σ) |"
+                      for a, b in zip(milk["rings"], iso["rings"]))
+    rims = "\n".join(f"| {k} | {a[0]:.1e}: {a[1]:.3f} ({a[2]:+.1f} σ) | {b[0]:.1e}: {b[1]:.3f} ({b[2]:+.1f} σ) |"
+                     for k, (a, b) in enumerate(zip(milk["rims"], iso["rims"])))
+    worst = max(abs(x[3]) for case in (milk, iso) for x in case["rings"])
+    return f"""Mitsuba 3.9 (scalar_rgb, `volpath`, Russian roulette from depth 5) renders the same tank
+(`benchmarks/mitsuba_tank.py`: the water a box with a dielectric front face and black
+other faces, whose extents are checked against the tank before every render; the
+glass's outer face a second dielectric; the bulb a black sphere with an area emitter),
+64×64 pixels, all orders: lowfat milk at 4 ml in 23 l (RGB, g ≈ 0.9), and one channel of
+an isotropic medium with σa = 0.0005, σs = 0.004 /mm. Mitsuba's errors from the spread of
+{milk['seeds']} independent seeds; ours from its per-pixel variance. Paths per pixel: ours
+{milk['spp'][0]} / {iso['spp'][0]}, Mitsuba {milk['spp'][1]}×{milk['seeds']} / {iso['spp'][1]}×{iso['seeds']}.
+
+| quantity | lowfat milk 4 ml | isotropic | target |
+|---|---|---|---|
+| per-pixel z: mean, std | {col2('z_mean', 'z_std', lambda v: f'{v:+.3f}')} | ≈ 0, ≈ 1 |
+| z of 4×4-pixel sums: mean, std | {col2('zb_mean', 'zb_std', lambda v: f'{v:+.3f}')} | ≈ 0, ≈ 1 |
+| the same, blocks ≥ 2 px inside the tank's image | {col2('zi_mean', 'zi_std', lambda v: f'{v:+.3f}')} | ≈ 0, ≈ 1 |
+| median skewness of Mitsuba's per-seed block sums | {col('skew', lambda v: f'{v:.2f}')} | 0 for Gaussian errors |
+| glow outside the bulb, ours / Mitsuba | {col('glow', ratio)} | 1 within errors |
+| total flux, ours / Mitsuba | {col('flux', ratio)} | 1 within errors |
+| speed, ours (camera paths/s) | {col('speed_ours', lambda v: f'{v:.3g}')} | within 3× of Mitsuba |
+| speed, Mitsuba (camera paths/s) | {col('speed_mi', lambda v: f'{v:.3g}')} | |
+
+Sums over rings about the bulb's image (radius in pixels), ours / Mitsuba:
+
+| ring (px) | lowfat milk 4 ml | isotropic |
+|---|---|---|
+{rings}
+
+The tank's outermost rows and columns of pixels (k = 0 the first that sees the tank at
+all; share of the image's light, ours / Mitsuba):
+
+| k | lowfat milk 4 ml | isotropic |
+|---|---|---|
+{rims}
+
+Largest ring |z|: {worst:.1f}. Mitsuba's pixels are heavy-tailed: paths that reach the
+bulb after a reflection in the glass can only be found by chance there (ours samples
+them explicitly), so a few seeds carry large values (the skewness above), the mean of 16 seeds is
+usually below Mitsuba's true mean and their spread understates its error: z is biased
+positive and too wide, most at the rim. Sums over rings, with errors from the seeds'
+spread, are the robust comparison. (An earlier version of the Mitsuba scene left the side walls 2 mm
+wide, an unbounded medium that made Mitsuba up to 2.3× brighter toward the edges.)
+"""
 
 
 def run() -> str:
@@ -109,39 +193,7 @@ def run() -> str:
     t_table = time.perf_counter() - start
     speed = _speed()
     try:
-        mi = _mitsuba()
-        mitsuba = f"""Mitsuba 3.9 (scalar_rgb, `volpath`, Russian roulette from depth 5) renders the same tank
-(`benchmarks/mitsuba_tank.py`: the water a box with a dielectric front face and black
-other faces, the glass's outer face a second dielectric, the bulb a black sphere with an
-area emitter) with lowfat milk at {mi['volume']:g} ml in 23 l, 64×64 pixels, all orders. Per-pixel
-z = (ours − Mitsuba)/√(var_ours + var_Mitsuba), Mitsuba's variance from {mi['seeds']} independent seeds
-(so z follows Student's t with {mi['seeds'] - 1} degrees of freedom, std {np.sqrt((mi['seeds'] - 1) / (mi['seeds'] - 3)):.2f} if all is well):
-
-| quantity | value | target |
-|---|---|---|
-| per-pixel z: mean, std (n = {mi['n']}) | {mi['z_mean']:+.3f}, {mi['z_std']:.3f} | ≈ 0, ≈ 1 |
-| z of 4×4-pixel sums: mean, std (n = {mi['nb']}) | {mi['zb_mean']:+.3f}, {mi['zb_std']:.3f} | ≈ 0, ≈ 1 |
-| glow outside the bulb, ours / Mitsuba | {mi['glow_ratio']:.4f} ({mi['glow_z']:+.1f} σ) | 1 within errors |
-| total flux, ours / Mitsuba | {mi['flux_ratio']:.4f} ({mi['flux_z']:+.1f} σ) | 1 within errors |
-| speed, ours (all orders) | {mi['speed_ours']:.3g} camera paths/s | within 3× of Mitsuba |
-| speed, Mitsuba | {mi['speed_mi']:.3g} camera paths/s | |
-| ours / Mitsuba speed | {mi['speed_ours'] / mi['speed_mi']:.2f} | ≥ 0.33 |
-
-Rings about the bulb's image (radius in pixels; Mitsuba's error from its seeds' spread):
-
-| ring (px) | ours / Mitsuba | z |
-|---|---|---|
-""" + "\n".join(f"| {lo}–{hi} | {ratio:.3f} | {z:+.1f} |" for lo, hi, ratio, z in mi["rings"]) + """
-
-Per-pixel z is inflated by Mitsuba's fireflies (its per-pixel variance from 16 seeds is
-mostly underestimated), but the 4×4-block sums, whose errors are robust, show that part of
-the difference is systematic: near the bulb the two agree (rings to 16 px within 2 σ),
-while toward the tank's edges and corners, where the glow is mostly light scattered many
-times, Mitsuba is brighter (16–46 px: 0.71–0.84 at 2–3 σ; the outermost row and column of
-the tank 2–3× brighter). A run without the glass slab shows the same (0.95, 0.91, 0.89,
-0.85 from 6 px out), so the slab is not the cause. Open (issue 3); the total glow, which
-the centre dominates, agrees to 0.4 %, and single scattering agrees with the model.
-"""
+        mitsuba = _mitsuba_text(*_mitsuba())
     except ImportError:
         mitsuba = "Mitsuba 3 is not installed (`pip install mitsuba`): comparison skipped."
     return f"""## Monte Carlo renderer (issue 3)

@@ -29,15 +29,15 @@ def _rectangle(mi, center, half_x, half_y, normal_axis, sign, bsdf, interior=Non
     """An axis-aligned rectangle; its normal points along ±normal_axis."""
     T = mi.ScalarTransform4f
     c = [float(v) for v in center]
+    # The unit rectangle spans [-1, 1]² in its local x, y at z = 0 with normal +z: scale its
+    # local x, y (a scale of z would do nothing to a flat shape), then turn the normal.
+    scale = T().scale([half_x, half_y, 1])
     if normal_axis == "z":
         rot = T().rotate([1, 0, 0], 180) if sign < 0 else T()
-        scale = T().scale([half_x, half_y, 1])
-    elif normal_axis == "x":
+    elif normal_axis == "x":  # local x -> z (half_x is the extent along z), local y -> y
         rot = T().rotate([0, 1, 0], 90 * sign)
-        scale = T().scale([1, half_y, half_x])
-    else:
+    else:  # local x -> x, local y -> z (half_y is the extent along z)
         rot = T().rotate([1, 0, 0], -90 * sign)
-        scale = T().scale([half_x, 1, half_y])
     shape = {"type": "rectangle", "to_world": T().translate(c) @ rot @ scale, "bsdf": bsdf}
     if interior is not None:
         shape["interior"] = interior
@@ -92,9 +92,29 @@ def scene_dict(scene, sigma_a: float, sigma_s: float, g: float, radiance: float,
     return out
 
 
+def check_walls(scene) -> None:
+    """Raise if the Mitsuba walls do not close the tank: each face's bounding box must be
+    the tank's face (an earlier version scaled the side walls' flat axis and left them 2 mm
+    wide, an unbounded medium whose extra light looked like a defect of our renderer)."""
+    mi = _mi()
+    t = scene.tank
+    hw, hh, d = t.width / 2, t.height / 2, t.depth
+    want = {"front": ([-hw, -hh, 0], [hw, hh, 0]), "back": ([-hw, -hh, -d], [hw, hh, -d]),
+            "left": ([-hw, -hh, -d], [-hw, hh, 0]), "right": ([hw, -hh, -d], [hw, hh, 0]),
+            "bottom": ([-hw, -hh, -d], [hw, -hh, 0]), "top": ([-hw, hh, -d], [hw, hh, 0])}
+    sd = scene_dict(scene, 0.0, 0.0, 0.0, 1.0, 1)
+    for name, (lo, hi) in want.items():
+        shape = {k: v for k, v in sd[name].items() if k != "interior"}
+        box = mi.load_dict(shape).bbox()
+        got = np.array([list(box.min), list(box.max)])
+        if not np.allclose(got, [lo, hi], atol=1e-3 * max(hw, hh, d)):
+            raise AssertionError(f"Mitsuba wall {name!r} spans {got.tolist()}, not {[lo, hi]}")
+
+
 def render(scene, sigma_a, sigma_s, g, radiance=1.0, spp=64, max_depth=-1, seed=0, rr_depth=5):
     """Render every channel with its own (σa, σs, g); returns (image (H, W, C), seconds)."""
     mi = _mi()
+    check_walls(scene)
     n = scene.n_channels
     sigma_a, sigma_s, g = (np.broadcast_to(np.asarray(v, float), (n,)) for v in (sigma_a, sigma_s, g))
     channels = []
