@@ -18,21 +18,22 @@ differentiation, started close to the answer by a data-driven guess:
 The weights 1/variance depend on the model (the reference's variance scales with T², a
 relative model-error floor with the model), so the fit is repeated with weights from
 the previous solution (iteratively reweighted least squares): a robust first pass with a
-5 % floor, then passes weighted by the stated variance plus any excess noise the
-residuals show (``estimate_excess_noise``).
+5 % floor, a pass weighted by the stated variances and, where its residuals scatter more
+than those allow, a pass with the excess noise they show (``estimate_excess_noise``).
 
 Uncertainty: the Laplace approximation N(q̂, (JᵀJ)⁻¹) of the weighted residual's
 Gauss–Newton Hessian in q = (σa, σs, atanh g, log L) — linear in the coefficients, so
-that a σa near zero (albedo near 1, where the logit is flat) keeps its true width —
-truncated to σa ≥ 0; when the reduced χ² exceeds 1
-the covariance is scaled by it (the Birge ratio: an honest answer when the model misses
-something, e.g. multiple scattering), which is reported. σa, σs, σt and g are
-summarised from draws of that truncated Gaussian, so intervals respect σa ≥ 0, |g| < 1.
+that a σa near zero keeps its true width — about the unconstrained optimum (σa may come
+out below 0: the estimator then stays unbiased and its intervals calibrated; σa's
+reported value and interval are clipped at 0, σt's are not). When the reduced χ²
+exceeds 1 the covariance is scaled by it (the Birge ratio: an honest answer when the
+model misses something, e.g. multiple scattering), which is reported.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import equinox as eqx
 import jax
@@ -42,7 +43,7 @@ import optimistix as optx
 
 from model.estimates import summarize_draws
 
-from .problem import FitProblem, glow_shape, predict_channel, to_physical, to_theta
+from .problem import FitProblem, glow_shape, to_physical, to_theta
 
 __all__ = ["LsqResult", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q", "to_q",
            "G_SCAN", "estimate_excess_noise", "stated_variance", "local_mean"]
@@ -53,8 +54,8 @@ G_SCAN = np.array([-0.3, 0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.92, 0.94,
 
 @dataclass
 class LsqResult:
-    theta: np.ndarray  # (C, 4) at the optimum
-    q: np.ndarray  # (C, 4) the same point as (σa, σs, atanh g, log L)
+    theta: np.ndarray  # (C, 4) the optimum in the solver's coordinates u (``u_to_q``)
+    q: np.ndarray  # (C, 4) the same point as (σa, σs, atanh g, log L): the unconstrained optimum, σa may be < 0
     cov: np.ndarray  # (C, 4, 4) Laplace covariance of q, data part scaled by max(1, χ²_red)
     cov_unscaled: np.ndarray
     chi2: np.ndarray  # (C,)
@@ -76,20 +77,28 @@ def local_mean(values: np.ndarray, guide: np.ndarray, mask: np.ndarray, shape: t
     (a bilateral box filter): smooth within the glow, never across the bulb's edge."""
     h, w = shape
     c = values.shape[0]
-    v = np.where(mask, values, 0.0).reshape(c, h, w)
-    lg = np.log(np.maximum(np.abs(guide), 1e-300)).reshape(c, h, w)
-    ok = mask.reshape(c, h, w)
+    out = _local_mean(jnp.asarray(np.where(mask, values, 0.0).reshape(c, h, w)),
+                      jnp.asarray(np.abs(guide).reshape(c, h, w)), jnp.asarray(mask.reshape(c, h, w)), window,
+                      float(np.log(ratio)))
+    return np.where(mask, np.asarray(out).reshape(c, -1), values)
+
+
+@partial(jax.jit, static_argnums=(3,))
+def _local_mean(v, guide, ok, window, log_ratio):
+    # One fused pass over the window's shifts (XLA), instead of 49 NumPy passes.
+    h, w = v.shape[1:]
+    lg = jnp.log(jnp.maximum(guide, 1e-300))
     half = window // 2
     pad = ((0, 0), (half, half), (half, half))
-    vp, lp, op = np.pad(v, pad), np.pad(lg, pad), np.pad(ok, pad)
-    total, count = np.zeros_like(v), np.zeros_like(v)
+    vp, lp, op = jnp.pad(v, pad), jnp.pad(lg, pad), jnp.pad(ok, pad)
+    total, count = jnp.zeros_like(v), jnp.zeros_like(v)
     for dy in range(window):
         for dx in range(window):
             sl = (slice(None), slice(dy, dy + h), slice(dx, dx + w))
-            near = op[sl] & (np.abs(lp[sl] - lg) <= np.log(ratio))
-            total += np.where(near, vp[sl], 0.0)
-            count += near
-    return np.where(ok, total / np.maximum(count, 1), values.reshape(c, h, w)).reshape(c, -1)
+            near = op[sl] & (jnp.abs(lp[sl] - lg) <= log_ratio)
+            total = total + jnp.where(near, vp[sl], 0.0)
+            count = count + near
+    return total / jnp.maximum(count, 1)
 
 
 def stated_variance(problem: FitProblem, model: np.ndarray, transmittance: np.ndarray) -> np.ndarray:
@@ -168,33 +177,75 @@ def initial_guess(problem: FitProblem) -> np.ndarray:
     return theta0
 
 
-def _residual(theta, args):
+def _model_q(geom, q, r, path):
+    """One channel's model (P,) at q = (σa, σs, atanh g, log L): it depends on σt = σa + σs,
+    σs, g and L only, so it is defined for σa < 0 too."""
+    sigma_t = jnp.maximum(q[0] + q[1], 1e-12)
+    glow = glow_shape(geom, sigma_t, jnp.tanh(q[2])).astype(jnp.float64)
+    return jnp.exp(-sigma_t * path) * r + q[1] * jnp.exp(q[3]) * glow
+
+
+def u_to_q(u):
+    """Solver coordinates u = (log σt, log σs, atanh g, log L) → q = (σa, σs, atanh g, log L):
+    σt > 0 and σs > 0 by construction, σa = σt − σs of either sign (no bound to creep
+    toward when the data cannot tell σa from 0)."""
+    xp = jnp if isinstance(u, jax.Array) else np
+    sigma_t, sigma_s = xp.exp(u[..., 0]), xp.exp(u[..., 1])
+    return xp.stack([sigma_t - sigma_s, sigma_s, u[..., 2], u[..., 3]], axis=-1)
+
+
+def q_to_u(q):
+    q = np.asarray(q, float)
+    return np.stack([np.log(np.maximum(q[..., 0] + q[..., 1], 1e-300)), np.log(q[..., 1]), q[..., 2], q[..., 3]],
+                    axis=-1)
+
+
+def _residual(u, args):
     geom, m, w, r, path, log_l, log_l_std = args
-    data = (m - predict_channel(geom, theta, r, path)) * w
-    prior = (theta[3] - log_l) / log_l_std
+    data = (m - _model_q(geom, u_to_q(u), r, path)) * w
+    prior = (u[3] - log_l) / log_l_std
     return jnp.concatenate([data, prior[None]])
 
 
 @eqx.filter_jit
-def _solve(geom, theta0, m, w, r, path, log_l, log_l_std, rtol, atol, max_steps):
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+def _solve(geom, u0, m, w, r, path, log_l, log_l_std, rtol, atol, max_steps, polish: bool = False):
+    """Levenberg–Marquardt per channel, or with ``polish`` Gauss–Newton: from a point near
+    the optimum (a previous pass's) every Gauss–Newton step is taken, so it stops after a
+    step or two, where a trust region would reject steps whose loss rises at the level of
+    rounding and shrink for tens of steps before its termination test is reached."""
+    # The rms norm: the test on the residual's change then asks that pixels change little
+    # on average, not that the bulb's few most sensitive pixels stop changing at 1e-5.
+    if polish:
+        solver = optx.GaussNewton(rtol=rtol, atol=atol, norm=optx.rms_norm)
+    else:
+        solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm)
 
     def one(t0, m_c, w_c, r_c, ll, lls):
         sol = optx.least_squares(_residual, solver, t0, args=(geom, m_c, w_c, r_c, path, ll, lls),
                                  max_steps=max_steps, throw=False)
         return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
-    return jax.lax.map(lambda a: one(*a), (theta0, m, w, r, log_l, log_l_std))
+    return jax.lax.map(lambda a: one(*a), (u0, m, w, r, log_l, log_l_std))
+
+
+@eqx.filter_jit
+def _loss_jit(geom, u, m, w, r, path, log_l, log_l_std):
+    return jax.lax.map(lambda a: jnp.sum(_residual(a[0], (geom,) + tuple(a[1:4]) + (path,) + tuple(a[4:])) ** 2),
+                       (u, m, w, r, log_l, log_l_std))
+
+
+def _loss(geom, u, solve_args) -> np.ndarray:
+    """Σ residual² per channel at u."""
+    m, w, r, path, ll, lls = solve_args[:6]
+    return np.asarray(_loss_jit(geom, jnp.asarray(u), m, w, r, path, ll, lls))
 
 
 def _residual_physical(q, args):
     """The residual in q = (σa, σs, atanh g, log L), where the Laplace approximation is
     taken: linear in the coefficients, so that σa near 0 keeps a finite width."""
-    sigma_a, sigma_s = q[0], q[1]
-    sigma_t = jnp.maximum(sigma_a + sigma_s, 1e-12)
-    albedo = sigma_s / sigma_t
-    theta = jnp.stack([jnp.log(sigma_t), jnp.log(albedo) - jnp.log1p(-jnp.minimum(albedo, 1 - 1e-12)), q[2], q[3]])
-    return _residual(theta, args)
+    geom, m, w, r, path, log_l, log_l_std = args
+    prior = (q[3] - log_l) / log_l_std
+    return jnp.concatenate([(m - _model_q(geom, q, r, path)) * w, prior[None]])
 
 
 @eqx.filter_jit
@@ -213,15 +264,16 @@ def to_q(theta: np.ndarray) -> np.ndarray:
 
 
 @eqx.filter_jit
-def _predict(geom, theta, r, path):
-    return jax.lax.map(lambda a: predict_channel(geom, a[0], a[1], path), (theta, r))
+def _predict(geom, q, r, path):
+    return jax.lax.map(lambda a: _model_q(geom, a[0], a[1], path), (q, r))
 
 
-def _model_at(problem: FitProblem, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The model image (C, P) at θ and the bulb light's transmittance exp(−σt ℓ) (C, P)."""
-    model = np.asarray(_predict(problem.geom, jnp.asarray(theta), jnp.asarray(problem.reference),
+def _model_at(problem: FitProblem, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The model image (C, P) at q and the bulb light's transmittance exp(−σt ℓ) (C, P)."""
+    model = np.asarray(_predict(problem.geom, jnp.asarray(q), jnp.asarray(problem.reference),
                                 jnp.asarray(problem.path)))
-    return model, np.exp(-to_physical(theta)["sigma_t"][:, None] * problem.path[None])
+    sigma_t = np.maximum(q[:, 0] + q[:, 1], 1e-12)
+    return model, np.exp(-sigma_t[:, None] * problem.path[None])
 
 
 def _reduced_chi2(problem: FitProblem, model: np.ndarray, variance: np.ndarray) -> np.ndarray:
@@ -230,45 +282,82 @@ def _reduced_chi2(problem: FitProblem, model: np.ndarray, variance: np.ndarray) 
     return chi2 / np.maximum(problem.mask.sum(axis=1) - 4, 1)
 
 
-def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rtol: float = 1e-5,
-                      atol: float = 1e-7, max_steps: int = 256, passes: int = 3,
+def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rtol: float = 1e-6,
+                      atol: float = 1e-4, max_steps: int = 256, passes: int = 3,
                       excess_noise: bool = True) -> LsqResult:
     """Levenberg–Marquardt on every channel at once, then the Laplace approximation.
 
-    ``passes`` reweighted solves; from the second on, with ``excess_noise``, a channel whose
-    residuals scatter more than their stated variance (χ²_red > EXCESS_CHI2) is reweighted
-    with the excess noise estimated from them (``estimate_excess_noise``)."""
+    The solver works in u = (log σt, log σs, atanh g, log L) (``u_to_q``): σt > 0, σs > 0
+    and |g| < 1 by construction, σa = σt − σs free to go below 0: no bound for the solver
+    to creep toward (a logistic albedo did, for tens of steps, and stopped short: σt came
+    out biased by half a standard deviation), and the optimum is the unconstrained one,
+    whose Laplace interval has its nominal coverage; the physical bound σa ≥ 0 is applied
+    to σa's reported value and interval only (``fit.result``).
+
+    Termination (optimistix's Cauchy test, in u and in the whitened residuals, rms norm):
+    changes below ``atol`` + ``rtol``·|value| on an accepted step. The last accepted step
+    of a converging Gauss–Newton iteration is much larger than the error left after it, so
+    atol = 10⁻⁴ in u (whose coordinates have standard deviations ≳ 10⁻³ even for a
+    512×512 image) leaves the optimum well inside the noise. A tighter test is never met
+    once the loss is at its optimum to rounding: every further step is rejected for a
+    rounding-level rise and Levenberg–Marquardt shrinks its trust region for tens of
+    steps, each a pass through the renderer.
+
+    ``theta0``: a starting point θ₀ = (log σt, logit ϖ, atanh g, log L) per channel (by
+    default ``initial_guess``). Up to ``passes`` reweighted solves; from the third on, with
+    ``excess_noise``, a channel whose residuals scatter more than their stated variance
+    (χ²_red > EXCESS_CHI2) is reweighted with the excess noise estimated from them
+    (``estimate_excess_noise``)."""
     theta0 = initial_guess(problem) if theta0 is None else np.asarray(theta0, float)
-    theta = theta0
+    q0 = to_q(theta0)
+    u = q_to_u(q0)
+    q = q0
     geom, path = problem.geom, jnp.asarray(problem.path)
     m, r = jnp.asarray(problem.measurement), jnp.asarray(problem.reference)
     ll, lls = jnp.asarray(problem.log_source), jnp.asarray(problem.log_source_std)
     converged = steps = None
     excess = np.zeros_like(problem.measurement)
     for k in range(passes):
-        model, t = _model_at(problem, theta)
+        model, t = _model_at(problem, q)
         var = stated_variance(problem, model, t)
         tol = (rtol, atol)
-        if k > 0 and excess_noise:
-            # Weights from the noise the residuals show, when they scatter more than stated.
+        if k > 1 and excess_noise:
+            # Weights from the noise the residuals show, when they scatter more than stated;
+            # judged from a pass with the stated variances (the floored first pass leaves
+            # residuals, e.g. at the bulb, that would mark good pixels as noisy).
             chi2_stated = _reduced_chi2(problem, model, var)
-            excess = np.where((chi2_stated > EXCESS_CHI2)[:, None],
-                              estimate_excess_noise(problem, problem.measurement - model, var, model), 0.0)
+            noisy = chi2_stated > EXCESS_CHI2
+            if not noisy.any() and not np.any(excess > 0):
+                break  # the stated variances hold: a further pass would repeat the last one
+            excess = np.where(noisy[:, None], estimate_excess_noise(problem, problem.measurement - model, var, model),
+                              0.0)
         var = var + excess
         if k == 0 and passes > 1:
             # A robust first pass: a 5 % relative floor and loose tolerances, so that noise
             # the stated variances miss cannot steer it far; the passes after it weigh the
             # pixels by what the residuals show.
             var = var + (0.05 * model) ** 2
-            tol = (1e-4, 1e-6)
+            tol = (1e-4, 1e-3)
         w = np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
         # Tolerances as arrays: one compiled solve for every pass.
-        theta, converged, steps = _solve(geom, jnp.asarray(theta), m, jnp.asarray(w), r, path, ll, lls,
-                                         jnp.asarray(tol[0]), jnp.asarray(tol[1]), max_steps)
-        theta = np.asarray(theta)
-    q = to_q(theta)
-    res, jac = _jacobian_physical(geom, jnp.asarray(q), m, jnp.asarray(w), r, path, ll, lls)
-    res, jac = np.asarray(res), np.asarray(jac)
+        solve_args = (m, jnp.asarray(w), r, path, ll, lls, jnp.asarray(tol[0]), jnp.asarray(tol[1]))
+        if k == 0:
+            u, converged, steps = (np.asarray(a) for a in _solve(geom, jnp.asarray(u), *solve_args, max_steps))
+        else:
+            # From the previous pass's optimum: Gauss–Newton, unless it fails or ends with a
+            # larger loss than it started from (then Levenberg–Marquardt, from where it began).
+            u_gn, ok_gn, steps_gn = (np.asarray(a) for a in _solve(geom, jnp.asarray(u), *solve_args, 16, polish=True))
+            loss_start = _loss(geom, u, solve_args)
+            ok_gn = ok_gn & (_loss(geom, u_gn, solve_args) <= loss_start * (1 + 1e-9) + 1e-9) & np.all(
+                np.isfinite(u_gn), axis=1)
+            if not ok_gn.all():
+                u_lm, ok_lm, steps_lm = (np.asarray(a) for a in _solve(geom, jnp.asarray(u), *solve_args, max_steps))
+                u_gn = np.where(ok_gn[:, None], u_gn, u_lm)
+                steps_gn = np.where(ok_gn, steps_gn, steps_gn + steps_lm)
+                ok_gn = ok_gn | ok_lm
+            u, converged, steps = u_gn, ok_gn, steps_gn
+        q = u_to_q(u)
+    res, jac = (np.asarray(a) for a in _jacobian_physical(geom, jnp.asarray(q), m, jnp.asarray(w), r, path, ll, lls))
     n_pix = problem.mask.sum(axis=1)
     chi2 = np.sum(res[:, :-1] ** 2, axis=1)
     chi2_red = chi2 / np.maximum(n_pix - 4, 1)
@@ -278,20 +367,23 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     # Only the data's part is scaled: the prior on L is what it is.
     birge = np.maximum(chi2_red, 1.0)[:, None, None]
     cov = np.linalg.pinv(hess_data / birge + hess_prior)
-    model, t = _model_at(problem, theta)
+    model, t = _model_at(problem, q)
     chi2_stated = _reduced_chi2(problem, model, stated_variance(problem, model, t))
-    return LsqResult(theta=theta, q=q, cov=cov, cov_unscaled=cov_u, chi2=chi2, n_pixels=n_pix, chi2_reduced=chi2_red,
+    return LsqResult(theta=u, q=q, cov=cov, cov_unscaled=cov_u, chi2=chi2, n_pixels=n_pix, chi2_reduced=chi2_red,
                      converged=np.asarray(converged), steps=np.asarray(steps), model=model, weights=w,
                      theta0=theta0, excess_noise=excess, chi2_reduced_stated=chi2_stated)
 
 
-def laplace_draws(q: np.ndarray, cov: np.ndarray, n: int = 20000, seed: int = 0) -> np.ndarray:
-    """Draws of q from N(q̂, cov) truncated to σa ≥ 0, σs > 0 (the priors' support)."""
+def laplace_draws(q: np.ndarray, cov: np.ndarray, n: int = 20000, seed: int = 0, truncate: bool = True) -> np.ndarray:
+    """Draws of q from N(q̂, cov), truncated to σa ≥ 0, σs > 0 (the priors' support, for
+    starting MCMC walkers), or with ``truncate=False`` to σs > 0 and σt > 0 only (the
+    sampling distribution of the unconstrained estimator, whose intervals are calibrated)."""
     rng = np.random.default_rng(seed)
     out = np.empty((0, 4))
     for _ in range(50):
         x = rng.multivariate_normal(q, cov, size=2 * n, method="eigh")
-        x = x[(x[:, 0] >= 0) & (x[:, 1] > 0)]
+        keep = (x[:, 1] > 0) & ((x[:, 0] >= 0) if truncate else (x[:, 0] + x[:, 1] > 0))
+        x = x[keep]
         out = np.concatenate([out, x])
         if len(out) >= n:
             break
@@ -302,11 +394,20 @@ def laplace_draws(q: np.ndarray, cov: np.ndarray, n: int = 20000, seed: int = 0)
 
 def summarize_q(draws: np.ndarray, point: np.ndarray | None = None) -> dict:
     """value/std/ci90 of σa, σs, σt, g from draws of q = (σa, σs, atanh g, log L); the value is
-    the draws' median, or ``point`` (with σa clipped at 0) when given."""
+    the draws' median, or ``point`` when given.
+
+    Draws and point may have σa < 0 (the unconstrained estimator of ``fit_least_squares``): σt's
+    summary keeps them (σt = σa + σs is then unbiased and its interval calibrated), while
+    σa's value and interval are clipped at 0 — a clipped interval holds a non-negative
+    truth exactly as often as the unclipped one.
+    """
     out = summarize_draws(np.stack([draws[:, 0], draws[:, 1], np.tanh(draws[:, 2])], axis=-1))
     if point is not None:
-        sa = max(float(point[0]), 0.0)
-        at = {"sigma_a": sa, "sigma_s": float(point[1]), "sigma_t": sa + float(point[1]), "g": float(np.tanh(point[2]))}
+        at = {"sigma_a": float(point[0]), "sigma_s": float(point[1]), "sigma_t": float(point[0] + point[1]),
+              "g": float(np.tanh(point[2]))}
         for key, value in at.items():
             out[key]["value"] = value
+    sa = out["sigma_a"]
+    sa["value"] = max(sa["value"], 0.0)
+    sa["ci90"] = [max(sa["ci90"][0], 0.0), max(sa["ci90"][1], 0.0)]
     return out

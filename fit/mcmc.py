@@ -111,11 +111,9 @@ def log_likelihood_exact(problem: FitProblem, c: int, xs: np.ndarray, w: np.ndar
     from .lsq import _predict
 
     xs = np.asarray(xs, float)
-    sigma_t = xs[:, 0] + xs[:, 1]
-    albedo = np.clip(xs[:, 1] / sigma_t, 1e-12, 1 - 1e-12)
-    theta = np.stack([np.log(sigma_t), np.log(albedo / (1 - albedo)), np.arctanh(xs[:, 2]), xs[:, 3]], axis=-1)
+    q = np.stack([xs[:, 0], xs[:, 1], np.arctanh(xs[:, 2]), xs[:, 3]], axis=-1)
     ref = np.broadcast_to(problem.reference[c], (len(xs),) + problem.reference[c].shape)
-    model = np.asarray(_predict(problem.geom, jnp.asarray(theta), jnp.asarray(ref), jnp.asarray(problem.path)))
+    model = np.asarray(_predict(problem.geom, jnp.asarray(q), jnp.asarray(ref), jnp.asarray(problem.path)))
     return -0.5 * np.sum(((problem.measurement[c] - model) * w) ** 2, axis=-1) / scale
 
 
@@ -160,8 +158,10 @@ def run_mcmc(problem: FitProblem, lsq: LsqResult, settings: McmcSettings | None 
         backend, done = _backend(settings, ch, k)
         start = None
         if done == 0:
-            qs = laplace_draws(q, lsq.cov[c], n=k, seed=settings.seed + 101 * c)
-            start = np.column_stack([qs[:, 0], qs[:, 1], np.tanh(qs[:, 2]), qs[:, 3]])
+            # Walkers from the Laplace approximation, σa reflected into the prior's support
+            # (the unconstrained optimum may lie below 0; reflection keeps the spread).
+            qs = laplace_draws(q, lsq.cov[c], n=k, seed=settings.seed + 101 * c, truncate=False)
+            start = np.column_stack([np.abs(qs[:, 0]), qs[:, 1], np.tanh(qs[:, 2]), qs[:, 3]])
             if len(start) < k:  # a degenerate covariance: jitter about the optimum
                 base = np.array([max(q[0], 0.0), q[1], np.tanh(q[2]), q[3]])
                 start = base + 1e-6 * np.abs(base) * rng.standard_normal((k, 4))

@@ -137,8 +137,12 @@ def inside_tank(scene: Scene) -> np.ndarray:
 
 
 def build_problem(scene: Scene, meas: Bundle, ref: Bundle, model_error: float = 0.0,
-                  geom: RenderGeometry | None = None) -> FitProblem:
-    """Check the images against each other and the setup, and set up the measurement model."""
+                  geom: RenderGeometry | None = None, flux_accuracy: float = BULB_FLUX_ACCURACY) -> FitProblem:
+    """Check the images against each other and the setup, and set up the measurement model.
+
+    ``flux_accuracy``: the relative accuracy of the model's bulb flux, part of the prior on
+    L (0 only for images the model rendered itself, which have no such error: tests of
+    the error bars' calibration)."""
     _check_inputs(scene, meas, ref)
     geom = geom if geom is not None else prepare_render(scene)
     c = scene.n_channels
@@ -187,7 +191,7 @@ def build_problem(scene: Scene, meas: Bundle, ref: Bundle, model_error: float = 
                              f"{ref.channels[ch]}: bulb level {level:.3g}, background {background:.3g})")
         log_l[ch] = np.log(flux / model_flux)
         stat = np.sqrt(vr[ch][use].sum()) / flux
-        log_l_std[ch] = np.hypot(stat, BULB_FLUX_ACCURACY)
+        log_l_std[ch] = max(np.hypot(stat, flux_accuracy), 1e-9)
     if not mask.any():
         raise InputError(f"{meas.source or 'measurement'}: no pixel is valid in both images")
     return FitProblem(scene=scene, geom=geom, channels=tuple(scene.channels), shape=(h, w),

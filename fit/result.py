@@ -32,12 +32,15 @@ def posterior_samples(problem: FitProblem, lsq: LsqResult, mcmc=None, seed: int 
     any, otherwise the Laplace approximation (Gaussian about the least-squares point)."""
     if mcmc is not None:
         return dict(mcmc.draws)
-    return {ch: laplace_draws(lsq.q[c], lsq.cov[c], seed=seed + c) for c, ch in enumerate(problem.channels)}
+    return {ch: laplace_draws(lsq.q[c], lsq.cov[c], seed=seed + c, truncate=False)
+            for c, ch in enumerate(problem.channels)}
 
 
 def physical_draws(samples: dict) -> dict:
-    """(N, 3) draws of (σa, σs, g) per channel from draws of q."""
-    return {ch: np.stack([q[:, 0], q[:, 1], np.tanh(q[:, 2])], axis=-1) for ch, q in samples.items()}
+    """(N, 3) draws of (σa, σs, g) per channel from draws of q, σa censored at 0 (a medium
+    to propagate must absorb ≥ 0; the Laplace draws of the unconstrained estimator may
+    not)."""
+    return {ch: np.stack([np.maximum(q[:, 0], 0.0), q[:, 1], np.tanh(q[:, 2])], axis=-1) for ch, q in samples.items()}
 
 
 def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, method: str = "laplace",
@@ -59,6 +62,11 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
     for c, ch in enumerate(problem.channels):
         # the Laplace summary is centred on the least-squares point, an MCMC one on the median
         est = summarize_q(samples[ch], lsq.q[c] if laplace else None)
+        if laplace:
+            # σa alone from the Gaussian truncated to σa ≥ 0 (the posterior under its flat
+            # prior): an interval that cannot collapse to [0, 0] when the unconstrained
+            # optimum lies below 0, with its value (the median) inside it.
+            est["sigma_a"] = summarize_q(laplace_draws(lsq.q[c], lsq.cov[c], seed=seed + c))["sigma_a"]
         estimates[ch] = est
         covariance[ch] = {"params": ["sigma_a", "sigma_s", "g"], "matrix": np.cov(phys[ch], rowvar=False).tolist()}
         q = lsq.q[c]

@@ -84,37 +84,34 @@ def test_mcmc_agrees_with_laplace_and_resumes(small, tmp_path):
 
 
 def test_laplace_intervals_are_calibrated_over_noise_draws(small):
-    """20 noise draws × 3 channels: each 90 % interval of σs, σt and g holds the truth in
-    80-97 % of the 60 (binomial std 3.9 %), and the scatter of the estimates matches
-    their stated std within 1.3x (the Cramér-Rao check of the issue is
-    the benchmark's, with 200 draws)."""
+    """20 noise draws × 3 channels: each 90 % interval of σa, σs, σt and g holds the truth
+    in 80-97 % of the 60 (binomial std 3.9 %), and the scatter of the estimates matches
+    their stated std within 1.3x (the Cramér-Rao check of the issue is the benchmark's,
+    with 200 draws). The model's own images have no bulb-flux error, so the prior on L
+    here holds the reference's photon noise only (flux_accuracy = 0)."""
     scene, geom = small
     rng = np.random.default_rng(11)
-    hits = {"sigma_s": 0, "sigma_t": 0, "g": 0}
+    hits = {"sigma_a": 0, "sigma_s": 0, "sigma_t": 0, "g": 0}
     values, stds = {k: [] for k in hits}, {k: [] for k in hits}
     n = 20
     for _ in range(n):
         ref, meas = _pair(scene, geom, rng)
-        problem = build_problem(scene, meas, ref, model_error=0.0, geom=geom)
-        result, _ = fit_summary(problem, fit_least_squares(problem, passes=2))
+        problem = build_problem(scene, meas, ref, model_error=0.0, geom=geom, flux_accuracy=0.0)
+        result, _ = fit_summary(problem, fit_least_squares(problem))
         for c, ch in enumerate(scene.channels):
-            truth = {"sigma_s": TRUTH["sigma_s"][c], "sigma_t": TRUTH["sigma_s"][c] + TRUTH["sigma_a"][c],
-                     "g": TRUTH["g"][c]}
+            truth = {"sigma_a": TRUTH["sigma_a"][c], "sigma_s": TRUTH["sigma_s"][c],
+                     "sigma_t": TRUTH["sigma_s"][c] + TRUTH["sigma_a"][c], "g": TRUTH["g"][c]}
             for key in hits:
                 est = result["estimates"][ch][key]
                 hits[key] += est["ci90"][0] <= truth[key] <= est["ci90"][1]
                 values[key].append((est["value"] - truth[key]) / truth[key])
                 stds[key].append(est["std"] / truth[key])
-    # σt and g: calibrated. σs: its std holds the 0.5 % accuracy of the model's bulb flux
-    # (the prior on L), a systematic that does not vary from draw to draw, so over draws of
-    # the model's own images its intervals may only be conservative.
-    assert 0.80 <= hits["g"] / (3 * n) <= 0.97, hits["g"]
-    # σt under-covers: 47 of 60 (78 %) measured with this seed — open in issue 5 (the
-    # extinction is pinned by the bulb's few pixels, where the Gaussian approximation is
-    # weakest); the band here guards against it getting worse.
-    assert 0.70 <= hits["sigma_t"] / (3 * n) <= 0.97, hits["sigma_t"]
-    assert hits["sigma_s"] / (3 * n) >= 0.85
+    for key in hits:
+        assert 0.80 <= hits[key] / (3 * n) <= 0.97, (key, hits[key])
     ratio = np.std(values["g"]) / np.sqrt(np.mean(np.square(stds["g"])))
     assert 1 / 1.3 < ratio < 1.3, ratio
     ratio_s = np.std(values["sigma_s"]) / np.sqrt(np.mean(np.square(stds["sigma_s"])))
-    assert ratio_s < 1.3, ratio_s
+    assert 1 / 1.3 < ratio_s < 1.3, ratio_s
+    # σt unbiased: the mean error within 3 standard errors (a bounded albedo left it at +0.5 std)
+    z_t = np.array(values["sigma_t"]) / np.array(stds["sigma_t"])
+    assert abs(z_t.mean()) < 3 * z_t.std() / np.sqrt(len(z_t)), z_t.mean()
