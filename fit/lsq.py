@@ -43,7 +43,7 @@ import optimistix as optx
 
 from model.estimates import summarize_draws
 
-from .problem import FitProblem, glow_shape, to_physical, to_theta
+from .problem import FitProblem, glow_shape, predict_q, to_physical, to_theta
 
 __all__ = ["LsqResult", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q", "to_q",
            "G_SCAN", "estimate_excess_noise", "stated_variance", "local_mean"]
@@ -177,14 +177,6 @@ def initial_guess(problem: FitProblem) -> np.ndarray:
     return theta0
 
 
-def _model_q(geom, q, r, path):
-    """One channel's model (P,) at q = (σa, σs, atanh g, log L): it depends on σt = σa + σs,
-    σs, g and L only, so it is defined for σa < 0 too."""
-    sigma_t = jnp.maximum(q[0] + q[1], 1e-12)
-    glow = glow_shape(geom, sigma_t, jnp.tanh(q[2])).astype(jnp.float64)
-    return jnp.exp(-sigma_t * path) * r + q[1] * jnp.exp(q[3]) * glow
-
-
 def u_to_q(u):
     """Solver coordinates u = (log σt, log σs, atanh g, log L) → q = (σa, σs, atanh g, log L):
     σt > 0 and σs > 0 by construction, σa = σt − σs of either sign (no bound to creep
@@ -201,10 +193,8 @@ def q_to_u(q):
 
 
 def _residual(u, args):
-    geom, m, w, r, path, log_l, log_l_std = args
-    data = (m - _model_q(geom, u_to_q(u), r, path)) * w
-    prior = (u[3] - log_l) / log_l_std
-    return jnp.concatenate([data, prior[None]])
+    """The residual in the solver's coordinates u (``u_to_q``)."""
+    return _residual_physical(u_to_q(u), args)
 
 
 @eqx.filter_jit
@@ -245,7 +235,7 @@ def _residual_physical(q, args):
     taken: linear in the coefficients, so that σa near 0 keeps a finite width."""
     geom, m, w, r, path, log_l, log_l_std = args
     prior = (q[3] - log_l) / log_l_std
-    return jnp.concatenate([(m - _model_q(geom, q, r, path)) * w, prior[None]])
+    return jnp.concatenate([(m - predict_q(geom, q, r, path)) * w, prior[None]])
 
 
 @eqx.filter_jit
@@ -265,7 +255,7 @@ def to_q(theta: np.ndarray) -> np.ndarray:
 
 @eqx.filter_jit
 def _predict(geom, q, r, path):
-    return jax.lax.map(lambda a: _model_q(geom, a[0], a[1], path), (q, r))
+    return jax.lax.map(lambda a: predict_q(geom, a[0], a[1], path), (q, r))
 
 
 def _model_at(problem: FitProblem, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

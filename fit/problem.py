@@ -40,7 +40,7 @@ from model import InputError, Medium, Scene, prepare_render, render_components
 from model.bundle import Bundle
 from model.render import RenderGeometry, channel_glow, pixel_corners_valid
 
-__all__ = ["FitProblem", "build_problem", "to_physical", "to_theta", "glow_shape", "predict_channel",
+__all__ = ["FitProblem", "build_problem", "to_physical", "to_theta", "glow_shape", "predict_q", "predict_channel",
            "BULB_FLUX_ACCURACY", "inside_tank"]
 
 BULB_FLUX_ACCURACY = 0.005  # relative; the model's sub-pixel bulb flux (tests/test_render.py)
@@ -237,8 +237,16 @@ def glow_shape(geom: RenderGeometry, sigma_t, g):
     return _glow_shape(geom, sigma_t, g)
 
 
+def predict_q(geom: RenderGeometry, q, reference, path):
+    """The model of one channel's measurement (P,) at q = (σa, σs, atanh g, log L). It
+    depends on σt = σa + σs, σs, g and L only, so it is defined for σa < 0 too."""
+    sigma_t = jnp.maximum(q[0] + q[1], 1e-12)
+    glow = glow_shape(geom, sigma_t, jnp.tanh(q[2])).astype(jnp.float64)
+    return jnp.exp(-sigma_t * path) * reference + q[1] * jnp.exp(q[3]) * glow
+
+
 def predict_channel(geom: RenderGeometry, theta, reference, path):
-    """The model of one channel's measurement (P,) at θ = (log σt, logit ϖ, atanh g, log L)."""
+    """The same model at θ = (log σt, logit ϖ, atanh g, log L)."""
     p = to_physical(theta)
-    glow = glow_shape(geom, p["sigma_t"], p["g"]).astype(jnp.float64)
-    return jnp.exp(-p["sigma_t"] * path) * reference + p["sigma_s"] * p["source"] * glow
+    q = jnp.stack([p["sigma_a"], p["sigma_s"], theta[2], theta[3]])
+    return predict_q(geom, q, reference, path)

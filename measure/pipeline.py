@@ -10,7 +10,7 @@ import numpy as np
 from model.bundle import estimate_variance, read_bundle
 from model.errors import InputError
 
-from .align import apply_shifts, estimate_shifts, frame_disagreement
+from .align import PAIR_SPAN, apply_shifts, estimate_shifts, frame_disagreement
 from .merge import NoiseModel, estimate_noise, merge_exposures, predicted_rate
 from .response import Response, calibrate_response, linear_response, response_from_meta, srgb_response
 from .source import locate_source
@@ -108,7 +108,7 @@ def measure_stack(path, response: str | None = None, black_level=None, white_lev
         # auto: first the chain of neighbouring frames (a third of the registrations); the
         # redundant network, whose consistency decides, only if that chain finds motion.
         pairs = {}
-        shifts, ref, fit = estimate_shifts(signals, exposures, usable, saturation, span=1 if align == "auto" else 3,
+        shifts, ref, fit = estimate_shifts(signals, exposures, usable, saturation, span=1 if align == "auto" else PAIR_SPAN,
                                            registrations=pairs)
         if align == "auto" and max(max(abs(dy), abs(dx)) for dy, dx in shifts) > 0.05:
             shifts, ref, fit = estimate_shifts(signals, exposures, usable, saturation, registrations=pairs)

@@ -29,6 +29,7 @@ IMAGE_EXTENSIONS = {".exr", ".tif", ".tiff", ".png", ".jpg", ".jpeg", ".hdr", ".
                     ".tga", ".dpx", ".jp2", ".webp", ".heic", ".avif", ".sgi", ".rgb", ".fits", ".psd"} | RAW_EXTENSIONS
 _TOP_KEYS = {"response", "black_level", "white_level", "frame"}
 _FRAME_KEYS = {"file", "exposure"}
+_EXPOSURE_KEYS = ("ExposureTime", "Exif:ExposureTime", "exif:ExposureTime")  # as OpenImageIO names them
 
 
 @dataclass
@@ -132,14 +133,14 @@ def _read_raw(path: Path) -> tuple[np.ndarray, dict]:
     if pattern.shape != (2, 2):
         raise InputError(f"{path}: camera raw with a {pattern.shape[0]}×{pattern.shape[1]} colour tile "
                          "(only 2×2 Bayer mosaics)")
-    rgb, base, white = bayer_superpixels(mosaic, pattern, desc, black, white)
+    try:
+        rgb, base, white = bayer_superpixels(mosaic, pattern, desc, black, white)
+    except InputError as e:
+        raise InputError(f"{path}: {e}") from None
     meta = {"channels": ("R", "G", "B"), "format": "raw", "bits": 16, "black_level": base, "white_level": white}
     try:  # EXIF through OpenImageIO (a DNG, and most raw formats, carry ExposureTime)
         _, m = read_image(path)
-        for key in ("ExposureTime", "Exif:ExposureTime", "exif:ExposureTime"):
-            if key in m:
-                meta["ExposureTime"] = m[key]
-                break
+        meta.update({key: m[key] for key in _EXPOSURE_KEYS if key in m})
     except InputError:
         pass
     return rgb, meta
@@ -157,7 +158,7 @@ def _read_frame(path: Path) -> tuple[np.ndarray, dict]:
 
 
 def _exposure_of(path: Path, meta: dict) -> float:
-    for key in ("ExposureTime", "Exif:ExposureTime", "exif:ExposureTime"):
+    for key in _EXPOSURE_KEYS:
         if key in meta:
             try:
                 t = float(meta[key])
