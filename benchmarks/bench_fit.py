@@ -131,9 +131,17 @@ def _calibration(n_draws: int = 200, n_mcmc: int = 30) -> dict:
                 seconds=time.perf_counter() - start, mcmc_seconds=t_mcmc, n_draws=n_draws, n_mcmc=n_mcmc)
 
 
+RUNS = (("default", {}), ("converged", dict(ftol=1e-14, xtol=1e-14, gtol=1e-14, diff_step=1e-4)))
+
+
 def _speed() -> dict:
     """Least squares at 512×512×3 after compilation, and scipy's finite-difference solver on
-    the same residual (the same model, weights, prior and starting point)."""
+    the same residual (the same model, weights, prior and starting point).
+
+    scipy solves each channel's four parameters separately (a Jacobian by 2-point
+    differences costs 5 renders of one channel, not 13 of all three), run twice: with its
+    default tolerances, and with tolerances tight enough to reach our optimum (its
+    defaults stop early, at xtol, far from it)."""
     from scipy.optimize import least_squares
 
     from fit.lsq import initial_guess, q_to_u, to_q, u_to_q
@@ -146,29 +154,26 @@ def _speed() -> dict:
     t0 = time.perf_counter()
     lsq = fit_least_squares(problem)
     t_ours = time.perf_counter() - t0
-    # scipy: one residual function over all channels (12 parameters), the weights of our
-    # last pass, from our initial guess.
     u0 = q_to_u(to_q(initial_guess(problem)))
     w = jnp.asarray(lsq.weights)
     m, r, path = jnp.asarray(problem.measurement), jnp.asarray(problem.reference), jnp.asarray(problem.path)
     ll, lls = jnp.asarray(problem.log_source), jnp.asarray(problem.log_source_std)
-
-    @jax.jit
-    def residual_all(u_flat):
-        u = u_flat.reshape(-1, 4)
-        return jax.lax.map(lambda a: _residual(a[0], (problem.geom, a[1], a[2], a[3], path, a[4], a[5])),
-                           (u, m, w, r, ll, lls)).ravel()
-
-    fun = lambda x: np.asarray(residual_all(jnp.asarray(x)))  # noqa: E731
-    fun(u0.ravel())  # compile
-    t0 = time.perf_counter()
-    sol = least_squares(fun, u0.ravel(), jac="2-point", method="trf", max_nfev=2000)
-    t_scipy = time.perf_counter() - t0
-    theirs = u_to_q(sol.x.reshape(-1, 4))
-    agree = max(float(np.max(np.abs(theirs[:, 1] / lsq.q[:, 1] - 1))),
-                float(np.max(np.abs(np.tanh(theirs[:, 2]) - np.tanh(lsq.q[:, 2])))))
-    return dict(ours=t_ours, scipy=t_scipy, nfev=sol.nfev, scipy_status=sol.status, agree=agree,
-                steps=lsq.steps.tolist(), pixels=int(problem.mask.sum()))
+    residual = jax.jit(lambda u, c: _residual(u, (problem.geom, m[c], w[c], r[c], path, ll[c], lls[c])))
+    std = np.sqrt(np.einsum("cii->ci", lsq.cov_unscaled))  # of q; σs and atanh g are q's [1], [2]
+    runs = {}
+    for name, tol in RUNS:
+        t_total, nfev, worst = 0.0, 0, 0.0
+        for c in range(problem.n_channels):
+            fun = lambda x, c=c: np.asarray(residual(jnp.asarray(x), c))  # noqa: E731
+            fun(u0[c])  # compile
+            t0 = time.perf_counter()
+            sol = least_squares(fun, u0[c], jac="2-point", method="trf", max_nfev=2000, **tol)
+            t_total += time.perf_counter() - t0
+            nfev += sol.nfev
+            q = u_to_q(sol.x)
+            worst = max(worst, abs(q[1] - lsq.q[c, 1]) / std[c, 1], abs(q[2] - lsq.q[c, 2]) / std[c, 2])
+        runs[name] = dict(seconds=t_total, nfev=nfev, off=worst)
+    return dict(ours=t_ours, scipy=runs, steps=lsq.steps.tolist(), pixels=int(problem.mask.sum()))
 
 
 def _mcmc_speed() -> dict:
@@ -197,17 +202,20 @@ def run() -> str:
                                              f"{cal['stated'][ch][k]:.2f})" for k in KEYS) + " |"
                     for ch in cal["efficiency"])
     n_l, n_e = cal["counts"]["laplace"], cal["counts"]["emcee"]
+    sc = speed["scipy"]
     t_mc_fit = mcmc["seconds"] * 1000 / max(mcmc["n_eff"], 1)
     return f"""## Fit: speed, calibration, efficiency (issue 5)
 
-Least squares (optimistix Levenberg–Marquardt, then Gauss–Newton passes, all channels) on the default
-512×512 RGB setup, the model's image plus noise, after compilation: **{speed['ours']:.2f} s**
-({speed['pixels']} pixel values; steps per channel {speed['steps']}). `scipy.optimize.least_squares`
-(trf, 2-point finite differences) on the same residual from the same start:
-**{speed['scipy']:.1f} s** ({speed['nfev']} residual evaluations, status {speed['scipy_status']}),
-{speed['scipy'] / speed['ours']:.1f}× slower; its σs and g differ from ours by at most {speed['agree']:.1e}
-(relative, and absolute).
-Targets: < 10 s, ≥ 10× faster than scipy.
+Least squares (optimistix: Levenberg–Marquardt on a 20 000-pixel sample, then Gauss–Newton passes
+on the whole image, all channels) on the default 512×512 RGB setup, the model's image plus noise,
+after compilation: **{speed['ours']:.2f} s** ({speed['pixels']} pixel values; steps per channel in the
+last pass {speed['steps']}). `scipy.optimize.least_squares` (trf, 2-point finite differences) on the
+same residual, channel by channel, from the same start, with the weights of our last pass:
+with its default tolerances **{sc['default']['seconds']:.1f} s** ({sc['default']['nfev']} residual evaluations),
+stopping {sc['default']['off']:.2f} standard deviations from our optimum in σs or g;
+with ftol = xtol = gtol = 10⁻¹⁴ **{sc['converged']['seconds']:.1f} s** ({sc['converged']['nfev']} evaluations),
+{sc['converged']['off']:.3f} std away. Ours is {sc['default']['seconds'] / speed['ours']:.1f}× and
+{sc['converged']['seconds'] / speed['ours']:.1f}× faster. Targets: < 10 s, ≥ 10× faster than scipy.
 
 emcee (32 walkers, 3000 steps, vectorised log-probability) on 128×128: {mcmc['n_eff']:.0f} effective
 samples per parameter (the smallest over channels) in {mcmc['seconds']:.1f} s, acceptance

@@ -43,11 +43,14 @@ import optimistix as optx
 
 from model.estimates import summarize_draws
 
+from model.render import restrict_to_pixels
+
 from .problem import FitProblem, glow_shape, predict_q, to_physical, to_theta
 
 __all__ = ["LsqResult", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q", "to_q",
-           "G_SCAN", "estimate_excess_noise", "stated_variance", "local_mean"]
+           "G_SCAN", "sample_pixels", "estimate_excess_noise", "stated_variance", "local_mean"]
 
+POLISH_TOL = 0.05  # standard deviations: Gauss–Newton stops when no parameter moves by more
 EXCESS_CHI2 = 1.5  # reduced χ² with the stated variances above which excess noise is estimated
 G_SCAN = np.array([-0.3, 0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.92, 0.94, 0.96, 0.975])
 
@@ -137,9 +140,30 @@ def _scan_g(geom, sigma_t, g_values):
     return jax.lax.map(lambda st: jax.lax.map(lambda g: glow_shape(geom, st, g), g_values), sigma_t)
 
 
-def initial_guess(problem: FitProblem) -> np.ndarray:
-    """θ₀ (C, 4) from the data: bulb attenuation for σt, a g scan for g and σs."""
+SAMPLE_PIXELS = 20000  # about this many pixels of the glow for the first estimate and pass
+
+
+def sample_pixels(problem: FitProblem) -> np.ndarray:
+    """(P,) bool: a regular grid of about SAMPLE_PIXELS pixels, plus the pixels the bulb
+    covers (which pin σt). The initial guess and the robust first pass use only these:
+    they need a starting point, not the image's full precision, and cost a fraction of it
+    (the rays near the bulb, integrated directly, are most of a render's cost)."""
+    h, w = problem.shape
+    stride = max(1, int(np.sqrt(h * w / SAMPLE_PIXELS)))
+    grid = np.zeros((h, w), bool)
+    grid[stride // 2::stride, stride // 2::stride] = True
+    return grid.ravel() | (np.asarray(problem.geom.bulb_coverage).ravel() > 0)
+
+
+def initial_guess(problem: FitProblem, geom=None) -> np.ndarray:
+    """θ₀ (C, 4) from the data: bulb attenuation for σt, a g scan for g and σs.
+
+    ``geom``: the geometry to scan with, by default the problem's restricted to the
+    ``sample_pixels`` away from the bulb (the scan renders 13 mean cosines per channel)."""
     c = problem.n_channels
+    # The scan weighs the glow away from the bulb only: rays there are all it renders.
+    keep = sample_pixels(problem) & ~problem.near_bulb
+    geom = restrict_to_pixels(problem.geom, keep) if geom is None else geom
     centre_path = float(np.max(problem.path[problem.bulb_core])) if problem.bulb_core.any() else float(
         np.median(problem.path))
     sigma_t0 = np.full(c, 1e-4)
@@ -149,7 +173,7 @@ def initial_guess(problem: FitProblem) -> np.ndarray:
             t = problem.measurement[ch][core].sum() / max(problem.reference[ch][core].sum(), 1e-300)
             if 0 < t < 1:
                 sigma_t0[ch] = max(-np.log(t) / centre_path, 1e-6)
-    shapes = np.asarray(_scan_g(problem.geom, jnp.asarray(sigma_t0), jnp.asarray(G_SCAN)), np.float64)
+    shapes = np.asarray(_scan_g(geom, jnp.asarray(sigma_t0), jnp.asarray(G_SCAN)), np.float64)
     source = np.exp(problem.log_source)
     t = np.exp(-sigma_t0[:, None] * problem.path[None])  # (C, P)
     d = problem.measurement - t * problem.reference  # the glow, if σt0 were right
@@ -160,10 +184,10 @@ def initial_guess(problem: FitProblem) -> np.ndarray:
     # The glow alone: away from the bulb, whose pixels the guessed T would dominate, and
     # where the model has glow to compare (not the tank's edge pixels, whose few per mille
     # of glow a long exposure can measure to a precision that would outweigh the image).
-    positive = np.where(shapes > 0, shapes, np.nan)
+    positive = np.where((shapes > 0) & keep, shapes, np.nan)
     typical = np.nanmedian(positive, axis=-1, keepdims=True)
-    has_glow = np.all(shapes >= 0.01 * typical, axis=1)  # (C, P), for every scanned g
-    w2 = np.where(problem.near_bulb[None] | ~has_glow, 0.0, w * w)[:, None]  # (C, 1, P)
+    has_glow = np.all(shapes >= 0.01 * typical, axis=1) & keep  # (C, P), for every scanned g
+    w2 = np.where(problem.near_bulb[None] | ~has_glow | ~keep[None], 0.0, w * w)[:, None]  # (C, 1, P)
     den = np.sum(w2 * shapes * shapes, axis=-1)  # (C, NG)
     amp = np.maximum(np.sum(w2 * d[:, None] * shapes, axis=-1) / np.where(den > 0, den, np.inf), 0.0)
     chi2 = np.sum(w2 * (d[:, None] - amp[..., None] * shapes) ** 2, axis=-1)
@@ -197,37 +221,42 @@ def _residual(u, args):
     return _residual_physical(u_to_q(u), args)
 
 
+def _residual_scaled(y, args):
+    """The residual at u = origin + scale · y: with ``scale`` the parameters' standard
+    deviations, a step in y is measured in standard deviations."""
+    origin, scale = args[-2:]
+    return _residual(origin + scale * y, args[:-2])
+
+
 @eqx.filter_jit
-def _solve(geom, u0, m, w, r, path, log_l, log_l_std, rtol, atol, max_steps, polish: bool = False):
-    """Levenberg–Marquardt per channel, or with ``polish`` Gauss–Newton: from a point near
-    the optimum (a previous pass's) every Gauss–Newton step is taken, so it stops after a
-    step or two, where a trust region would reject steps whose loss rises at the level of
-    rounding and shrink for tens of steps before its termination test is reached."""
-    # The rms norm: the test on the residual's change then asks that pixels change little
-    # on average, not that the bulb's few most sensitive pixels stop changing at 1e-5.
+def _solve(geom, u0, m, w, r, path, log_l, log_l_std, rtol, atol, scale, max_steps, polish: bool = False):
+    """Levenberg–Marquardt per channel, or with ``polish`` Gauss–Newton, in y = (u − u0) / scale.
+
+    Levenberg–Marquardt (the first pass, scale 1) works in u with rms norms. The polish
+    starts near the optimum, where every Gauss–Newton step is taken (a trust region would
+    reject steps whose loss rises at the level of rounding and shrink for tens of steps);
+    ``scale`` is then the parameters' standard deviations and the norm the maximum, so
+    that ``atol`` is the largest change of any parameter in standard deviations — and of
+    any pixel's whitened residual, which a step that small cannot change by more."""
     if polish:
-        solver = optx.GaussNewton(rtol=rtol, atol=atol, norm=optx.rms_norm)
+        solver = optx.GaussNewton(rtol=rtol, atol=atol, norm=optx.max_norm)
     else:
+        # The rms norm: the test on the residual's change asks that pixels change little on
+        # average, not that the bulb's few most sensitive pixels stop changing at 1e-5.
         solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm)
 
-    def one(t0, m_c, w_c, r_c, ll, lls):
-        sol = optx.least_squares(_residual, solver, t0, args=(geom, m_c, w_c, r_c, path, ll, lls),
-                                 max_steps=max_steps, throw=False)
-        return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+    def one(t0, m_c, w_c, r_c, ll, lls, s):
+        sol = optx.least_squares(_residual_scaled, solver, jnp.zeros_like(t0),
+                                 args=(geom, m_c, w_c, r_c, path, ll, lls, t0, s), max_steps=max_steps, throw=False)
+        return t0 + s * sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
-    return jax.lax.map(lambda a: one(*a), (u0, m, w, r, log_l, log_l_std))
-
-
-@eqx.filter_jit
-def _loss_jit(geom, u, m, w, r, path, log_l, log_l_std):
-    return jax.lax.map(lambda a: jnp.sum(_residual(a[0], (geom,) + tuple(a[1:4]) + (path,) + tuple(a[4:])) ** 2),
-                       (u, m, w, r, log_l, log_l_std))
+    return jax.lax.map(lambda a: one(*a), (u0, m, w, r, log_l, log_l_std, scale))
 
 
-def _loss(geom, u, solve_args) -> np.ndarray:
-    """Σ residual² per channel at u."""
-    m, w, r, path, ll, lls = solve_args[:6]
-    return np.asarray(_loss_jit(geom, jnp.asarray(u), m, w, r, path, ll, lls))
+def _loss_of(problem: FitProblem, model: np.ndarray, w: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Σ residual² per channel (the solver's loss) from a model image already computed."""
+    prior = (q[:, 3] - problem.log_source) / problem.log_source_std
+    return np.sum(((problem.measurement - model) * w) ** 2, axis=1) + prior**2
 
 
 def _residual_physical(q, args):
@@ -245,6 +274,23 @@ def _jacobian_physical(geom, q, m, w, r, path, log_l, log_l_std):
         return _residual_physical(q_c, args), jax.jacfwd(_residual_physical)(q_c, args)
 
     return jax.lax.map(lambda a: one(*a), (q, m, w, r, log_l, log_l_std))
+
+
+def _std_u(geom_sample, u, solve_args, keep) -> np.ndarray:
+    """(C, 4) approximate standard deviations of u from the Jacobian on the pixel sample,
+    scaled to the whole image by the weights' share of Fisher information in the sample."""
+    m, w, r, path, ll, lls = solve_args
+    w_sample = jnp.where(jnp.asarray(keep)[None], w, 0.0)
+    q = jnp.asarray(u_to_q(u))
+    _, jac_q = _jacobian_physical(geom_sample, q, m, w_sample, r, path, ll, lls)
+    # dq/du: σa = e^{u0} − e^{u1}, σs = e^{u1}
+    st, ss = np.exp(u[:, 0]), np.exp(u[:, 1])
+    dq = np.zeros((len(u), 4, 4))
+    dq[:, 0, 0], dq[:, 0, 1], dq[:, 1, 1], dq[:, 2, 2], dq[:, 3, 3] = st, -ss, ss, 1.0, 1.0
+    jac = np.einsum("cpi,cij->cpj", np.asarray(jac_q)[:, :-1], dq)
+    share = np.sum(np.asarray(w_sample) ** 2, axis=1) / np.maximum(np.sum(np.asarray(w) ** 2, axis=1), 1e-300)
+    cov = np.linalg.pinv(np.einsum("cpi,cpj->cij", jac, jac)) * share[:, None, None]
+    return np.sqrt(np.maximum(np.einsum("cii->ci", cov), 1e-300))
 
 
 def to_q(theta: np.ndarray) -> np.ndarray:
@@ -298,6 +344,8 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     ``excess_noise``, a channel whose residuals scatter more than their stated variance
     (χ²_red > EXCESS_CHI2) is reweighted with the excess noise estimated from them
     (``estimate_excess_noise``)."""
+    keep = sample_pixels(problem)
+    geom_sample = restrict_to_pixels(problem.geom, keep)
     theta0 = initial_guess(problem) if theta0 is None else np.asarray(theta0, float)
     q0 = to_q(theta0)
     u = q_to_u(q0)
@@ -307,8 +355,8 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     ll, lls = jnp.asarray(problem.log_source), jnp.asarray(problem.log_source_std)
     converged = steps = None
     excess = np.zeros_like(problem.measurement)
+    model, t = _model_at(problem, q)
     for k in range(passes):
-        model, t = _model_at(problem, q)
         var = stated_variance(problem, model, t)
         tol = (rtol, atol)
         if k > 1 and excess_noise:
@@ -329,24 +377,49 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
             var = var + (0.05 * model) ** 2
             tol = (1e-4, 1e-3)
         w = np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
+        if k == 0 and passes > 1:
+            w = np.where(keep[None], w, 0.0)  # the first pass sees the sample only
         # Tolerances as arrays: one compiled solve for every pass.
-        solve_args = (m, jnp.asarray(w), r, path, ll, lls, jnp.asarray(tol[0]), jnp.asarray(tol[1]))
+        solve_args = (m, jnp.asarray(w), r, path, ll, lls)
+        tols = (jnp.asarray(tol[0]), jnp.asarray(tol[1]))
         if k == 0:
-            u, converged, steps = (np.asarray(a) for a in _solve(geom, jnp.asarray(u), *solve_args, max_steps))
+            u, converged, steps = (np.asarray(a) for a in _solve(geom_sample if passes > 1 else geom, jnp.asarray(u),
+                                                                 *solve_args, *tols, jnp.ones_like(u), max_steps))
+            q = u_to_q(u)
+            model, t = _model_at(problem, q)
+            continue
+        # From the previous pass's optimum: Gauss–Newton to a twentieth of a standard
+        # deviation, unless it fails or ends with a larger loss than it started from
+        # (then Levenberg–Marquardt, from where it began).
+        scale = jnp.asarray(_std_u(geom_sample, u, solve_args, keep))
+        polish = (jnp.asarray(0.0), jnp.asarray(POLISH_TOL), scale, 16)
+        loss_start = _loss_of(problem, model, w, q)
+        if k == 1:
+            # The floored pass can leave u hundreds of standard deviations from this pass's
+            # optimum: Gauss–Newton on the sample first, at a fraction of the cost.
+            sample_args = (m, jnp.where(jnp.asarray(keep)[None], solve_args[1], 0.0)) + solve_args[2:]
+            u_s, ok_s, _ = (np.asarray(a) for a in _solve(geom_sample, jnp.asarray(u), *sample_args, *polish,
+                                                          polish=True))
+            u_s = np.where((ok_s & np.all(np.isfinite(u_s), axis=1))[:, None], u_s, u)
         else:
-            # From the previous pass's optimum: Gauss–Newton, unless it fails or ends with a
-            # larger loss than it started from (then Levenberg–Marquardt, from where it began).
-            u_gn, ok_gn, steps_gn = (np.asarray(a) for a in _solve(geom, jnp.asarray(u), *solve_args, 16, polish=True))
-            loss_start = _loss(geom, u, solve_args)
-            ok_gn = ok_gn & (_loss(geom, u_gn, solve_args) <= loss_start * (1 + 1e-9) + 1e-9) & np.all(
-                np.isfinite(u_gn), axis=1)
-            if not ok_gn.all():
-                u_lm, ok_lm, steps_lm = (np.asarray(a) for a in _solve(geom, jnp.asarray(u), *solve_args, max_steps))
-                u_gn = np.where(ok_gn[:, None], u_gn, u_lm)
-                steps_gn = np.where(ok_gn, steps_gn, steps_gn + steps_lm)
-                ok_gn = ok_gn | ok_lm
-            u, converged, steps = u_gn, ok_gn, steps_gn
-        q = u_to_q(u)
+            u_s = u
+        u_gn, ok_gn, steps_gn = (np.asarray(a) for a in _solve(geom, jnp.asarray(u_s), *solve_args, *polish,
+                                                               polish=True))
+        ok_gn = ok_gn & np.all(np.isfinite(u_gn), axis=1)
+        q_gn = u_to_q(np.where(ok_gn[:, None], u_gn, u))
+        model_gn, t_gn = _model_at(problem, q_gn)
+        # A loss that rose by more than a tiny fraction of one unit of χ² (the float32
+        # renderer's rounding moves the loss by ~10⁻⁸ of itself).
+        ok_gn = ok_gn & (_loss_of(problem, model_gn, w, q_gn) <= loss_start * (1 + 1e-7) + 1e-3)
+        if not ok_gn.all():
+            u_lm, ok_lm, steps_lm = (np.asarray(a) for a in _solve(geom, jnp.asarray(u), *solve_args, *tols,
+                                                                   jnp.ones_like(u), max_steps))
+            u_gn = np.where(ok_gn[:, None], u_gn, u_lm)
+            steps_gn = np.where(ok_gn, steps_gn, steps_gn + steps_lm)
+            ok_gn = ok_gn | ok_lm
+            q_gn = u_to_q(u_gn)
+            model_gn, t_gn = _model_at(problem, q_gn)
+        u, q, converged, steps, model, t = u_gn, q_gn, ok_gn, steps_gn, model_gn, t_gn
     res, jac = (np.asarray(a) for a in _jacobian_physical(geom, jnp.asarray(q), m, jnp.asarray(w), r, path, ll, lls))
     n_pix = problem.mask.sum(axis=1)
     chi2 = np.sum(res[:, :-1] ** 2, axis=1)
@@ -357,7 +430,6 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     # Only the data's part is scaled: the prior on L is what it is.
     birge = np.maximum(chi2_red, 1.0)[:, None, None]
     cov = np.linalg.pinv(hess_data / birge + hess_prior)
-    model, t = _model_at(problem, q)
     chi2_stated = _reduced_chi2(problem, model, stated_variance(problem, model, t))
     return LsqResult(theta=u, q=q, cov=cov, cov_unscaled=cov_u, chi2=chi2, n_pixels=n_pix, chi2_reduced=chi2_red,
                      converged=np.asarray(converged), steps=np.asarray(steps), model=model, weights=w,

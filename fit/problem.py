@@ -225,9 +225,10 @@ def _glow_shape_jvp(primals, tangents):
 
 
 def _glow_and_partials(geom, x):
-    f = lambda v: _glow(geom, v[0], v[1])  # noqa: E731
-    value, d_st = jax.jvp(f, (x,), (jnp.array([1.0, 0.0], x.dtype),))
-    _, d_g = jax.jvp(f, (x,), (jnp.array([0.0, 1.0], x.dtype),))
+    # jax.linearize evaluates the renderer once; its linear map, vmapped over the two unit
+    # tangents, is one batched tangent pass (two separate jvps would evaluate it twice).
+    value, lin = jax.linearize(lambda v: _glow(geom, v[0], v[1]), x)
+    d_st, d_g = jax.vmap(lin)(jnp.eye(2, dtype=x.dtype))
     return value, (d_st, d_g)
 
 

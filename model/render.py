@@ -76,6 +76,7 @@ __all__ = [
     "RenderGeometry",
     "prepare_render",
     "prepare_points",
+    "restrict_to_pixels",
     "trace_points",
     "pixel_corners_valid",
     "render",
@@ -717,6 +718,25 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
         bulb_path=jnp.asarray(bulb_path.reshape(ny, nx), dtype),
         radiance_factor=jnp.asarray(centre["factor"].reshape(ny, nx), dtype),
     )
+
+
+def restrict_to_pixels(geom: RenderGeometry, keep: ArrayLike) -> RenderGeometry:
+    """The same geometry with the rays of the pixels outside ``keep`` (H·W,) bool dropped.
+
+    Images keep their shape; the dropped pixels come out 0. A render then costs in
+    proportion to the pixels kept (plus the table's fixed share): for fits that need only
+    a sample of the image, e.g. a first estimate."""
+    keep = np.asarray(keep, bool).ravel()
+
+    def rows(part):
+        if part is None:
+            return None
+        sel = keep[np.asarray(part.index)]
+        return jax.tree_util.tree_map(lambda a: a[sel] if isinstance(a, jax.Array) and a.ndim else a, part)
+
+    return eqx.tree_at(lambda g: (g.near, g.far, g.mirror, g.bulb), geom,
+                       (rows(geom.near), rows(geom.far), rows(geom.mirror), rows(geom.bulb)),
+                       is_leaf=lambda x: x is None)
 
 
 # ---------------------------------------------------------------------------------------
