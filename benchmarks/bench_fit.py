@@ -60,7 +60,7 @@ class _Pairs:
 
 
 def _truth_q(c):
-    return np.array([TRUTH["sigma_a"][c], TRUTH["sigma_s"][c], np.arctanh(TRUTH["g"][c]), np.log(RADIANCE)])
+    return np.array([TRUTH["sigma_a"][c], TRUTH["sigma_s"][c], np.arctanh(TRUTH["g"][c]), np.log(RADIANCE), 0.0])
 
 
 def _cramer_rao(pairs: _Pairs) -> dict:

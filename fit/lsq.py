@@ -1,13 +1,16 @@
 """Least-squares fit of σa, σs, g per channel and its Laplace approximation.
 
-The channels share the setup but no parameter, so each is its own four-parameter
-problem (fit.problem): all channels are solved in one compiled program, one after
-another (``jax.lax.map``; batching the glow with vmap across channels whose phase
-functions differ mis-evaluates on XLA:CPU, see model.render), by an
-optimistix Levenberg–Marquardt solve (Moré 1978; optimistix's trust-region form), which
-needs only four Jacobian columns per channel. Levenberg–Marquardt suits it: a small,
-well-scaled nonlinear least-squares problem whose Jacobian is cheap by forward-mode
-differentiation, started close to the answer by a data-driven guess:
+The channels share the setup but no parameter, so each is its own five-parameter
+problem (fit.problem: σa, σs, g, the source radiance L and κ, the log ratio of the
+extinction that shapes the glow to the one that dims the bulb): all channels are solved
+in one compiled program, one after another (``jax.lax.map``; batching the glow with vmap
+across channels whose phase functions differ mis-evaluates on XLA:CPU, see model.render).
+An optimistix Levenberg–Marquardt solve (Moré 1978; optimistix's trust-region form) on a
+20 000-pixel sample of the image gives a robust start; Gauss–Newton passes on the whole
+image finish (every step accepted near the optimum, termination in units of the
+parameters' standard deviations). Both suit a small, well-scaled nonlinear least-squares
+problem whose Jacobian is cheap by forward-mode differentiation (the glow's two partial
+derivatives serve all five columns), started close to the answer by a data-driven guess:
 
 - σt from the bulb's attenuation, T = Σ measurement / Σ reference over the pixels the
   bulb covers wholly, σt = −ln T / ℓ (an underestimate: the glow in front of the bulb
@@ -16,13 +19,13 @@ differentiation, started close to the answer by a data-driven guess:
   linear in it), the best of the scan kept.
 
 The weights 1/variance depend on the model (the reference's variance scales with T², a
-relative model-error floor with the model), so the fit is repeated with weights from
+relative model-error floor with the model's glow), so the fit is repeated with weights from
 the previous solution (iteratively reweighted least squares): a robust first pass with a
 5 % floor, a pass weighted by the stated variances and, where its residuals scatter more
 than those allow, a pass with the excess noise they show (``estimate_excess_noise``).
 
 Uncertainty: the Laplace approximation N(q̂, (JᵀJ)⁻¹) of the weighted residual's
-Gauss–Newton Hessian in q = (σa, σs, atanh g, log L) — linear in the coefficients, so
+Gauss–Newton Hessian in q = (σa, σs, atanh g, log L, κ) — linear in the coefficients, so
 that a σa near zero keeps its true width — about the unconstrained optimum (σa may come
 out below 0: the estimator then stays unbiased and its intervals calibrated; σa's
 reported value and interval are clipped at 0, σt's are not). When the reduced χ²
@@ -41,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from model.estimates import summarize_draws
+from model.estimates import shortest_interval, summarize_draws
 
 from model.render import restrict_to_pixels
 
@@ -50,6 +53,9 @@ from .problem import FitProblem, glow_shape, predict_q, to_physical, to_theta
 __all__ = ["LsqResult", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q", "to_q",
            "G_SCAN", "sample_pixels", "estimate_excess_noise", "stated_variance", "local_mean"]
 
+N_PARAMS = 5  # per channel: σa, σs, g, L and the glow's extinction ratio κ (fit.problem.predict_q)
+N_PRIORS = 2  # residual rows after the pixels: the priors on log L and on κ
+KAPPA_STD = 1.0  # prior std of κ = log(σt,glow / σt): wide, the data decide where they can
 POLISH_TOL = 0.05  # standard deviations: Gauss–Newton stops when no parameter moves by more
 EXCESS_CHI2 = 1.5  # reduced χ² with the stated variances above which excess noise is estimated
 G_SCAN = np.array([-0.3, 0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.92, 0.94, 0.96, 0.975])
@@ -57,9 +63,9 @@ G_SCAN = np.array([-0.3, 0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.92, 0.94,
 
 @dataclass
 class LsqResult:
-    theta: np.ndarray  # (C, 4) the optimum in the solver's coordinates u (``u_to_q``)
-    q: np.ndarray  # (C, 4) the same point as (σa, σs, atanh g, log L): the unconstrained optimum, σa may be < 0
-    cov: np.ndarray  # (C, 4, 4) Laplace covariance of q, data part scaled by max(1, χ²_red)
+    theta: np.ndarray  # (C, 5) the optimum in the solver's coordinates u (``u_to_q``)
+    q: np.ndarray  # (C, 5) the same point as (σa, σs, atanh g, log L, κ): the unconstrained optimum, σa may be < 0
+    cov: np.ndarray  # (C, 5, 5) Laplace covariance of q, data part scaled by max(1, χ²_red)
     cov_unscaled: np.ndarray
     chi2: np.ndarray  # (C,)
     n_pixels: np.ndarray  # (C,)
@@ -107,6 +113,12 @@ def _local_mean(v, guide, ok, window, log_ratio):
 def stated_variance(problem: FitProblem, model: np.ndarray, transmittance: np.ndarray) -> np.ndarray:
     """Per pixel: measurement, reference (× T²) and the relative model-error floor.
 
+    The floor applies to the rendered part of the model, the glow, not to T · reference:
+    that term is the reference photo itself, attenuated — no renderer error is in it, and
+    a floor on it would drown the bulb's attenuation, the one strong handle on σt in a
+    dilute medium (a 1 % floor against a 2 % attenuation left σt's std at ~10 % and its
+    value pulled 15–40 % low by the multiple scattering in the glow's fall-off).
+
     The measurement's variance enters as its local mean over pixels of like model level
     (``local_mean``): a variance estimated from a pixel's own samples — a Monte Carlo
     image's, or any HDR tool's — is correlated with its value (a pixel that came out low
@@ -114,7 +126,8 @@ def stated_variance(problem: FitProblem, model: np.ndarray, transmittance: np.nd
     neighbours of the same level, the weight no longer depends on the pixel's own noise,
     while a variance that follows the signal (a merged stack's) is left as it is."""
     var_m = local_mean(problem.var_measurement, model, problem.mask, problem.shape)
-    return var_m + transmittance**2 * problem.var_reference + (problem.model_error * model) ** 2
+    glow = model - transmittance * problem.reference
+    return var_m + transmittance**2 * problem.var_reference + (problem.model_error * glow) ** 2
 
 
 def estimate_excess_noise(problem: FitProblem, residual: np.ndarray, variance: np.ndarray, model: np.ndarray,
@@ -202,18 +215,18 @@ def initial_guess(problem: FitProblem, geom=None) -> np.ndarray:
 
 
 def u_to_q(u):
-    """Solver coordinates u = (log σt, log σs, atanh g, log L) → q = (σa, σs, atanh g, log L):
-    σt > 0 and σs > 0 by construction, σa = σt − σs of either sign (no bound to creep
-    toward when the data cannot tell σa from 0)."""
+    """Solver coordinates u = (log σt, log σs, atanh g, log L, κ) → q = (σa, σs, atanh g,
+    log L, κ): σt > 0 and σs > 0 by construction, σa = σt − σs of either sign (no bound
+    to creep toward when the data cannot tell σa from 0)."""
     xp = jnp if isinstance(u, jax.Array) else np
     sigma_t, sigma_s = xp.exp(u[..., 0]), xp.exp(u[..., 1])
-    return xp.stack([sigma_t - sigma_s, sigma_s, u[..., 2], u[..., 3]], axis=-1)
+    return xp.stack([sigma_t - sigma_s, sigma_s, u[..., 2], u[..., 3], u[..., 4]], axis=-1)
 
 
 def q_to_u(q):
     q = np.asarray(q, float)
-    return np.stack([np.log(np.maximum(q[..., 0] + q[..., 1], 1e-300)), np.log(q[..., 1]), q[..., 2], q[..., 3]],
-                    axis=-1)
+    return np.stack([np.log(np.maximum(q[..., 0] + q[..., 1], 1e-300)), np.log(q[..., 1]), q[..., 2], q[..., 3],
+                     q[..., 4]], axis=-1)
 
 
 def _residual(u, args):
@@ -256,15 +269,15 @@ def _solve(geom, u0, m, w, r, path, log_l, log_l_std, rtol, atol, scale, max_ste
 def _loss_of(problem: FitProblem, model: np.ndarray, w: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Σ residual² per channel (the solver's loss) from a model image already computed."""
     prior = (q[:, 3] - problem.log_source) / problem.log_source_std
-    return np.sum(((problem.measurement - model) * w) ** 2, axis=1) + prior**2
+    return np.sum(((problem.measurement - model) * w) ** 2, axis=1) + prior**2 + (q[:, 4] / KAPPA_STD) ** 2
 
 
 def _residual_physical(q, args):
-    """The residual in q = (σa, σs, atanh g, log L), where the Laplace approximation is
+    """The residual in q = (σa, σs, atanh g, log L, κ), where the Laplace approximation is
     taken: linear in the coefficients, so that σa near 0 keeps a finite width."""
     geom, m, w, r, path, log_l, log_l_std = args
-    prior = (q[3] - log_l) / log_l_std
-    return jnp.concatenate([(m - predict_q(geom, q, r, path)) * w, prior[None]])
+    prior = jnp.stack([(q[3] - log_l) / log_l_std, q[4] / KAPPA_STD])
+    return jnp.concatenate([(m - predict_q(geom, q, r, path)) * w, prior])
 
 
 @eqx.filter_jit
@@ -277,7 +290,7 @@ def _jacobian_physical(geom, q, m, w, r, path, log_l, log_l_std):
 
 
 def _std_u(geom_sample, u, solve_args, keep) -> np.ndarray:
-    """(C, 4) approximate standard deviations of u from the Jacobian on the pixel sample,
+    """(C, 5) approximate standard deviations of u from the Jacobian on the pixel sample,
     scaled to the whole image by the weights' share of Fisher information in the sample."""
     m, w, r, path, ll, lls = solve_args
     w_sample = jnp.where(jnp.asarray(keep)[None], w, 0.0)
@@ -285,18 +298,18 @@ def _std_u(geom_sample, u, solve_args, keep) -> np.ndarray:
     _, jac_q = _jacobian_physical(geom_sample, q, m, w_sample, r, path, ll, lls)
     # dq/du: σa = e^{u0} − e^{u1}, σs = e^{u1}
     st, ss = np.exp(u[:, 0]), np.exp(u[:, 1])
-    dq = np.zeros((len(u), 4, 4))
-    dq[:, 0, 0], dq[:, 0, 1], dq[:, 1, 1], dq[:, 2, 2], dq[:, 3, 3] = st, -ss, ss, 1.0, 1.0
-    jac = np.einsum("cpi,cij->cpj", np.asarray(jac_q)[:, :-1], dq)
+    dq = np.zeros((len(u), N_PARAMS, N_PARAMS))
+    dq[:, 0, 0], dq[:, 0, 1], dq[:, 1, 1], dq[:, 2, 2], dq[:, 3, 3], dq[:, 4, 4] = st, -ss, ss, 1.0, 1.0, 1.0
+    jac = np.einsum("cpi,cij->cpj", np.asarray(jac_q), dq)  # priors included: κ may be unconstrained
     share = np.sum(np.asarray(w_sample) ** 2, axis=1) / np.maximum(np.sum(np.asarray(w) ** 2, axis=1), 1e-300)
     cov = np.linalg.pinv(np.einsum("cpi,cpj->cij", jac, jac)) * share[:, None, None]
     return np.sqrt(np.maximum(np.einsum("cii->ci", cov), 1e-300))
 
 
 def to_q(theta: np.ndarray) -> np.ndarray:
-    """θ → q = (σa, σs, atanh g, log L)."""
+    """θ = (log σt, logit ϖ, atanh g, log L) → q = (σa, σs, atanh g, log L, κ = 0)."""
     p = to_physical(np.asarray(theta, float))
-    return np.stack([p["sigma_a"], p["sigma_s"], theta[..., 2], theta[..., 3]], axis=-1)
+    return np.stack([p["sigma_a"], p["sigma_s"], theta[..., 2], theta[..., 3], np.zeros_like(theta[..., 3])], axis=-1)
 
 
 @eqx.filter_jit
@@ -315,7 +328,7 @@ def _model_at(problem: FitProblem, q: np.ndarray) -> tuple[np.ndarray, np.ndarra
 def _reduced_chi2(problem: FitProblem, model: np.ndarray, variance: np.ndarray) -> np.ndarray:
     """(C,) Σ (measurement − model)² / variance over the fitted pixels, per degree of freedom."""
     chi2 = np.sum(np.where(problem.mask, (problem.measurement - model) ** 2 / variance, 0.0), axis=1)
-    return chi2 / np.maximum(problem.mask.sum(axis=1) - 4, 1)
+    return chi2 / np.maximum(problem.mask.sum(axis=1) - N_PARAMS, 1)
 
 
 def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rtol: float = 1e-6,
@@ -422,10 +435,10 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
         u, q, converged, steps, model, t = u_gn, q_gn, ok_gn, steps_gn, model_gn, t_gn
     res, jac = (np.asarray(a) for a in _jacobian_physical(geom, jnp.asarray(q), m, jnp.asarray(w), r, path, ll, lls))
     n_pix = problem.mask.sum(axis=1)
-    chi2 = np.sum(res[:, :-1] ** 2, axis=1)
-    chi2_red = chi2 / np.maximum(n_pix - 4, 1)
-    hess_data = np.einsum("cpi,cpj->cij", jac[:, :-1], jac[:, :-1])
-    hess_prior = np.einsum("ci,cj->cij", jac[:, -1], jac[:, -1])
+    chi2 = np.sum(res[:, :-N_PRIORS] ** 2, axis=1)
+    chi2_red = chi2 / np.maximum(n_pix - N_PARAMS, 1)
+    hess_data = np.einsum("cpi,cpj->cij", jac[:, :-N_PRIORS], jac[:, :-N_PRIORS])
+    hess_prior = np.einsum("cpi,cpj->cij", jac[:, -N_PRIORS:], jac[:, -N_PRIORS:])
     cov_u = np.linalg.pinv(hess_data + hess_prior)
     # Only the data's part is scaled: the prior on L is what it is.
     birge = np.maximum(chi2_red, 1.0)[:, None, None]
@@ -441,7 +454,7 @@ def laplace_draws(q: np.ndarray, cov: np.ndarray, n: int = 20000, seed: int = 0,
     starting MCMC walkers), or with ``truncate=False`` to σs > 0 and σt > 0 only (the
     sampling distribution of the unconstrained estimator, whose intervals are calibrated)."""
     rng = np.random.default_rng(seed)
-    out = np.empty((0, 4))
+    out = np.empty((0, q.shape[-1]))
     for _ in range(50):
         x = rng.multivariate_normal(q, cov, size=2 * n, method="eigh")
         keep = (x[:, 1] > 0) & ((x[:, 0] >= 0) if truncate else (x[:, 0] + x[:, 1] > 0))
@@ -455,7 +468,7 @@ def laplace_draws(q: np.ndarray, cov: np.ndarray, n: int = 20000, seed: int = 0,
 
 
 def summarize_q(draws: np.ndarray, point: np.ndarray | None = None) -> dict:
-    """value/std/ci90 of σa, σs, σt, g from draws of q = (σa, σs, atanh g, log L); the value is
+    """value/std/ci90 of σa, σs, σt, g from draws of q = (σa, σs, atanh g, log L, κ); the value is
     the draws' median, or ``point`` when given.
 
     Draws and point may have σa < 0 (the unconstrained estimator of ``fit_least_squares``): σt's
@@ -471,5 +484,10 @@ def summarize_q(draws: np.ndarray, point: np.ndarray | None = None) -> dict:
             out[key]["value"] = value
     sa = out["sigma_a"]
     sa["value"] = max(sa["value"], 0.0)
-    sa["ci90"] = [max(sa["ci90"][0], 0.0), max(sa["ci90"][1], 0.0)]
+    if point is None and np.all(draws[:, 0] >= 0):
+        # Posterior draws under σa ≥ 0 (MCMC): the shortest 90 % interval, which reaches
+        # down to 0 when the posterior piles up there.
+        sa["ci90"] = shortest_interval(draws[:, 0])
+    else:
+        sa["ci90"] = [max(sa["ci90"][0], 0.0), max(sa["ci90"][1], 0.0)]
     return out

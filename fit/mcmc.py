@@ -5,16 +5,17 @@ move of Goodman & Weare 2010), one ensemble per channel (the channels share no
 parameter), its log-probability evaluated for all walkers at once (``vectorize=True``:
 one jitted, vmapped call per step).
 
-Parameters and priors, per channel, x = (σa, σs, g, log L):
+Parameters and priors, per channel, x = (σa, σs, g, log L, κ):
     σa, σs  uniform on [0, ∞) (1/mm);  g  uniform on (−1, 1);
-    log L   Gaussian, from the reference's bulb flux (fit.problem).
+    log L   Gaussian, from the reference's bulb flux (fit.problem);
+    κ       Gaussian N(0, KAPPA_STD²), the log ratio of the glow's extinction to σt.
 Likelihood: the Gaussian of the least-squares fit, with its weights (stated variance,
 model-error floor and any excess noise), the data part scaled by max(1, χ²_red) as the
 Laplace covariance is, so that both answers are comparable.
 
-The model is measurement = exp(−σt ℓ)·reference + σs·L·Ĝ(σt, g). The attenuation and the
-linear factors are exact in the sampler; Ĝ, the renderer's part, is replaced by its
-second-order Taylor expansion in (σt, g) about the least-squares point — the posterior
+The model is measurement = exp(−σt ℓ)·reference + σs·L·Ĝ(σt e^κ, g). The attenuation and
+the linear factors are exact in the sampler; Ĝ, the renderer's part, is replaced by its
+second-order Taylor expansion in (σt e^κ, g) about the least-squares point — the posterior
 is a few per cent wide in σt and a few thousandths in g, where the third-order term is
 ~10⁻⁴ of the glow — so that a step costs microseconds per pixel instead of a render.
 The expansion is checked after sampling: the exact log-likelihood at posterior draws is
@@ -38,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .lsq import LsqResult, laplace_draws
+from .lsq import KAPPA_STD, N_PARAMS, LsqResult, laplace_draws
 from .problem import FitProblem, _glow_and_partials
 
 __all__ = ["McmcSettings", "McmcResult", "run_mcmc", "glow_taylor", "log_likelihood_exact"]
@@ -55,7 +56,7 @@ class McmcSettings:
 
 @dataclass
 class McmcResult:
-    draws: dict  # channel -> (N, 4) samples of q = (σa, σs, atanh g, log L) after burn-in, thinned
+    draws: dict  # channel -> (N, 5) samples of q = (σa, σs, atanh g, log L, κ) after burn-in, thinned
     diagnostics: dict  # channel -> acceptance, tau, burn, thin, effective samples, surrogate check
     warnings: list = field(default_factory=list)
 
@@ -86,10 +87,10 @@ def glow_taylor(geom, sigma_t: float, g: float) -> jnp.ndarray:
 
 
 def _surrogate_loglike(x, taylor, centre, m, w, r, path, scale):
-    """Gaussian log-likelihood (data part, scaled) at x = (σa, σs, g, log L) for one walker."""
+    """Gaussian log-likelihood (data part, scaled) at x = (σa, σs, g, log L, κ) for one walker."""
     sigma_a, sigma_s, g, log_l = x[0], x[1], x[2], x[3]
     sigma_t = sigma_a + sigma_s
-    ds, dg = sigma_t - centre[0], g - centre[1]
+    ds, dg = sigma_t * jnp.exp(x[4]) - centre[0], g - centre[1]
     glow = (taylor[0] + taylor[1] * ds + taylor[2] * dg
             + 0.5 * taylor[3] * ds * ds + taylor[4] * ds * dg + 0.5 * taylor[5] * dg * dg)
     model = jnp.exp(-sigma_t * path) * r + sigma_s * jnp.exp(log_l) * glow
@@ -98,10 +99,10 @@ def _surrogate_loglike(x, taylor, centre, m, w, r, path, scale):
 
 @eqx.filter_jit
 def _log_prob(xs, taylor, centre, m, w, r, path, scale, log_l, log_l_std):
-    """Log-posterior of every walker (K, 4) -> (K,); -inf outside the priors' support."""
+    """Log-posterior of every walker (K, 5) -> (K,); -inf outside the priors' support."""
     like = jax.vmap(_surrogate_loglike, in_axes=(0, None, None, None, None, None, None, None))(
         xs, taylor, centre, m, w, r, path, scale)
-    prior = -0.5 * ((xs[:, 3] - log_l) / log_l_std) ** 2
+    prior = -0.5 * ((xs[:, 3] - log_l) / log_l_std) ** 2 - 0.5 * (xs[:, 4] / KAPPA_STD) ** 2
     inside = (xs[:, 0] >= 0) & (xs[:, 1] > 0) & (jnp.abs(xs[:, 2]) < 1)
     return jnp.where(inside, like + prior, -jnp.inf)
 
@@ -111,7 +112,7 @@ def log_likelihood_exact(problem: FitProblem, c: int, xs: np.ndarray, w: np.ndar
     from .lsq import _predict
 
     xs = np.asarray(xs, float)
-    q = np.stack([xs[:, 0], xs[:, 1], np.arctanh(xs[:, 2]), xs[:, 3]], axis=-1)
+    q = np.stack([xs[:, 0], xs[:, 1], np.arctanh(xs[:, 2]), xs[:, 3], xs[:, 4]], axis=-1)
     ref = np.broadcast_to(problem.reference[c], (len(xs),) + problem.reference[c].shape)
     model = np.asarray(_predict(problem.geom, jnp.asarray(q), jnp.asarray(ref), jnp.asarray(problem.path)))
     return -0.5 * np.sum(((problem.measurement[c] - model) * w) ** 2, axis=-1) / scale
@@ -127,11 +128,11 @@ def _backend(settings: McmcSettings, name: str, walkers: int):
         shape = backend.shape
     except (KeyError, AttributeError, OSError):
         done, shape = 0, None
-    if done and shape != (walkers, 4):
-        backend.reset(walkers, 4)
+    if done and shape != (walkers, N_PARAMS):
+        backend.reset(walkers, N_PARAMS)
         done = 0
     elif not done:
-        backend.reset(walkers, 4)
+        backend.reset(walkers, N_PARAMS)
     return backend, done
 
 
@@ -144,7 +145,7 @@ def run_mcmc(problem: FitProblem, lsq: LsqResult, settings: McmcSettings | None 
     draws, diagnostics, warnings = {}, {}, []
     for c, ch in enumerate(problem.channels):
         q = lsq.q[c]
-        sigma_t0, g0 = float(q[0] + q[1]), float(np.tanh(q[2]))
+        sigma_t0, g0 = float((q[0] + q[1]) * np.exp(q[4])), float(np.tanh(q[2]))  # the glow's σt
         taylor = glow_taylor(problem.geom, sigma_t0, g0)
         scale = float(max(lsq.chi2_reduced[c], 1.0))
         w = lsq.weights[c]
@@ -161,12 +162,12 @@ def run_mcmc(problem: FitProblem, lsq: LsqResult, settings: McmcSettings | None 
             # Walkers from the Laplace approximation, σa reflected into the prior's support
             # (the unconstrained optimum may lie below 0; reflection keeps the spread).
             qs = laplace_draws(q, lsq.cov[c], n=k, seed=settings.seed + 101 * c, truncate=False)
-            start = np.column_stack([np.abs(qs[:, 0]), qs[:, 1], np.tanh(qs[:, 2]), qs[:, 3]])
+            start = np.column_stack([np.abs(qs[:, 0]), qs[:, 1], np.tanh(qs[:, 2]), qs[:, 3], qs[:, 4]])
             if len(start) < k:  # a degenerate covariance: jitter about the optimum
-                base = np.array([max(q[0], 0.0), q[1], np.tanh(q[2]), q[3]])
-                start = base + 1e-6 * np.abs(base) * rng.standard_normal((k, 4))
+                base = np.array([max(q[0], 0.0), q[1], np.tanh(q[2]), q[3], q[4]])
+                start = base + 1e-6 * (np.abs(base) + 1e-3) * rng.standard_normal((k, N_PARAMS))
                 start[:, 0] = np.abs(start[:, 0])
-        sampler = emcee.EnsembleSampler(k, 4, log_prob, vectorize=True, backend=backend)
+        sampler = emcee.EnsembleSampler(k, N_PARAMS, log_prob, vectorize=True, backend=backend)
         # Reproducible stretch moves (a resumed run continues from the stored state instead).
         sampler.random_state = np.random.RandomState(settings.seed + c).get_state()
         remaining = max(settings.steps - done, 0)
@@ -188,13 +189,13 @@ def run_mcmc(problem: FitProblem, lsq: LsqResult, settings: McmcSettings | None 
         approx = np.asarray(jax.vmap(_surrogate_loglike, in_axes=(0,) + (None,) * 7)(jnp.asarray(pick), *args[:7]))
         surrogate_error = float(np.max(np.abs(exact - approx)))
         draws[ch] = np.column_stack([flat[:, 0], flat[:, 1], np.arctanh(np.clip(flat[:, 2], -1 + 1e-12, 1 - 1e-12)),
-                                     flat[:, 3]])
+                                     flat[:, 3], flat[:, 4]])
         diagnostics[ch] = {"walkers": k, "steps": int(n_steps), "resumed_from_step": int(done),
                            "acceptance_fraction": acceptance, "autocorrelation_time": tau.tolist(),
                            "burn_in": burn, "thin": thin, "effective_samples": n_eff,
                            "surrogate_max_abs_dloglike": surrogate_error,
                            "priors": "sigma_a, sigma_s uniform on [0, inf); g uniform on (-1, 1); "
-                                     "log L Gaussian from the reference"}
+                                     f"log L Gaussian from the reference; kappa N(0, {KAPPA_STD:g}^2)"}
         if n_steps < 50 * tau.max():
             warnings.append(f"{ch}: MCMC chains of {n_steps} steps are shorter than 50 autocorrelation times "
                             f"({50 * tau.max():.0f}): the posterior is not to be trusted; run more --steps")

@@ -239,15 +239,21 @@ def glow_shape(geom: RenderGeometry, sigma_t, g):
 
 
 def predict_q(geom: RenderGeometry, q, reference, path):
-    """The model of one channel's measurement (P,) at q = (σa, σs, atanh g, log L). It
-    depends on σt = σa + σs, σs, g and L only, so it is defined for σa < 0 too."""
+    """The model of one channel's measurement (P,) at q = (σa, σs, atanh g, log L, κ).
+
+    The bulb's light is attenuated by σt = σa + σs; the glow's shape is rendered with the
+    extinction σt·e^κ. κ = 0 is the single-scattering model; κ free lets the glow's
+    fall-off across the tank — which in a dilute medium multiple scattering shapes more
+    than σt does (1–2 % of extra glow at long paths looks like σt 30–60 % lower) — take
+    no part in measuring σt, which then comes from the bulb's attenuation alone. The model
+    depends on σt, σs, g, L and κ only, so it is defined for σa < 0 too."""
     sigma_t = jnp.maximum(q[0] + q[1], 1e-12)
-    glow = glow_shape(geom, sigma_t, jnp.tanh(q[2])).astype(jnp.float64)
+    glow = glow_shape(geom, sigma_t * jnp.exp(q[4]), jnp.tanh(q[2])).astype(jnp.float64)
     return jnp.exp(-sigma_t * path) * reference + q[1] * jnp.exp(q[3]) * glow
 
 
 def predict_channel(geom: RenderGeometry, theta, reference, path):
-    """The same model at θ = (log σt, logit ϖ, atanh g, log L)."""
+    """The same model at θ = (log σt, logit ϖ, atanh g, log L), with κ = 0."""
     p = to_physical(theta)
-    q = jnp.stack([p["sigma_a"], p["sigma_s"], theta[2], theta[3]])
+    q = jnp.stack([p["sigma_a"], p["sigma_s"], theta[2], theta[3], jnp.zeros_like(theta[3])])
     return predict_q(geom, q, reference, path)

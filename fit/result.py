@@ -28,7 +28,7 @@ def natural_estimates(estimates: dict, concentration: float) -> dict:
 
 
 def posterior_samples(problem: FitProblem, lsq: LsqResult, mcmc=None, seed: int = 0) -> dict:
-    """Per channel (N, 4) draws of q = (σa, σs, atanh g, log L): the MCMC chains when there are
+    """Per channel (N, 5) draws of q = (σa, σs, atanh g, log L, κ): the MCMC chains when there are
     any, otherwise the Laplace approximation (Gaussian about the least-squares point)."""
     if mcmc is not None:
         return dict(mcmc.draws)
@@ -48,7 +48,7 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                 mcmc=None) -> tuple[dict, list]:
     """The fit.json dictionary and its warnings.
 
-    ``draws``: per channel (N, 4) posterior samples of q = (σa, σs, atanh g, log L) from
+    ``draws``: per channel (N, 5) posterior samples of q = (σa, σs, atanh g, log L, κ) from
     MCMC; without them the Laplace approximation is sampled. ``mcmc``: a fit.mcmc.McmcResult,
     whose draws are then summarised (method "emcee") and whose diagnostics and warnings
     join the fit's.
@@ -63,10 +63,12 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
         # the Laplace summary is centred on the least-squares point, an MCMC one on the median
         est = summarize_q(samples[ch], lsq.q[c] if laplace else None)
         if laplace:
-            # σa alone from the Gaussian truncated to σa ≥ 0 (the posterior under its flat
-            # prior): an interval that cannot collapse to [0, 0] when the unconstrained
-            # optimum lies below 0, with its value (the median) inside it.
-            est["sigma_a"] = summarize_q(laplace_draws(lsq.q[c], lsq.cov[c], seed=seed + c))["sigma_a"]
+            # σa's interval is the unconstrained estimator's, clipped at 0 (it holds a truth
+            # ≥ 0 exactly as often as the unclipped one, 90 %, and holds 0 whenever the data
+            # cannot exclude it), its upper end at least that of the Gaussian truncated to
+            # σa ≥ 0, so that it never collapses to [0, 0] when the optimum lies below 0.
+            truncated = summarize_q(laplace_draws(lsq.q[c], lsq.cov[c], seed=seed + c))["sigma_a"]
+            est["sigma_a"]["ci90"][1] = max(est["sigma_a"]["ci90"][1], truncated["ci90"][1])
         estimates[ch] = est
         covariance[ch] = {"params": ["sigma_a", "sigma_s", "g"], "matrix": np.cov(phys[ch], rowvar=False).tolist()}
         q = lsq.q[c]
@@ -82,6 +84,9 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                 "excess_noise_reweighted": bool(np.any(lsq.excess_noise[c] > 0)),
                 "covariance_scaled_by": float(max(lsq.chi2_reduced[c], 1.0)),
                 "source_radiance": float(np.exp(q[3])), "at_bounds": at_bounds,
+                # the glow's fall-off as an extinction, over the bulb's σt (1 for single scattering)
+                "glow_extinction_ratio": {"value": float(np.exp(q[4])),
+                                          "std": float(np.exp(q[4]) * np.sqrt(max(lsq.cov[c][4, 4], 0.0)))},
                 "multiple_scattering_fraction": None if ms_fraction is None else ms_fraction.get(ch)}
         diagnostics[ch] = diag
         if not diag["converged"]:
@@ -101,6 +106,11 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
         if sa["ci90"][0] <= 0.05 * max(sa["ci90"][1], 1e-300) or sa["value"] < 1.645 * sa["std"]:
             warnings.append(f"{ch}: sigma_a cannot be told apart from 0 (90% interval {sa['ci90'][0]:.3g} to "
                             f"{sa['ci90'][1]:.3g} 1/mm): read it as an upper limit")
+        kappa, kappa_std = float(q[4]), float(np.sqrt(max(lsq.cov[c][4, 4], 0.0)))
+        if abs(kappa) > 3 * kappa_std and abs(kappa) > 0.1:
+            warnings.append(f"{ch}: the glow falls off as if the extinction were {np.exp(kappa):.2f}x the bulb's "
+                            f"(+/- {np.exp(kappa) * kappa_std:.2f}): light the single-scattering model does not "
+                            f"hold (multiple scattering) shapes it; sigma_t is measured from the bulb's attenuation")
         ms = diag["multiple_scattering_fraction"]
         if ms is not None and ms > MS_WARN:
             warnings.append(f"{ch}: multiple scattering adds {100 * ms:.1f}% to the single-scattered glow at the "

@@ -44,6 +44,23 @@ def summarize_draws(draws: np.ndarray) -> dict:
     return out
 
 
+def shortest_interval(x: np.ndarray, mass: float = 0.9) -> list[float]:
+    """The shortest interval holding ``mass`` of the draws ``x`` (the highest-density
+    interval of a unimodal posterior). For a coefficient whose posterior piles up at its
+    bound 0 it starts at 0, where a central interval would exclude the bound and a truth
+    near it."""
+    x = np.sort(np.asarray(x, float))
+    n = len(x)
+    k = max(int(np.ceil(mass * n)), 1)
+    if n == 0:
+        return [float("nan"), float("nan")]
+    if k >= n:
+        return [float(x[0]), float(x[-1])]
+    widths = x[k - 1:] - x[:n - k + 1]
+    i = int(np.argmin(widths))
+    return [float(x[i]), float(x[i + k - 1])]
+
+
 @dataclass(frozen=True)
 class MediumEstimate:
     """Draws (C, N, 3) of (σa, σs, g) per channel, at volume fraction ``fraction`` of the

@@ -168,6 +168,47 @@ def test_fit_bad_inputs_exit_2(milk_mc, tmp_path, capsys):
         assert not out.exists()
 
 
+def test_fit_mcmc_on_the_command_line_resumes_its_chains(milk_mc, tmp_path, capsys):
+    """`dilumen fit --mcmc`: emcee's summary beside the Laplace one, its diagnostics, the
+    chains in OUT/chains.h5, a warning for chains too short to trust, and a run whose
+    chains file is already there continuing from where it stopped."""
+    import emcee
+
+    scene, folder, _ = milk_mc
+    argv = ("fit", str(folder / "measurement"), "--reference", str(folder / "reference"), "--setup",
+            str(folder / "setup.toml"), "--no-ms-check", "--mcmc", "--walkers", "16", "--seed", "3")
+    first = tmp_path / "first"
+    rc, err = run_cli(capsys, *argv, "--steps", "150", "--out", str(first))
+    assert rc == 0, err
+    result = json.loads((first / "fit.json").read_text())
+    assert result["method"] == "emcee"
+    assert "shorter than 50 autocorrelation times" in err
+    for ch in scene.channels:
+        mc = result["diagnostics"][ch]["mcmc"]
+        assert mc["walkers"] == 16 and mc["steps"] == 150 and mc["resumed_from_step"] == 0
+        assert 0.15 <= mc["acceptance_fraction"] <= 0.75 and mc["burn_in"] >= 1 and mc["thin"] >= 1
+        assert len(mc["autocorrelation_time"]) == 5 and mc["surrogate_max_abs_dloglike"] < 0.5
+        est, lap = result["estimates"][ch], result["laplace"][ch]
+        for key in ("sigma_s", "g"):  # a short chain, but the same posterior
+            assert abs(est[key]["value"] - lap[key]["value"]) < 0.5 * lap[key]["std"], (ch, key)
+            assert est[key]["std"] == pytest.approx(lap[key]["std"], rel=0.35), (ch, key)
+        assert emcee.backends.HDFBackend(str(first / "chains.h5"), name=ch, read_only=True).iteration == 150
+    assert not (tmp_path / ".first.chains.h5").exists()
+    # An interrupted run leaves its chains beside --out; the next run continues them.
+    second = tmp_path / "second"
+    import shutil
+
+    shutil.copy(first / "chains.h5", tmp_path / ".second.chains.h5")
+    rc, err = run_cli(capsys, *argv, "--steps", "250", "--out", str(second))
+    assert rc == 0, err
+    result = json.loads((second / "fit.json").read_text())
+    for ch in scene.channels:
+        mc = result["diagnostics"][ch]["mcmc"]
+        assert mc["resumed_from_step"] == 150 and mc["steps"] == 250
+    rc, err = run_cli(capsys, *argv, "--walkers", "4", "--out", str(tmp_path / "bad"))
+    assert rc == 2 and "--walkers" in err and len(err.splitlines()) == 1 and not (tmp_path / "bad").exists()
+
+
 @pytest.mark.slow
 def test_fit_of_a_monte_carlo_blend_agrees_with_predict(tmp_path, capsys):
     """Issue 6: espresso and lowfat milk stirred into the tank, rendered with all orders of
