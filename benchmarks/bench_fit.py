@@ -77,7 +77,7 @@ def _cramer_rao(pairs: _Pairs) -> dict:
     w = np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
     _, jac = _jacobian_physical(problem.geom, jnp.asarray(q), jnp.asarray(problem.measurement), jnp.asarray(w),
                                 jnp.asarray(problem.reference), jnp.asarray(path), jnp.asarray(problem.log_source),
-                                jnp.asarray(problem.log_source_std))
+                                jnp.asarray(problem.prior_std))
     jac = np.asarray(jac)
     out = {}
     for k, ch in enumerate(problem.channels):
@@ -157,7 +157,7 @@ def _speed() -> dict:
     u0 = q_to_u(to_q(initial_guess(problem)))
     w = jnp.asarray(lsq.weights)
     m, r, path = jnp.asarray(problem.measurement), jnp.asarray(problem.reference), jnp.asarray(problem.path)
-    ll, lls = jnp.asarray(problem.log_source), jnp.asarray(problem.log_source_std)
+    ll, lls = jnp.asarray(problem.log_source), jnp.asarray(problem.prior_std)
     residual = jax.jit(lambda u, c: _residual(u, (problem.geom, m[c], w[c], r[c], path, ll[c], lls[c])))
     std = np.sqrt(np.einsum("cii->ci", lsq.cov_unscaled))  # of q; σs and atanh g are q's [1], [2]
     runs = {}

@@ -55,7 +55,6 @@ __all__ = ["LsqResult", "initial_guess", "fit_least_squares", "laplace_draws", "
 
 N_PARAMS = 5  # per channel: σa, σs, g, L and the glow's extinction ratio κ (fit.problem.predict_q)
 N_PRIORS = 2  # residual rows after the pixels: the priors on log L and on κ
-KAPPA_STD = 1.0  # prior std of κ = log(σt,glow / σt): wide, the data decide where they can
 POLISH_TOL = 0.05  # standard deviations: Gauss–Newton stops when no parameter moves by more
 EXCESS_CHI2 = 1.5  # reduced χ² with the stated variances above which excess noise is estimated
 G_SCAN = np.array([-0.3, 0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.92, 0.94, 0.96, 0.975])
@@ -268,15 +267,16 @@ def _solve(geom, u0, m, w, r, path, log_l, log_l_std, rtol, atol, scale, max_ste
 
 def _loss_of(problem: FitProblem, model: np.ndarray, w: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Σ residual² per channel (the solver's loss) from a model image already computed."""
-    prior = (q[:, 3] - problem.log_source) / problem.log_source_std
-    return np.sum(((problem.measurement - model) * w) ** 2, axis=1) + prior**2 + (q[:, 4] / KAPPA_STD) ** 2
+    std = problem.prior_std
+    prior = ((q[:, 3] - problem.log_source) / std[:, 0]) ** 2 + (q[:, 4] / std[:, 1]) ** 2
+    return np.sum(((problem.measurement - model) * w) ** 2, axis=1) + prior
 
 
 def _residual_physical(q, args):
     """The residual in q = (σa, σs, atanh g, log L, κ), where the Laplace approximation is
     taken: linear in the coefficients, so that σa near 0 keeps a finite width."""
-    geom, m, w, r, path, log_l, log_l_std = args
-    prior = jnp.stack([(q[3] - log_l) / log_l_std, q[4] / KAPPA_STD])
+    geom, m, w, r, path, log_l, prior_std = args  # prior_std: of log L and of κ
+    prior = jnp.stack([(q[3] - log_l) / prior_std[0], q[4] / prior_std[1]])
     return jnp.concatenate([(m - predict_q(geom, q, r, path)) * w, prior])
 
 
@@ -365,7 +365,7 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     q = q0
     geom, path = problem.geom, jnp.asarray(problem.path)
     m, r = jnp.asarray(problem.measurement), jnp.asarray(problem.reference)
-    ll, lls = jnp.asarray(problem.log_source), jnp.asarray(problem.log_source_std)
+    ll, lls = jnp.asarray(problem.log_source), jnp.asarray(problem.prior_std)
     converged = steps = None
     excess = np.zeros_like(problem.measurement)
     model, t = _model_at(problem, q)

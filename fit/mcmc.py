@@ -8,7 +8,7 @@ one jitted, vmapped call per step).
 Parameters and priors, per channel, x = (σa, σs, g, log L, κ):
     σa, σs  uniform on [0, ∞) (1/mm);  g  uniform on (−1, 1);
     log L   Gaussian, from the reference's bulb flux (fit.problem);
-    κ       Gaussian N(0, KAPPA_STD²), the log ratio of the glow's extinction to σt.
+    κ       Gaussian N(0, problem.kappa_std²), the log ratio of the glow's extinction to σt.
 Likelihood: the Gaussian of the least-squares fit, with its weights (stated variance,
 model-error floor and any excess noise), the data part scaled by max(1, χ²_red) as the
 Laplace covariance is, so that both answers are comparable.
@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .lsq import KAPPA_STD, N_PARAMS, LsqResult, laplace_draws
+from .lsq import N_PARAMS, LsqResult, laplace_draws
 from .problem import FitProblem, _glow_and_partials
 
 __all__ = ["McmcSettings", "McmcResult", "run_mcmc", "glow_taylor", "log_likelihood_exact"]
@@ -102,7 +102,7 @@ def _log_prob(xs, taylor, centre, m, w, r, path, scale, log_l, log_l_std):
     """Log-posterior of every walker (K, 5) -> (K,); -inf outside the priors' support."""
     like = jax.vmap(_surrogate_loglike, in_axes=(0, None, None, None, None, None, None, None))(
         xs, taylor, centre, m, w, r, path, scale)
-    prior = -0.5 * ((xs[:, 3] - log_l) / log_l_std) ** 2 - 0.5 * (xs[:, 4] / KAPPA_STD) ** 2
+    prior = -0.5 * ((xs[:, 3] - log_l) / log_l_std[0]) ** 2 - 0.5 * (xs[:, 4] / log_l_std[1]) ** 2
     inside = (xs[:, 0] >= 0) & (xs[:, 1] > 0) & (jnp.abs(xs[:, 2]) < 1)
     return jnp.where(inside, like + prior, -jnp.inf)
 
@@ -151,7 +151,7 @@ def run_mcmc(problem: FitProblem, lsq: LsqResult, settings: McmcSettings | None 
         w = lsq.weights[c]
         args = (taylor, jnp.asarray([sigma_t0, g0]), jnp.asarray(problem.measurement[c]), jnp.asarray(w),
                 jnp.asarray(problem.reference[c]), path, jnp.asarray(scale), jnp.asarray(problem.log_source[c]),
-                jnp.asarray(problem.log_source_std[c]))  # arrays, not floats: one compilation for all channels
+                jnp.asarray(problem.prior_std[c]))  # arrays, not floats: one compilation for all channels
 
         def log_prob(xs, args=args):
             return np.asarray(_log_prob(jnp.asarray(xs), *args))
@@ -195,7 +195,7 @@ def run_mcmc(problem: FitProblem, lsq: LsqResult, settings: McmcSettings | None 
                            "burn_in": burn, "thin": thin, "effective_samples": n_eff,
                            "surrogate_max_abs_dloglike": surrogate_error,
                            "priors": "sigma_a, sigma_s uniform on [0, inf); g uniform on (-1, 1); "
-                                     f"log L Gaussian from the reference; kappa N(0, {KAPPA_STD:g}^2)"}
+                                     f"log L Gaussian from the reference; kappa N(0, {problem.kappa_std:g}^2)"}
         if n_steps < 50 * tau.max():
             warnings.append(f"{ch}: MCMC chains of {n_steps} steps are shorter than 50 autocorrelation times "
                             f"({50 * tau.max():.0f}): the posterior is not to be trusted; run more --steps")

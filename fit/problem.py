@@ -65,10 +65,16 @@ class FitProblem:
     log_source: np.ndarray  # (C,) log L from the reference
     log_source_std: np.ndarray  # (C,)
     model_error: float
+    kappa_std: float = 1.0  # prior std of κ, the glow's log extinction ratio (predict_q); ~0 fixes κ = 0
 
     @property
     def n_channels(self) -> int:
         return len(self.channels)
+
+    @property
+    def prior_std(self) -> np.ndarray:
+        """(C, 2) standard deviations of the Gaussian priors on log L and on κ."""
+        return np.stack([self.log_source_std, np.full(self.n_channels, self.kappa_std)], axis=-1)
 
 
 def to_physical(theta):

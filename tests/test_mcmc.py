@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from fit import build_problem, fit_least_squares
-from fit.lsq import KAPPA_STD
 from fit.mcmc import McmcSettings, _log_prob, _surrogate_loglike, glow_taylor, run_mcmc
 from fit.result import fit_summary
 from model import Medium, prepare_render, render_components
@@ -54,10 +53,11 @@ def test_vectorised_log_prob_equals_one_walker_at_a_time(small):
                           rng.normal(0, 0.01, 16), rng.normal(0, 0.1, 16)])
     xs[3, 2] = 1.2  # outside the prior
     args = (taylor, jnp.asarray([2e-3, 0.9]), m, w, r, path, jnp.asarray(1.0))
-    batched = np.asarray(_log_prob(jnp.asarray(xs), *args, jnp.asarray(0.0), jnp.asarray(0.01)))
+    kappa_std = 0.5
+    batched = np.asarray(_log_prob(jnp.asarray(xs), *args, jnp.asarray(0.0), jnp.asarray([0.01, kappa_std])))
     for k in range(16):
         one = (float(_surrogate_loglike(jnp.asarray(xs[k]), *args)) - 0.5 * (xs[k, 3] / 0.01) ** 2
-               - 0.5 * (xs[k, 4] / KAPPA_STD) ** 2)
+               - 0.5 * (xs[k, 4] / kappa_std) ** 2)
         if k == 3:
             assert batched[k] == -np.inf
         else:
