@@ -131,7 +131,9 @@ def _calibration(n_draws: int = 200, n_mcmc: int = 30) -> dict:
                 seconds=time.perf_counter() - start, mcmc_seconds=t_mcmc, n_draws=n_draws, n_mcmc=n_mcmc)
 
 
-RUNS = (("default", {}), ("converged", dict(ftol=1e-14, xtol=1e-14, gtol=1e-14, diff_step=1e-4)))
+# scipy's default relative difference step (~1.5e-8) is below the float32 renderer's rounding:
+# its Jacobian is noise and it stops far away; 1e-3 is the step that reaches our optimum.
+RUNS = (("default", {}), ("tuned", dict(ftol=1e-12, xtol=1e-12, gtol=1e-12, diff_step=1e-3)))
 
 
 def _speed() -> dict:
@@ -213,9 +215,13 @@ last pass {speed['steps']}). `scipy.optimize.least_squares` (trf, 2-point finite
 same residual, channel by channel, from the same start, with the weights of our last pass:
 with its default tolerances **{sc['default']['seconds']:.1f} s** ({sc['default']['nfev']} residual evaluations),
 stopping {sc['default']['off']:.2f} standard deviations from our optimum in σs or g;
-with ftol = xtol = gtol = 10⁻¹⁴ **{sc['converged']['seconds']:.1f} s** ({sc['converged']['nfev']} evaluations),
-{sc['converged']['off']:.3f} std away. Ours is {sc['default']['seconds'] / speed['ours']:.1f}× and
-{sc['converged']['seconds'] / speed['ours']:.1f}× faster. Targets: < 10 s, ≥ 10× faster than scipy.
+(its default difference step, ~1.5·10⁻⁸ relative, is below the float32 renderer's rounding, so
+its Jacobian is noise); with a difference step of 10⁻³ and ftol = xtol = gtol = 10⁻¹²
+**{sc['tuned']['seconds']:.1f} s** ({sc['tuned']['nfev']} evaluations), {sc['tuned']['off']:.3f} std away.
+Ours is {sc['default']['seconds'] / speed['ours']:.1f}× and {sc['tuned']['seconds'] / speed['ours']:.1f}× faster.
+Targets: < 10 s, ≥ 10× faster than scipy. The second is not met against a tuned scipy, and
+cannot be by much: a 2-point Jacobian of one channel costs 6 renders, ours (the glow's two
+partial derivatives by forward mode) about 3, at the same number of iterations.
 
 emcee (32 walkers, 3000 steps, vectorised log-probability) on 128×128: {mcmc['n_eff']:.0f} effective
 samples per parameter (the smallest over channels) in {mcmc['seconds']:.1f} s, acceptance

@@ -104,6 +104,36 @@ def test_fit_recovers_monte_carlo_truth(milk_mc, tmp_path, capsys):
     check_report((tmp_path / "report" / "r.html").read_text(), result, n_channels=len(scene.channels))
 
 
+def test_report_opens_in_a_headless_browser(milk_mc, tmp_path, capsys):
+    """The report in Chromium (playwright): no console or page errors, every image decoded,
+    a full-page screenshot. Skipped where playwright or its browser is not installed."""
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as pw:
+        try:
+            browser = pw.chromium.launch()
+        except Exception as err:  # no browser binary: playwright install chromium
+            pytest.skip(f"no headless Chromium: {str(err).splitlines()[0]}")
+        scene, folder, _ = milk_mc
+        out = tmp_path / "fit"
+        rc, err = run_cli(capsys, "fit", str(folder / "measurement"), "--reference", str(folder / "reference"),
+                          "--setup", str(folder / "setup.toml"), "--out", str(out), "--no-ms-check")
+        assert rc == 0, err
+        report = tmp_path / "report.html"
+        rc, err = run_cli(capsys, "report", str(out), "--out", str(report))
+        assert rc == 0, err
+        page = browser.new_page()
+        errors = []
+        page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" else None)
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.goto(report.as_uri())
+        sizes = page.eval_on_selector_all("img", "imgs => imgs.map(i => [i.complete, i.naturalWidth])")
+        page.screenshot(path=str(tmp_path / "report.png"), full_page=True)
+        browser.close()
+    assert not errors, errors
+    assert len(sizes) == 3 + len(scene.channels) and all(done and width > 100 for done, width in sizes), sizes
+    assert (tmp_path / "report.png").stat().st_size > 10_000
+
+
 def check_report(page: str, result: dict, n_channels: int) -> None:
     """The page parses, every embedded image decodes as a PNG, every warning is shown."""
     import base64
