@@ -319,7 +319,7 @@ def _predict(geom, q, r, path):
 
 def _model_at(problem: FitProblem, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The model image (C, P) at q and the bulb light's transmittance exp(−σt ℓ) (C, P)."""
-    model = np.asarray(_predict(problem.geom, jnp.asarray(q), jnp.asarray(problem.reference_terms),
+    model = np.asarray(_predict(problem.geom, jnp.asarray(q), jnp.asarray(problem.reference),
                                 jnp.asarray(problem.path)))
     sigma_t = np.maximum(q[:, 0] + q[:, 1], 1e-12)
     return model, np.exp(-sigma_t[:, None] * problem.path[None])
@@ -364,7 +364,7 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     u = q_to_u(q0)
     q = q0
     geom, path = problem.geom, jnp.asarray(problem.path)
-    m, r = jnp.asarray(problem.measurement), jnp.asarray(problem.reference_terms)
+    m, r = jnp.asarray(problem.measurement), jnp.asarray(problem.reference)
     ll, lls = jnp.asarray(problem.log_source), jnp.asarray(problem.prior_std)
     converged = steps = None
     excess = np.zeros_like(problem.measurement)

@@ -66,18 +66,10 @@ class FitProblem:
     log_source_std: np.ndarray  # (C,)
     model_error: float
     kappa_std: float = 1.0  # prior std of κ, the glow's log extinction ratio (predict_q); ~0 fixes κ = 0
-    ms_excess: np.ndarray | None = None  # (C, P) multiple scattering's extra glow share per unit σs (fit.multiple)
 
     @property
     def n_channels(self) -> int:
         return len(self.channels)
-
-    @property
-    def reference_terms(self) -> np.ndarray:
-        """What ``predict_q`` takes as ``reference``: (C, P), or (C, 2, P) with ``ms_excess``."""
-        if self.ms_excess is None:
-            return self.reference
-        return np.stack([self.reference, self.ms_excess], axis=1)
 
     @property
     def prior_std(self) -> np.ndarray:
@@ -263,10 +255,6 @@ def predict_q(geom: RenderGeometry, q, reference, path):
     depends on σt, σs, g, L and κ only, so it is defined for σa < 0 too."""
     sigma_t = jnp.maximum(q[0] + q[1], 1e-12)
     glow = glow_shape(geom, sigma_t * jnp.exp(q[4]), jnp.tanh(q[2])).astype(jnp.float64)
-    if reference.ndim == 2:
-        # (reference, e): multiple scattering multiplies the glow by 1 + σs·e (fit.multiple)
-        reference, excess = reference[0], reference[1]
-        glow = glow * (1.0 + q[1] * excess)
     return jnp.exp(-sigma_t * path) * reference + q[1] * jnp.exp(q[3]) * glow
 
 
