@@ -244,9 +244,9 @@ def test_fit_of_a_monte_carlo_blend_agrees_with_predict(tmp_path, capsys):
     """Issue 6: espresso and lowfat milk stirred into the tank, rendered with all orders of
     scattering (a two-lobe phase function, multiple scattering ≈ 1-2 % of the glow), fitted
     with one HG lobe per channel; `dilumen predict` of the recipe lies inside the fit's 90 %
-    intervals of σs and g. σt is only loosely pinned at this dilution (3-4 % attenuation of
-    the bulb over 125 mm) and its Laplace interval under-covers (issue 5: channel B lies
-    3.7 std from the truth here, the fit's σa at 0): asserted within 4 std only."""
+    intervals of σs, g and σt. σt is only loosely pinned at this dilution (3-4 % attenuation
+    of the bulb over 125 mm); before the glow had its own extinction (fit.problem.predict_q)
+    the glow's fall-off pulled it 3.7 std low in channel B."""
     from data_synthetic.synth import SynthOptions, synthesize
     from model.estimates import load_estimate
     from reports.predict import Component, predict, predicted_medium
@@ -276,9 +276,8 @@ def test_fit_of_a_monte_carlo_blend_agrees_with_predict(tmp_path, capsys):
             assert pred["estimates"][ch][key]["value"] == pytest.approx(api[ch][key]["value"], rel=1e-12)
     for ch in scene.channels:
         est, want = fit["estimates"][ch], pred["estimates"][ch]
-        for key in ("sigma_s", "g"):
+        for key in ("sigma_s", "g", "sigma_t"):
             lo, hi = est[key]["ci90"]
             assert lo <= want[key]["value"] <= hi, (ch, key, est[key], want[key]["value"])
         assert abs(est["sigma_s"]["value"] / want["sigma_s"]["value"] - 1) < 0.03
         assert abs(est["g"]["value"] - want["g"]["value"]) < 0.01
-        assert abs(est["sigma_t"]["value"] - want["sigma_t"]["value"]) < 4 * est["sigma_t"]["std"], (ch, est)
