@@ -140,10 +140,9 @@ def _speed() -> dict:
     """Least squares at 512×512×3 after compilation, and scipy's finite-difference solver on
     the same residual (the same model, weights, prior and starting point).
 
-    scipy solves each channel's four parameters separately (a Jacobian by 2-point
-    differences costs 5 renders of one channel, not 13 of all three), run twice: with its
-    default tolerances, and with tolerances tight enough to reach our optimum (its
-    defaults stop early, at xtol, far from it)."""
+    scipy solves each channel's five parameters separately (a Jacobian by 2-point
+    differences costs 6 renders of one channel, not 16 of all three), with its defaults and
+    with a difference step above the renderer's rounding; and the whole residual at once."""
     from scipy.optimize import least_squares
 
     from fit.lsq import initial_guess, q_to_u, to_q, u_to_q
@@ -175,6 +174,19 @@ def _speed() -> dict:
             q = u_to_q(sol.x)
             worst = max(worst, abs(q[1] - lsq.q[c, 1]) / std[c, 1], abs(q[2] - lsq.q[c, 2]) / std[c, 2])
         runs[name] = dict(seconds=t_total, nfev=nfev, off=worst)
+    # The whole residual at once (all channels, 15 parameters: what our solver is handed),
+    # with the tuned difference step: scipy does not know the Jacobian is block-diagonal.
+    residual_all = jax.jit(lambda u: jnp.concatenate([
+        _residual(u.reshape(-1, 5)[c], (problem.geom, m[c], w[c], r[c], path, ll[c], lls[c]))
+        for c in range(problem.n_channels)]))
+    fun = lambda x: np.asarray(residual_all(jnp.asarray(x)))  # noqa: E731
+    fun(u0.ravel())  # compile
+    t0 = time.perf_counter()
+    sol = least_squares(fun, u0.ravel(), jac="2-point", method="trf", max_nfev=2000, **dict(RUNS)["tuned"])
+    q = u_to_q(sol.x.reshape(-1, 5))
+    off = max(float(np.max(np.abs(q[:, 1] - lsq.q[:, 1]) / std[:, 1])),
+              float(np.max(np.abs(q[:, 2] - lsq.q[:, 2]) / std[:, 2])))
+    runs["joint"] = dict(seconds=time.perf_counter() - t0, nfev=int(sol.nfev), off=off)
     return dict(ours=t_ours, scipy=runs, steps=lsq.steps.tolist(), pixels=int(problem.mask.sum()))
 
 
@@ -218,7 +230,11 @@ stopping {sc['default']['off']:.2f} standard deviations from our optimum in σs 
 (its default difference step, ~1.5·10⁻⁸ relative, is below the float32 renderer's rounding, so
 its Jacobian is noise); with a difference step of 10⁻³ and ftol = xtol = gtol = 10⁻¹²
 **{sc['tuned']['seconds']:.1f} s** ({sc['tuned']['nfev']} evaluations), {sc['tuned']['off']:.3f} std away.
-Ours is {sc['default']['seconds'] / speed['ours']:.1f}× and {sc['tuned']['seconds'] / speed['ours']:.1f}× faster.
+On the whole 15-parameter residual at once (what our solver is handed; scipy cannot know its
+Jacobian is block-diagonal), tuned: **{sc['joint']['seconds']:.1f} s** ({sc['joint']['nfev']} evaluations),
+{sc['joint']['off']:.3f} std away.
+Ours is {sc['default']['seconds'] / speed['ours']:.1f}×, {sc['tuned']['seconds'] / speed['ours']:.1f}× and
+{sc['joint']['seconds'] / speed['ours']:.1f}× faster.
 Targets: < 10 s, ≥ 10× faster than scipy. The second is not met against a tuned scipy, and
 cannot be by much: a 2-point Jacobian of one channel costs 6 renders, ours (the glow's two
 partial derivatives by forward mode) about 3, at the same number of iterations.
