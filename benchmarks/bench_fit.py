@@ -26,7 +26,8 @@ import numpy as np
 from fit import build_problem, fit_least_squares
 from fit.lsq import _jacobian_physical, _residual
 from fit.result import fit_summary
-from model import Medium, default_scene, prepare_render, render_components
+from data_synthetic.synth import ModelImagePairs
+from model import Medium, default_scene
 from model.bundle import Bundle
 
 TRUTH = {"sigma_a": np.array([2e-5, 4e-5, 8e-5]), "sigma_s": np.array([1.6e-3, 2.0e-3, 2.4e-3]),
@@ -35,24 +36,11 @@ RADIANCE = 1e5  # camera units per unit radiance
 KEYS = ("sigma_a", "sigma_s", "sigma_t", "g")
 
 
-class _Pairs:
-    """Reference and measurement images of one scene: the model's render plus Gaussian noise
-    of variance rel²·(|value|·max·10⁻³ + (10⁻⁴ max)²) (shot noise and a floor)."""
+class _Pairs(ModelImagePairs):
+    """The model's images of TRUTH plus noise (data_synthetic.synth.ModelImagePairs)."""
 
     def __init__(self, scene, rel_noise: float = 0.01):
-        self.scene, self.geom = scene, prepare_render(scene)
-        c = scene.n_channels
-        clear = render_components(self.geom, Medium.hg(np.zeros(c), np.zeros(c), np.zeros(c)), RADIANCE)
-        medium = render_components(self.geom, Medium.hg(TRUTH["sigma_a"], TRUTH["sigma_s"], TRUTH["g"]), RADIANCE)
-        self.images = [np.asarray(glow + bulb, np.float64) for glow, bulb in (clear, medium)]
-        self.variances = []
-        for img in self.images:
-            top = img.max(axis=(0, 1))
-            self.variances.append(rel_noise**2 * (np.abs(img) * top * 1e-3 + (1e-4 * top) ** 2))
-
-    def draw(self, rng):
-        return [Bundle(radiance=img + rng.standard_normal(img.shape) * np.sqrt(var), variance=var,
-                       channels=tuple(self.scene.channels)) for img, var in zip(self.images, self.variances)]
+        super().__init__(scene, Medium.hg(TRUTH["sigma_a"], TRUTH["sigma_s"], TRUTH["g"]), RADIANCE, rel_noise)
 
     def problem(self, rng):
         ref, meas = self.draw(rng)

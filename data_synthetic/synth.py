@@ -23,7 +23,7 @@ from model.imageio import atomic_directory, write_exr
 from .camera import SensorModel, plan_exposures, simulate_stack, write_stack
 from .montecarlo import MCResult, MCSettings, render_mc
 
-__all__ = ["SynthOptions", "synthesize", "estimates_dict"]
+__all__ = ["SynthOptions", "synthesize", "estimates_dict", "ModelImagePairs"]
 
 
 @dataclass(frozen=True)
@@ -161,3 +161,34 @@ def synthesize(out: str | Path, scene: Scene, medium: Medium, source_radiance=1.
                                "radiance_to_electrons": "electrons = sensitivity * radiance * exposure"}
         (tmp / "truth.json").write_text(json.dumps(truth, indent=2) + "\n")
     return truth
+
+
+class ModelImagePairs:
+    """Clear-water reference and measurement rendered by the fit's own model, plus Gaussian
+    noise of variance rel²·(|value|·max·10⁻³ + (10⁻⁴·max)²) (shot noise and a floor).
+
+    For testing error bars only — how often intervals hold the truth, the scatter of
+    estimates against the Cramér–Rao bound — never accuracy: fitting the model's own images
+    is the inverse crime. Such images have no bulb-flux error, so fit them with
+    ``build_problem(..., flux_accuracy=0)``."""
+
+    def __init__(self, scene: Scene, medium: Medium, radiance: float, rel_noise: float = 0.01, geom=None):
+        from model import prepare_render, render_components
+
+        self.scene = scene
+        self.geom = geom if geom is not None else prepare_render(scene)
+        c = scene.n_channels
+        clear = render_components(self.geom, Medium.hg(np.zeros(c), np.zeros(c), np.zeros(c)), radiance)
+        medium_images = render_components(self.geom, medium, radiance)
+        self.images = [np.asarray(glow + bulb, np.float64) for glow, bulb in (clear, medium_images)]
+        self.variances = []
+        for img in self.images:
+            top = img.max(axis=(0, 1))
+            self.variances.append(rel_noise**2 * (np.abs(img) * top * 1e-3 + (1e-4 * top) ** 2))
+
+    def draw(self, rng: np.random.Generator) -> list:
+        """[reference, measurement] Bundles with a fresh noise draw."""
+        from model.bundle import Bundle
+
+        return [Bundle(radiance=img + rng.standard_normal(img.shape) * np.sqrt(var), variance=var,
+                       channels=tuple(self.scene.channels)) for img, var in zip(self.images, self.variances)]

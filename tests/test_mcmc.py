@@ -12,8 +12,8 @@ import pytest
 from fit import build_problem, fit_least_squares
 from fit.mcmc import McmcSettings, _log_prob, _surrogate_loglike, glow_taylor, run_mcmc
 from fit.result import fit_summary
-from model import Medium, prepare_render, render_components
-from model.bundle import Bundle
+from data_synthetic.synth import ModelImagePairs
+from model import Medium, prepare_render
 from tests.conftest import make_scene
 
 TRUTH = {"sigma_a": np.array([2e-5, 4e-5, 8e-5]), "sigma_s": np.array([1.6e-3, 2.0e-3, 2.4e-3]),
@@ -21,18 +21,10 @@ TRUTH = {"sigma_a": np.array([2e-5, 4e-5, 8e-5]), "sigma_s": np.array([1.6e-3, 2
 RADIANCE = 1e5  # camera units per unit radiance
 
 
-def _pair(scene, geom, rng, rel_noise=0.01):
-    """Reference and measurement rendered by the model, noise σ = rel_noise·√(value·max)."""
-    c = scene.n_channels
-    glow0, bulb0 = render_components(geom, Medium.hg(np.zeros(c), np.zeros(c), np.zeros(c)), RADIANCE)
-    glow, bulb = render_components(geom, Medium.hg(TRUTH["sigma_a"], TRUTH["sigma_s"], TRUTH["g"]), RADIANCE)
-    out = []
-    for img in (np.asarray(glow0 + bulb0, float), np.asarray(glow + bulb, float)):
-        top = img.max(axis=(0, 1))
-        var = (rel_noise**2) * (np.abs(img) * top * 1e-3 + (1e-4 * top) ** 2)
-        out.append(Bundle(radiance=img + rng.standard_normal(img.shape) * np.sqrt(var), variance=var,
-                          channels=tuple(scene.channels)))
-    return out
+def _pair(scene, geom, rng):
+    """Reference and measurement rendered by the model plus noise (ModelImagePairs)."""
+    medium = Medium.hg(TRUTH["sigma_a"], TRUTH["sigma_s"], TRUTH["g"])
+    return ModelImagePairs(scene, medium, RADIANCE, geom=geom).draw(rng)
 
 
 @pytest.fixture(scope="module")
