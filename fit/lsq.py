@@ -167,15 +167,14 @@ def sample_pixels(problem: FitProblem) -> np.ndarray:
     return grid.ravel() | (np.asarray(problem.geom.bulb_coverage).ravel() > 0)
 
 
-def initial_guess(problem: FitProblem, geom=None) -> np.ndarray:
+def initial_guess(problem: FitProblem) -> np.ndarray:
     """θ₀ (C, 4) from the data: bulb attenuation for σt, a g scan for g and σs.
 
-    ``geom``: the geometry to scan with, by default the problem's restricted to the
-    ``sample_pixels`` away from the bulb (the scan renders 13 mean cosines per channel)."""
+    The scan (13 mean cosines per channel) renders only the ``sample_pixels`` away from the
+    bulb, the only ones it weighs."""
     c = problem.n_channels
-    # The scan weighs the glow away from the bulb only: rays there are all it renders.
     keep = sample_pixels(problem) & ~problem.near_bulb
-    geom = restrict_to_pixels(problem.geom, keep) if geom is None else geom
+    geom = restrict_to_pixels(problem.geom, keep)
     centre_path = float(np.max(problem.path[problem.bulb_core])) if problem.bulb_core.any() else float(
         np.median(problem.path))
     sigma_t0 = np.full(c, 1e-4)
@@ -198,8 +197,9 @@ def initial_guess(problem: FitProblem, geom=None) -> np.ndarray:
     # of glow a long exposure can measure to a precision that would outweigh the image).
     positive = np.where((shapes > 0) & keep, shapes, np.nan)
     typical = np.nanmedian(positive, axis=-1, keepdims=True)
-    has_glow = np.all(shapes >= 0.01 * typical, axis=1) & keep  # (C, P), for every scanned g
-    w2 = np.where(problem.near_bulb[None] | ~has_glow | ~keep[None], 0.0, w * w)[:, None]  # (C, 1, P)
+    # (C, P): rendered (in the sample, so off the bulb's disc) and glowing for every scanned g
+    has_glow = np.all(shapes >= 0.01 * typical, axis=1) & keep
+    w2 = np.where(has_glow, w * w, 0.0)[:, None]  # (C, 1, P)
     den = np.sum(w2 * shapes * shapes, axis=-1)  # (C, NG)
     amp = np.maximum(np.sum(w2 * d[:, None] * shapes, axis=-1) / np.where(den > 0, den, np.inf), 0.0)
     chi2 = np.sum(w2 * (d[:, None] - amp[..., None] * shapes) ** 2, axis=-1)
@@ -241,7 +241,7 @@ def _residual_scaled(y, args):
 
 
 @eqx.filter_jit
-def _solve(geom, u0, m, w, r, path, log_l, log_l_std, rtol, atol, scale, max_steps, polish: bool = False):
+def _solve(geom, u0, m, w, r, path, log_l, prior_std, rtol, atol, scale, max_steps, polish: bool = False):
     """Levenberg–Marquardt per channel, or with ``polish`` Gauss–Newton, in y = (u − u0) / scale.
 
     Levenberg–Marquardt (the first pass, scale 1) works in u with rms norms. The polish
@@ -257,12 +257,12 @@ def _solve(geom, u0, m, w, r, path, log_l, log_l_std, rtol, atol, scale, max_ste
         # average, not that the bulb's few most sensitive pixels stop changing at 1e-5.
         solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm)
 
-    def one(t0, m_c, w_c, r_c, ll, lls, s):
+    def one(t0, m_c, w_c, r_c, ll, ps, s):
         sol = optx.least_squares(_residual_scaled, solver, jnp.zeros_like(t0),
-                                 args=(geom, m_c, w_c, r_c, path, ll, lls, t0, s), max_steps=max_steps, throw=False)
+                                 args=(geom, m_c, w_c, r_c, path, ll, ps, t0, s), max_steps=max_steps, throw=False)
         return t0 + s * sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
-    return jax.lax.map(lambda a: one(*a), (u0, m, w, r, log_l, log_l_std, scale))
+    return jax.lax.map(lambda a: one(*a), (u0, m, w, r, log_l, prior_std, scale))
 
 
 def _loss_of(problem: FitProblem, model: np.ndarray, w: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -281,21 +281,21 @@ def _residual_physical(q, args):
 
 
 @eqx.filter_jit
-def _jacobian_physical(geom, q, m, w, r, path, log_l, log_l_std):
-    def one(q_c, m_c, w_c, r_c, ll, lls):
-        args = (geom, m_c, w_c, r_c, path, ll, lls)
+def _jacobian_physical(geom, q, m, w, r, path, log_l, prior_std):
+    def one(q_c, m_c, w_c, r_c, ll, ps):
+        args = (geom, m_c, w_c, r_c, path, ll, ps)
         return _residual_physical(q_c, args), jax.jacfwd(_residual_physical)(q_c, args)
 
-    return jax.lax.map(lambda a: one(*a), (q, m, w, r, log_l, log_l_std))
+    return jax.lax.map(lambda a: one(*a), (q, m, w, r, log_l, prior_std))
 
 
-def _std_u(geom_sample, u, solve_args, keep) -> np.ndarray:
-    """(C, 5) approximate standard deviations of u from the Jacobian on the pixel sample,
+def _std_u(geom_sample, u, sample_args, w) -> np.ndarray:
+    """(C, 5) approximate standard deviations of u from the Jacobian on the pixel sample
+    (``sample_args``: the solve's arguments with the weights ``w`` zero off the sample),
     scaled to the whole image by the weights' share of Fisher information in the sample."""
-    m, w, r, path, ll, lls = solve_args
-    w_sample = jnp.where(jnp.asarray(keep)[None], w, 0.0)
+    m, w_sample, r, path, ll, prior_std = sample_args
     q = jnp.asarray(u_to_q(u))
-    _, jac_q = _jacobian_physical(geom_sample, q, m, w_sample, r, path, ll, lls)
+    _, jac_q = _jacobian_physical(geom_sample, q, m, w_sample, r, path, ll, prior_std)
     # dq/du: σa = e^{u0} − e^{u1}, σs = e^{u1}
     st, ss = np.exp(u[:, 0]), np.exp(u[:, 1])
     dq = np.zeros((len(u), N_PARAMS, N_PARAMS))
@@ -336,21 +336,20 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
                       excess_noise: bool = True) -> LsqResult:
     """Levenberg–Marquardt on every channel at once, then the Laplace approximation.
 
-    The solver works in u = (log σt, log σs, atanh g, log L) (``u_to_q``): σt > 0, σs > 0
+    The solver works in u = (log σt, log σs, atanh g, log L, κ) (``u_to_q``): σt > 0, σs > 0
     and |g| < 1 by construction, σa = σt − σs free to go below 0: no bound for the solver
     to creep toward (a logistic albedo did, for tens of steps, and stopped short: σt came
     out biased by half a standard deviation), and the optimum is the unconstrained one,
     whose Laplace interval has its nominal coverage; the physical bound σa ≥ 0 is applied
     to σa's reported value and interval only (``fit.result``).
 
-    Termination (optimistix's Cauchy test, in u and in the whitened residuals, rms norm):
-    changes below ``atol`` + ``rtol``·|value| on an accepted step. The last accepted step
-    of a converging Gauss–Newton iteration is much larger than the error left after it, so
-    atol = 10⁻⁴ in u (whose coordinates have standard deviations ≳ 10⁻³ even for a
-    512×512 image) leaves the optimum well inside the noise. A tighter test is never met
-    once the loss is at its optimum to rounding: every further step is rejected for a
-    rounding-level rise and Levenberg–Marquardt shrinks its trust region for tens of
-    steps, each a pass through the renderer.
+    Termination (optimistix's Cauchy test on u and on the whitened residuals): for
+    Levenberg–Marquardt (the first pass, on ``sample_pixels``, and the fallback) changes
+    below ``atol`` + ``rtol``·|value| in rms norm on an accepted step — a tighter test is
+    never met once the loss is at its optimum to rounding: every further step is rejected
+    for a rounding-level rise and the trust region shrinks for tens of renderer passes;
+    for the Gauss–Newton passes no parameter moving by more than POLISH_TOL of its
+    standard deviation (max norm, in units of ``_std_u``).
 
     ``theta0``: a starting point θ₀ = (log σt, logit ϖ, atanh g, log L) per channel (by
     default ``initial_guess``). Up to ``passes`` reweighted solves; from the third on, with
@@ -365,7 +364,7 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     q = q0
     geom, path = problem.geom, jnp.asarray(problem.path)
     m, r = jnp.asarray(problem.measurement), jnp.asarray(problem.reference)
-    ll, lls = jnp.asarray(problem.log_source), jnp.asarray(problem.prior_std)
+    ll, ps = jnp.asarray(problem.log_source), jnp.asarray(problem.prior_std)
     converged = steps = None
     excess = np.zeros_like(problem.measurement)
     model, t = _model_at(problem, q)
@@ -393,7 +392,7 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
         if k == 0 and passes > 1:
             w = np.where(keep[None], w, 0.0)  # the first pass sees the sample only
         # Tolerances as arrays: one compiled solve for every pass.
-        solve_args = (m, jnp.asarray(w), r, path, ll, lls)
+        solve_args = (m, jnp.asarray(w), r, path, ll, ps)
         tols = (jnp.asarray(tol[0]), jnp.asarray(tol[1]))
         if k == 0:
             u, converged, steps = (np.asarray(a) for a in _solve(geom_sample if passes > 1 else geom, jnp.asarray(u),
@@ -404,13 +403,13 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
         # From the previous pass's optimum: Gauss–Newton to a twentieth of a standard
         # deviation, unless it fails or ends with a larger loss than it started from
         # (then Levenberg–Marquardt, from where it began).
-        scale = jnp.asarray(_std_u(geom_sample, u, solve_args, keep))
+        sample_args = (m, jnp.asarray(np.where(keep[None], w, 0.0))) + solve_args[2:]
+        scale = jnp.asarray(_std_u(geom_sample, u, sample_args, w))
         polish = (jnp.asarray(0.0), jnp.asarray(POLISH_TOL), scale, 16)
         loss_start = _loss_of(problem, model, w, q)
         if k == 1:
             # The floored pass can leave u hundreds of standard deviations from this pass's
             # optimum: Gauss–Newton on the sample first, at a fraction of the cost.
-            sample_args = (m, jnp.where(jnp.asarray(keep)[None], solve_args[1], 0.0)) + solve_args[2:]
             u_s, ok_s, _ = (np.asarray(a) for a in _solve(geom_sample, jnp.asarray(u), *sample_args, *polish,
                                                           polish=True))
             u_s = np.where((ok_s & np.all(np.isfinite(u_s), axis=1))[:, None], u_s, u)
@@ -433,7 +432,7 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
             q_gn = u_to_q(u_gn)
             model_gn, t_gn = _model_at(problem, q_gn)
         u, q, converged, steps, model, t = u_gn, q_gn, ok_gn, steps_gn, model_gn, t_gn
-    res, jac = (np.asarray(a) for a in _jacobian_physical(geom, jnp.asarray(q), m, jnp.asarray(w), r, path, ll, lls))
+    res, jac = (np.asarray(a) for a in _jacobian_physical(geom, jnp.asarray(q), m, jnp.asarray(w), r, path, ll, ps))
     n_pix = problem.mask.sum(axis=1)
     chi2 = np.sum(res[:, :-N_PRIORS] ** 2, axis=1)
     chi2_red = chi2 / np.maximum(n_pix - N_PARAMS, 1)

@@ -98,11 +98,11 @@ def _surrogate_loglike(x, taylor, centre, m, w, r, path, scale):
 
 
 @eqx.filter_jit
-def _log_prob(xs, taylor, centre, m, w, r, path, scale, log_l, log_l_std):
+def _log_prob(xs, taylor, centre, m, w, r, path, scale, log_l, prior_std):
     """Log-posterior of every walker (K, 5) -> (K,); -inf outside the priors' support."""
     like = jax.vmap(_surrogate_loglike, in_axes=(0, None, None, None, None, None, None, None))(
         xs, taylor, centre, m, w, r, path, scale)
-    prior = -0.5 * ((xs[:, 3] - log_l) / log_l_std[0]) ** 2 - 0.5 * (xs[:, 4] / log_l_std[1]) ** 2
+    prior = -0.5 * ((xs[:, 3] - log_l) / prior_std[0]) ** 2 - 0.5 * (xs[:, 4] / prior_std[1]) ** 2
     inside = (xs[:, 0] >= 0) & (xs[:, 1] > 0) & (jnp.abs(xs[:, 2]) < 1)
     return jnp.where(inside, like + prior, -jnp.inf)
 

@@ -24,8 +24,10 @@ model-error floor. Pixels invalid in the measurement (clipped, dark) are masked;
 dark in the reference (no light of clear water reaches them) count as zero with the
 reference's noise floor as variance; pixels on the tank's outline are left out.
 
-Parameters per channel, unconstrained: θ = (log σt, logit ϖ, atanh g, log L), so that
-σa = σt (1 − ϖ) ≥ 0, σs = σt ϖ > 0 and |g| < 1.
+Parameters per channel: q = (σa, σs, atanh g, log L, κ) (``predict_q``), κ the log ratio
+of the extinction that shapes the glow to the one that dims the bulb, with a Gaussian
+prior (``FitProblem.kappa_std``); θ = (log σt, logit ϖ, atanh g, log L) with κ = 0 for
+starting points (``predict_channel``).
 """
 
 from __future__ import annotations

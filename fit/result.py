@@ -73,6 +73,7 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
         covariance[ch] = {"params": ["sigma_a", "sigma_s", "g"], "matrix": np.cov(phys[ch], rowvar=False).tolist()}
         q = lsq.q[c]
         g = float(np.tanh(q[2]))
+        kappa, kappa_std = float(q[4]), float(np.sqrt(max(lsq.cov[c][4, 4], 0.0)))
         at_bounds = []
         if abs(g) > 0.995:
             at_bounds.append("g")
@@ -85,8 +86,7 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                 "covariance_scaled_by": float(max(lsq.chi2_reduced[c], 1.0)),
                 "source_radiance": float(np.exp(q[3])), "at_bounds": at_bounds,
                 # the glow's fall-off as an extinction, over the bulb's σt (1 for single scattering)
-                "glow_extinction_ratio": {"value": float(np.exp(q[4])),
-                                          "std": float(np.exp(q[4]) * np.sqrt(max(lsq.cov[c][4, 4], 0.0)))},
+                "glow_extinction_ratio": {"value": float(np.exp(kappa)), "std": float(np.exp(kappa) * kappa_std)},
                 "multiple_scattering_fraction": None if ms_fraction is None else ms_fraction.get(ch)}
         diagnostics[ch] = diag
         if not diag["converged"]:
@@ -106,7 +106,6 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
         if sa["ci90"][0] <= 0.05 * max(sa["ci90"][1], 1e-300) or sa["value"] < 1.645 * sa["std"]:
             warnings.append(f"{ch}: sigma_a cannot be told apart from 0 (90% interval {sa['ci90'][0]:.3g} to "
                             f"{sa['ci90'][1]:.3g} 1/mm): read it as an upper limit")
-        kappa, kappa_std = float(q[4]), float(np.sqrt(max(lsq.cov[c][4, 4], 0.0)))
         if abs(kappa) > 3 * kappa_std and abs(kappa) > 0.1:
             warnings.append(f"{ch}: the glow falls off as if the extinction were {np.exp(kappa):.2f}x the bulb's "
                             f"(+/- {np.exp(kappa) * kappa_std:.2f}): light the single-scattering model does not "
