@@ -75,9 +75,9 @@ def _residuals(resid, channels):
     fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.2), squeeze=False)
     for c, ch in enumerate(channels):
         im = axes[0, c].imshow(resid[..., c], cmap="RdBu_r", vmin=-5, vmax=5)
-        axes[0, c].set_title(f"{ch}: (measured − model)/σ")
+        axes[0, c].set_title(ch)  # the caption says what is shown: titles per panel collided
         axes[0, c].axis("off")
-    fig.colorbar(im, ax=axes[0, :].tolist(), shrink=0.8)
+    fig.colorbar(im, ax=axes[0, :].tolist(), shrink=0.8, label="(measured − model) / σ")
     return _png(fig)
 
 

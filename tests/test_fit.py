@@ -2,6 +2,7 @@
 orders of scattering, not the fit's own model), fit.json, and bad input."""
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -104,34 +105,67 @@ def test_fit_recovers_monte_carlo_truth(milk_mc, tmp_path, capsys):
     check_report((tmp_path / "report" / "r.html").read_text(), result, n_channels=len(scene.channels))
 
 
-def test_report_opens_in_a_headless_browser(milk_mc, tmp_path, capsys):
-    """The report in Chromium (playwright): no console or page errors, every image decoded,
-    a full-page screenshot. Skipped where playwright or its browser is not installed."""
-    sync_api = pytest.importorskip("playwright.sync_api")
+def _browse_with_playwright(report, shot):
+    """(console errors, [[complete, naturalWidth], ...]) in playwright's Chromium, or None."""
+    try:
+        from playwright import sync_api
+    except ImportError:
+        return None
     with sync_api.sync_playwright() as pw:
         try:
             browser = pw.chromium.launch()
-        except Exception as err:  # no browser binary: playwright install chromium
-            pytest.skip(f"no headless Chromium: {str(err).splitlines()[0]}")
-        scene, folder, _ = milk_mc
-        out = tmp_path / "fit"
-        rc, err = run_cli(capsys, "fit", str(folder / "measurement"), "--reference", str(folder / "reference"),
-                          "--setup", str(folder / "setup.toml"), "--out", str(out), "--no-ms-check")
-        assert rc == 0, err
-        report = tmp_path / "report.html"
-        rc, err = run_cli(capsys, "report", str(out), "--out", str(report))
-        assert rc == 0, err
+        except Exception:  # no browser binary: playwright install chromium
+            return None
         page = browser.new_page()
         errors = []
         page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" else None)
         page.on("pageerror", lambda exc: errors.append(str(exc)))
         page.goto(report.as_uri())
         sizes = page.eval_on_selector_all("img", "imgs => imgs.map(i => [i.complete, i.naturalWidth])")
-        page.screenshot(path=str(tmp_path / "report.png"), full_page=True)
+        page.screenshot(path=str(shot), full_page=True)
         browser.close()
+    return errors, sizes
+
+
+def _browse_with_qt(report, shot):
+    """The same in Qt WebEngine's Chromium (tests/qt_browser.py, its own process), or None."""
+    import subprocess
+    import sys
+
+    try:
+        import PyQt6.QtWebEngineWidgets  # noqa: F401
+    except ImportError:
+        return None
+    script = Path(__file__).with_name("qt_browser.py")
+    run = subprocess.run([sys.executable, str(script), str(report), str(shot)], capture_output=True, text=True,
+                         timeout=120)
+    lines = [line for line in run.stdout.splitlines() if line.startswith("{")]
+    assert run.returncode == 0 and lines, run.stderr[-2000:]
+    out = json.loads(lines[-1])
+    assert out["loaded"]
+    return out["errors"], out["images"]
+
+
+def test_report_opens_in_a_headless_browser(milk_mc, tmp_path, capsys):
+    """The report in a headless Chromium (playwright's, or Qt WebEngine's from PyPI): no
+    console errors, every image decoded, a screenshot. Skipped only where neither is
+    installed."""
+    scene, folder, _ = milk_mc
+    out = tmp_path / "fit"
+    rc, err = run_cli(capsys, "fit", str(folder / "measurement"), "--reference", str(folder / "reference"),
+                      "--setup", str(folder / "setup.toml"), "--out", str(out), "--no-ms-check")
+    assert rc == 0, err
+    report = tmp_path / "report.html"
+    rc, err = run_cli(capsys, "report", str(out), "--out", str(report))
+    assert rc == 0, err
+    shot = tmp_path / "report.png"
+    seen = _browse_with_playwright(report, shot) or _browse_with_qt(report, shot)
+    if seen is None:
+        pytest.skip("no headless browser: pip install PyQt6-WebEngine (or playwright and its Chromium)")
+    errors, sizes = seen
     assert not errors, errors
     assert len(sizes) == 3 + len(scene.channels) and all(done and width > 100 for done, width in sizes), sizes
-    assert (tmp_path / "report.png").stat().st_size > 10_000
+    assert shot.stat().st_size > 10_000
 
 
 def check_report(page: str, result: dict, n_channels: int) -> None:
