@@ -64,7 +64,8 @@ def _cramer_rao(pairs: _Pairs) -> dict:
     var = problem.var_measurement + t**2 * problem.var_reference
     w = np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
     _, jac = _jacobian_physical(problem.geom, jnp.asarray(q), jnp.asarray(problem.measurement), jnp.asarray(w),
-                                jnp.asarray(problem.reference), jnp.asarray(path), jnp.asarray(problem.log_source),
+                                tuple(jnp.asarray(a) for a in problem.reference_terms), jnp.asarray(path),
+                                jnp.asarray(problem.log_source),
                                 jnp.asarray(problem.prior_std))
     jac = np.asarray(jac)
     out = {}
@@ -145,9 +146,10 @@ def _speed() -> dict:
     t_ours = time.perf_counter() - t0
     u0 = q_to_u(to_q(initial_guess(problem)))
     w = jnp.asarray(lsq.weights)
-    m, r, path = jnp.asarray(problem.measurement), jnp.asarray(problem.reference), jnp.asarray(problem.path)
+    m, path = jnp.asarray(problem.measurement), jnp.asarray(problem.path)
+    ref, excess = (jnp.asarray(a) for a in problem.reference_terms)
     ll, lls = jnp.asarray(problem.log_source), jnp.asarray(problem.prior_std)
-    residual = jax.jit(lambda u, c: _residual(u, (problem.geom, m[c], w[c], r[c], path, ll[c], lls[c])))
+    residual = jax.jit(lambda u, c: _residual(u, (problem.geom, m[c], w[c], (ref[c], excess[c]), path, ll[c], lls[c])))
     std = np.sqrt(np.einsum("cii->ci", lsq.cov_unscaled))  # of q; σs and atanh g are q's [1], [2]
     runs = {}
     for name, tol in RUNS:
@@ -165,7 +167,7 @@ def _speed() -> dict:
     # The whole residual at once (all channels, 15 parameters: what our solver is handed),
     # with the tuned difference step: scipy does not know the Jacobian is block-diagonal.
     residual_all = jax.jit(lambda u: jnp.concatenate([
-        _residual(u.reshape(-1, 5)[c], (problem.geom, m[c], w[c], r[c], path, ll[c], lls[c]))
+        _residual(u.reshape(-1, 5)[c], (problem.geom, m[c], w[c], (ref[c], excess[c]), path, ll[c], lls[c]))
         for c in range(problem.n_channels)]))
     fun = lambda x: np.asarray(residual_all(jnp.asarray(x)))  # noqa: E731
     fun(u0.ravel())  # compile

@@ -56,7 +56,7 @@ from model.medium import Medium
 from model.optics import enter_water, fresnel_reflectance, pixel_directions
 from model.scene import Scene
 
-__all__ = ["MCSettings", "MCResult", "render_mc", "fluence_mc", "sample_hg", "sample_cone", "uniforms"]
+__all__ = ["MCSettings", "MCResult", "render_mc", "render_glow_orders", "fluence_mc", "sample_hg", "sample_cone", "uniforms"]
 
 
 # ------------------------------------------------------------------------------ random numbers
@@ -760,3 +760,10 @@ def fluence_mc(scene: Scene, medium: Medium, points, source_radiance=1.0, settin
     mean, var, _, _, direct, glow_var, *_ = _trace(scene, medium, source_radiance, rays, pts.shape[0], pts.shape[0],
                                                    settings, "fluence")
     return mean, var, mean - direct, glow_var
+
+
+def render_glow_orders(scene: Scene, medium: Medium, source_radiance, spp: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The glow with all orders of scattering and its single-scattering part, (H, W, C)
+    each, from the same paths (fit.multiple's ``RenderAllOrders``)."""
+    result = render_mc(scene, medium, source_radiance, MCSettings(spp=spp, seed=seed, progress=False))
+    return np.asarray(result.glow, np.float64), np.asarray(result.single, np.float64)

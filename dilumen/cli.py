@@ -345,6 +345,8 @@ def cmd_fit(args) -> int:
     scene = load_setup(args.setup)
     if args.model_error < 0:
         raise UsageError(f"--model-error: must be at least 0, got {args.model_error}")
+    if args.ms_spp < 8:
+        raise UsageError(f"--ms-spp: must be at least 8, got {args.ms_spp}")
     concentration = None
     if args.volume_ml is not None:
         if args.volume_ml <= 0 or args.total_ml <= 0:
@@ -360,15 +362,26 @@ def cmd_fit(args) -> int:
     problem = build_problem(scene, meas, ref, model_error=args.model_error)
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
+    mode = "ignore" if not args.ms_check else args.multiple_scattering
+    correction = None
     with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), transient=True) as bar:
         task = bar.add_task("least squares (Levenberg-Marquardt)", total=None)
         lsq = fit_least_squares(problem)
         ms = None
-        if args.ms_check:
+        if mode == "check":
             bar.update(task, description="multiple-scattering check (Monte Carlo)")
             q = lsq.q
             medium = Medium.hg(np.maximum(q[:, 0], 0), q[:, 1], np.tanh(q[:, 2]))
             ms = multiple_scattering_share(scene, medium, np.exp(q[:, 3]), seed=args.seed)
+        elif mode == "correct":
+            from data_synthetic.montecarlo import render_glow_orders
+            from fit.multiple import MsSettings, correction_summary, fit_with_ms_correction
+
+            settings = MsSettings(spp=args.ms_spp, seed=args.seed)
+            fitted = fit_with_ms_correction(problem, render_glow_orders, settings, single=lsq,
+                                            progress=lambda text: bar.update(task, description=text))
+            problem, lsq = fitted.problem, fitted.lsq
+            correction = correction_summary(fitted, problem.channels)
     mcmc = None
     chains = out.parent / f".{out.name}.chains.h5"  # kept beside --out until the run completes: resumable
     if args.mcmc:
@@ -379,9 +392,10 @@ def cmd_fit(args) -> int:
         mcmc = run_mcmc(problem, lsq, McmcSettings(walkers=args.walkers, steps=args.steps, seed=args.seed,
                                                    chains=chains))
     result, warnings = fit_summary(problem, lsq, mcmc=mcmc, ms_fraction=ms, concentration=concentration,
-                                   seed=args.seed)
+                                   seed=args.seed, correction=correction)
+    result["multiple_scattering"] = mode
     if mcmc is not None:
-        laplace, _ = fit_summary(problem, lsq, seed=args.seed)
+        laplace, _ = fit_summary(problem, lsq, seed=args.seed, correction=correction)
         result["laplace"] = laplace["estimates"]
     result.update(software=f"dilumen {__version__}", measurement=str(args.measurement), reference=str(args.reference),
                   setup=str(args.setup), model_error=args.model_error)
@@ -439,6 +453,92 @@ def _parse_add(text: str) -> tuple[str, float]:
     if not math.isfinite(ml) or ml <= 0:
         raise UsageError(f"--add {text!r}: the amount must be a positive number of ml")
     return name.strip(), ml
+
+
+def cmd_plan(args) -> int:
+    import json
+
+    import numpy as np
+
+    from data_synthetic.montecarlo import multiple_scattering_share
+    from fit.plan import MS_LIMIT, plan_dilution
+    from model import Medium, load_setup
+    from model.imageio import atomic_path
+    from model.materials import find_material
+
+    if (args.material is None) == (args.guess is None):
+        raise UsageError("plan: give one of --material NAME and --guess SIGMA_A,SIGMA_S,G")
+    if not (math.isfinite(args.total_ml) and args.total_ml > 0):
+        raise UsageError(f"--total-ml: must be a positive number, got {args.total_ml}")
+    if not (math.isfinite(args.electrons) and args.electrons > 0):
+        raise UsageError(f"--electrons: must be a positive number, got {args.electrons}")
+    out = _output_path("--out", args.out, (".json",)) if args.out else None
+    scene = load_setup(args.setup)
+    if args.material is not None:
+        material = find_material(args.material)
+        if len(material.channels) != scene.n_channels:
+            raise UsageError(f"--material {args.material!r}: {len(material.channels)} channels, the setup has "
+                             f"{scene.n_channels}")
+        natural = Medium.hg(material.sigma_a, material.sigma_s, material.g)
+        label = material.name
+    else:
+        try:
+            sigma_a, sigma_s, g = (float(v) for v in args.guess.split(","))
+        except ValueError:
+            raise UsageError(f"--guess: three numbers SIGMA_A,SIGMA_S,G (natural concentration, 1/mm) expected, "
+                             f"got {args.guess!r}") from None
+        if not (sigma_a >= 0 and sigma_s > 0 and -1 < g < 1) or not all(map(math.isfinite, (sigma_a, sigma_s))):
+            raise UsageError(f"--guess {args.guess!r}: need sigma_a >= 0, sigma_s > 0 and -1 < g < 1")
+        c = scene.n_channels
+        natural = Medium.hg(np.full(c, sigma_a), np.full(c, sigma_s), np.full(c, g))
+        label = f"guess {args.guess}"
+
+    def share(sc, medium):
+        ms = multiple_scattering_share(sc, medium, 1.0, spp=args.ms_spp, size=48, seed=args.seed)
+        return np.array([np.nan if v is None else v for v in ms.values()])
+
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), transient=True) as bar:
+        task = bar.add_task("planning", total=None)
+        plan = plan_dilution(scene, natural, share, total_ml=args.total_ml, electrons=args.electrons,
+                             progress=lambda text: bar.update(task, description=text))
+    channels = scene.channels
+    print(f"{label} in {args.total_ml:g} ml, {args.electrons:g} electrons per pixel in its best frame")
+    print(f"{'ml':>10} {'sigma_t max':>12} {'MS share':>9} {'std sigma_s':>12} {'std sigma_t':>12} {'std g':>8} "
+          f"{'error':>7} {'frames':>6}")
+    for r in plan.rows:
+        mark = "  <- recommended" if r is plan.best else ""
+        print(f"{r.volume_ml:10.4g} {np.max(r.sigma_t):12.3g} {100 * np.max(r.multiple_scattering):8.1f}% "
+              f"{100 * np.max(r.std['sigma_s']):11.2f}% {100 * np.max(r.std['sigma_t']):11.2f}% "
+              f"{np.max(r.std['g']):8.4f} {100 * r.error:6.2f}% {r.frames:6d}{mark}")
+    b = plan.best
+    print(f"recommended: {b.volume_ml:.3g} ml (expected std of sigma_s {100 * np.max(b.std['sigma_s']):.2f}%, of "
+          f"sigma_t {100 * np.max(b.std['sigma_t']):.2f}%, of g {np.max(b.std['g']):.4f}; multiple scattering "
+          f"{100 * np.max(b.multiple_scattering):.1f}%)")
+    print(f"exposures: {b.frames} frames 2 stops apart, the shortest just filling the well at the bulb, the "
+          f"longest {b.dynamic_range:.3g}x longer")
+    if plan.ms_limit_ml is not None:
+        print(f"multiple scattering stays below {100 * MS_LIMIT:.0f}% up to {plan.ms_limit_ml:.3g} ml")
+    if out is not None:
+        doc = {"software": f"dilumen {__version__}", "material": label, "total_ml": args.total_ml,
+               "electrons": args.electrons, "channels": list(channels),
+               "recommended": _plan_row(b, channels), "ms_limit_ml": plan.ms_limit_ml,
+               "rows": [_plan_row(r, channels) for r in plan.rows]}
+        with atomic_path(out) as tmp:
+            tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        print(f"wrote {out}")
+    return EXIT_OK
+
+
+def _plan_row(row, channels) -> dict:
+    return {"volume_ml": row.volume_ml, "expected_relative_error": row.error, "frames": row.frames,
+            "dynamic_range": row.dynamic_range,
+            "channels": {ch: {"sigma_t": float(row.sigma_t[i]),
+                              "multiple_scattering_fraction": float(row.multiple_scattering[i]),
+                              "std_sigma_s_relative": float(row.std["sigma_s"][i]),
+                              "std_sigma_t_relative": float(row.std["sigma_t"][i]),
+                              "std_g": float(row.std["g"][i])} for i, ch in enumerate(channels)}}
 
 
 def cmd_predict(args) -> int:
@@ -527,7 +627,9 @@ def cmd_series(args) -> int:
             raise UsageError(f"{f}: not a fit (series takes fit folders or fit.json files)")
         diag = data.get("diagnostics") or {}
         ms = {ch: d.get("multiple_scattering_fraction") for ch, d in diag.items() if isinstance(d, dict)}
-        members.append(SeriesMember(est, ms))
+        corrected = {ch: bool((d.get("multiple_scattering_correction") or {}).get("converged"))
+                     for ch, d in diag.items() if isinstance(d, dict)}
+        members.append(SeriesMember(est, ms, corrected))
     result = fit_series(members)
     result["software"] = f"dilumen {__version__}"
     with atomic_directory(args.out) as tmp:
@@ -578,8 +680,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--total-ml", type=float, default=23000.0, help="total liquid, ml (default 23000)")
     p.add_argument("--model-error", type=float, default=0.01,
                    help="relative model-error floor added to each pixel's standard deviation (default 0.01)")
+    p.add_argument("--multiple-scattering", choices=("correct", "check", "ignore"), default="check",
+                   help="check (default): estimate the share multiple scattering adds to the glow at the fit, "
+                   "warn above 5%%; correct: correct the model's glow by Monte Carlo at the estimate and refit "
+                   "until it is consistent (minutes; the Monte Carlo noise enters the std); ignore: neither")
+    p.add_argument("--ms-spp", type=int, default=256,
+                   help="Monte Carlo paths per pixel of each correction (default 256)")
     p.add_argument("--no-ms-check", dest="ms_check", action="store_false",
-                   help="skip the Monte Carlo estimate of the multiple-scattering share")
+                   help="the same as --multiple-scattering ignore")
     p.add_argument("--mcmc", action="store_true", help="sample the posterior with emcee (chains in OUT/chains.h5; "
                    "an interrupted run resumes)")
     p.add_argument("--walkers", type=int, default=32, help="emcee walkers per channel (default 32)")
@@ -644,6 +752,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", nargs="?", help="show one material (case-insensitive)")
     p.add_argument("--json", action="store_true", help="JSON instead of a table")
     p.set_defaults(func=cmd_materials)
+
+    p = sub.add_parser("plan", help="how much material to add for the most accurate measurement")
+    p.add_argument("--setup", required=True, help="setup file (TOML)")
+    p.add_argument("--material", help="a material of the database (its natural coefficients)")
+    p.add_argument("--guess", help="SIGMA_A,SIGMA_S,G: a guess of the natural coefficients (1/mm)")
+    p.add_argument("--total-ml", type=float, default=23000.0, help="total liquid, ml (default 23000)")
+    p.add_argument("--electrons", type=float, default=20000.0,
+                   help="electrons per pixel in its best-exposed frame of the HDR bracket (default 20000)")
+    p.add_argument("--ms-spp", type=int, default=16, help="Monte Carlo paths per pixel of the "
+                   "multiple-scattering estimates (default 16)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="write the plan as JSON")
+    p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("predict", help="dilution and mixture predictions with uncertainty")
     p.add_argument("--add", action="append", metavar="NAME_OR_FIT:ML",

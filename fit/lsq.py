@@ -275,9 +275,9 @@ def _loss_of(problem: FitProblem, model: np.ndarray, w: np.ndarray, q: np.ndarra
 def _residual_physical(q, args):
     """The residual in q = (σa, σs, atanh g, log L, κ), where the Laplace approximation is
     taken: linear in the coefficients, so that σa near 0 keeps a finite width."""
-    geom, m, w, r, path, log_l, prior_std = args  # prior_std: of log L and of κ
+    geom, m, w, r, path, log_l, prior_std = args  # r: (reference, ms_excess); prior_std: of log L and of κ
     prior = jnp.stack([(q[3] - log_l) / prior_std[0], q[4] / prior_std[1]])
-    return jnp.concatenate([(m - predict_q(geom, q, r, path)) * w, prior])
+    return jnp.concatenate([(m - predict_q(geom, q, r[0], path, r[1])) * w, prior])
 
 
 @eqx.filter_jit
@@ -314,13 +314,13 @@ def to_q(theta: np.ndarray) -> np.ndarray:
 
 @eqx.filter_jit
 def _predict(geom, q, r, path):
-    return jax.lax.map(lambda a: predict_q(geom, a[0], a[1], path), (q, r))
+    return jax.lax.map(lambda a: predict_q(geom, a[0], a[1][0], path, a[1][1]), (q, r))
 
 
 def _model_at(problem: FitProblem, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The model image (C, P) at q and the bulb light's transmittance exp(−σt ℓ) (C, P)."""
-    model = np.asarray(_predict(problem.geom, jnp.asarray(q), jnp.asarray(problem.reference),
-                                jnp.asarray(problem.path)))
+    r = tuple(jnp.asarray(a) for a in problem.reference_terms)
+    model = np.asarray(_predict(problem.geom, jnp.asarray(q), r, jnp.asarray(problem.path)))
     sigma_t = np.maximum(q[:, 0] + q[:, 1], 1e-12)
     return model, np.exp(-sigma_t[:, None] * problem.path[None])
 
@@ -333,7 +333,7 @@ def _reduced_chi2(problem: FitProblem, model: np.ndarray, variance: np.ndarray) 
 
 def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rtol: float = 1e-6,
                       atol: float = 1e-4, max_steps: int = 256, passes: int = 3,
-                      excess_noise: bool = True) -> LsqResult:
+                      excess_noise: bool = True, weights_of: LsqResult | None = None) -> LsqResult:
     """Levenberg–Marquardt on every channel at once, then the Laplace approximation.
 
     The solver works in u = (log σt, log σs, atanh g, log L, κ) (``u_to_q``): σt > 0, σs > 0
@@ -355,7 +355,12 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     default ``initial_guess``). Up to ``passes`` reweighted solves; from the third on, with
     ``excess_noise``, a channel whose residuals scatter more than their stated variance
     (χ²_red > EXCESS_CHI2) is reweighted with the excess noise estimated from them
-    (``estimate_excess_noise``)."""
+    (``estimate_excess_noise``).
+
+    ``weights_of``: a fit of the same photos whose pixel weights (and excess noise) are
+    kept: one Gauss–Newton pass from ``theta0``, no reweighting — for a sequence of fits
+    whose models differ a little (fit.multiple), whose weights would otherwise follow
+    every change of the residuals."""
     keep = sample_pixels(problem)
     geom_sample = restrict_to_pixels(problem.geom, keep)
     theta0 = initial_guess(problem) if theta0 is None else np.asarray(theta0, float)
@@ -363,12 +368,14 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     u = q_to_u(q0)
     q = q0
     geom, path = problem.geom, jnp.asarray(problem.path)
-    m, r = jnp.asarray(problem.measurement), jnp.asarray(problem.reference)
+    m, r = jnp.asarray(problem.measurement), tuple(jnp.asarray(a) for a in problem.reference_terms)
     ll, ps = jnp.asarray(problem.log_source), jnp.asarray(problem.prior_std)
     converged = steps = None
     excess = np.zeros_like(problem.measurement)
     model, t = _model_at(problem, q)
-    for k in range(passes):
+    if weights_of is not None:
+        excess = weights_of.excess_noise
+    for k in range(passes) if weights_of is None else (1,):  # kept weights: one Gauss–Newton pass
         var = stated_variance(problem, model, t)
         tol = (rtol, atol)
         if k > 1 and excess_noise:
@@ -388,7 +395,7 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
             # pixels by what the residuals show.
             var = var + (0.05 * model) ** 2
             tol = (1e-4, 1e-3)
-        w = np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
+        w = np.where(problem.mask, 1.0 / np.sqrt(var), 0.0) if weights_of is None else weights_of.weights
         if k == 0 and passes > 1:
             w = np.where(keep[None], w, 0.0)  # the first pass sees the sample only
         # Tolerances as arrays: one compiled solve for every pass.

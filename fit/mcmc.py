@@ -93,7 +93,8 @@ def _surrogate_loglike(x, taylor, centre, m, w, r, path, scale):
     ds, dg = sigma_t * jnp.exp(x[4]) - centre[0], g - centre[1]
     glow = (taylor[0] + taylor[1] * ds + taylor[2] * dg
             + 0.5 * taylor[3] * ds * ds + taylor[4] * ds * dg + 0.5 * taylor[5] * dg * dg)
-    model = jnp.exp(-sigma_t * path) * r + sigma_s * jnp.exp(log_l) * glow
+    reference, excess = r  # the reference photo and the glow's multiple-scattering excess
+    model = jnp.exp(-sigma_t * path) * reference + sigma_s * jnp.exp(log_l) * glow * (1.0 + sigma_s * excess)
     return -0.5 * jnp.sum(((m - model) * w) ** 2) / scale
 
 
@@ -113,8 +114,8 @@ def log_likelihood_exact(problem: FitProblem, c: int, xs: np.ndarray, w: np.ndar
 
     xs = np.asarray(xs, float)
     q = np.stack([xs[:, 0], xs[:, 1], np.arctanh(xs[:, 2]), xs[:, 3], xs[:, 4]], axis=-1)
-    ref = np.broadcast_to(problem.reference[c], (len(xs),) + problem.reference[c].shape)
-    model = np.asarray(_predict(problem.geom, jnp.asarray(q), jnp.asarray(ref), jnp.asarray(problem.path)))
+    ref = tuple(jnp.asarray(np.broadcast_to(a[c], (len(xs),) + a[c].shape)) for a in problem.reference_terms)
+    model = np.asarray(_predict(problem.geom, jnp.asarray(q), ref, jnp.asarray(problem.path)))
     return -0.5 * np.sum(((problem.measurement[c] - model) * w) ** 2, axis=-1) / scale
 
 
@@ -150,7 +151,7 @@ def run_mcmc(problem: FitProblem, lsq: LsqResult, settings: McmcSettings | None 
         scale = float(max(lsq.chi2_reduced[c], 1.0))
         w = lsq.weights[c]
         args = (taylor, jnp.asarray([sigma_t0, g0]), jnp.asarray(problem.measurement[c]), jnp.asarray(w),
-                jnp.asarray(problem.reference[c]), path, jnp.asarray(scale), jnp.asarray(problem.log_source[c]),
+                tuple(jnp.asarray(a[c]) for a in problem.reference_terms), path, jnp.asarray(scale), jnp.asarray(problem.log_source[c]),
                 jnp.asarray(problem.prior_std[c]))  # arrays, not floats: one compilation for all channels
 
         def log_prob(xs, args=args):

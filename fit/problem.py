@@ -68,6 +68,9 @@ class FitProblem:
     log_source_std: np.ndarray  # (C,)
     model_error: float
     kappa_std: float = 1.0  # prior std of κ, the glow's log extinction ratio (predict_q); ~0 fixes κ = 0
+    # (C, P) the glow's multiple-scattering excess per unit σs, e(x) (predict_q, fit.multiple);
+    # None: single scattering
+    ms_excess: np.ndarray | None = None
 
     @property
     def n_channels(self) -> int:
@@ -77,6 +80,13 @@ class FitProblem:
     def prior_std(self) -> np.ndarray:
         """(C, 2) standard deviations of the Gaussian priors on log L and on κ."""
         return np.stack([self.log_source_std, np.full(self.n_channels, self.kappa_std)], axis=-1)
+
+    @property
+    def reference_terms(self) -> tuple[np.ndarray, np.ndarray]:
+        """(reference, ms_excess), each (C, P): the per-pixel inputs of ``predict_q``
+        besides the geometry (zeros for the excess of a single-scattering model)."""
+        excess = np.zeros_like(self.reference) if self.ms_excess is None else np.asarray(self.ms_excess, float)
+        return self.reference, excess
 
 
 def to_physical(theta):
@@ -246,7 +256,7 @@ def glow_shape(geom: RenderGeometry, sigma_t, g):
     return _glow_shape(geom, sigma_t, g)
 
 
-def predict_q(geom: RenderGeometry, q, reference, path):
+def predict_q(geom: RenderGeometry, q, reference, path, ms_excess=0.0):
     """The model of one channel's measurement (P,) at q = (σa, σs, atanh g, log L, κ).
 
     The bulb's light is attenuated by σt = σa + σs; the glow's shape is rendered with the
@@ -254,10 +264,13 @@ def predict_q(geom: RenderGeometry, q, reference, path):
     fall-off across the tank — which in a dilute medium multiple scattering shapes more
     than σt does (1–2 % of extra glow at long paths looks like σt 30–60 % lower) — take
     no part in measuring σt, which then comes from the bulb's attenuation alone. The model
-    depends on σt, σs, g, L and κ only, so it is defined for σa < 0 too."""
+    depends on σt, σs, g, L and κ only, so it is defined for σa < 0 too.
+
+    ``ms_excess`` (P,): e(x), the glow multiplied by 1 + σs·e(x), the correction for
+    multiple scattering that fit.multiple renders (0: single scattering)."""
     sigma_t = jnp.maximum(q[0] + q[1], 1e-12)
     glow = glow_shape(geom, sigma_t * jnp.exp(q[4]), jnp.tanh(q[2])).astype(jnp.float64)
-    return jnp.exp(-sigma_t * path) * reference + q[1] * jnp.exp(q[3]) * glow
+    return jnp.exp(-sigma_t * path) * reference + q[1] * jnp.exp(q[3]) * glow * (1.0 + q[1] * ms_excess)
 
 
 def predict_channel(geom: RenderGeometry, theta, reference, path):

@@ -45,13 +45,14 @@ def physical_draws(samples: dict) -> dict:
 
 def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, method: str = "laplace",
                 ms_fraction: dict | None = None, concentration: dict | None = None, seed: int = 0,
-                mcmc=None) -> tuple[dict, list]:
+                mcmc=None, correction: dict | None = None) -> tuple[dict, list]:
     """The fit.json dictionary and its warnings.
 
     ``draws``: per channel (N, 5) posterior samples of q = (σa, σs, atanh g, log L, κ) from
     MCMC; without them the Laplace approximation is sampled. ``mcmc``: a fit.mcmc.McmcResult,
     whose draws are then summarised (method "emcee") and whose diagnostics and warnings
-    join the fit's.
+    join the fit's. ``correction``: per channel, fit.multiple.correction_summary of a fit
+    corrected for multiple scattering (``lsq`` is then that fit).
     """
     if mcmc is not None:
         draws, method = mcmc.draws, "emcee"
@@ -111,7 +112,15 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                             f"(+/- {np.exp(kappa) * kappa_std:.2f}): light the single-scattering model does not "
                             f"hold (multiple scattering) shapes it; sigma_t is measured from the bulb's attenuation")
         ms = diag["multiple_scattering_fraction"]
-        if ms is not None and ms > MS_WARN:
+        if correction is not None:
+            corr = correction[ch]
+            diag["multiple_scattering_correction"] = corr
+            diag["multiple_scattering_fraction"] = ms = corr["multiple_scattering_fraction"]
+            if not corr["converged"]:
+                warnings.append(f"{ch}: the multiple-scattering correction did not converge in {corr['iterations']} "
+                                f"iterations (last move {corr['moved_std'][-1]:.2f} std): the estimates are the last "
+                                f"iterate's")
+        elif ms is not None and ms > MS_WARN:
             warnings.append(f"{ch}: multiple scattering adds {100 * ms:.1f}% to the single-scattered glow at the "
                             f"fitted parameters (above {100 * MS_WARN:.0f}%): the single-scattering estimates are "
                             f"biased; dilute further or correct for it")

@@ -18,7 +18,9 @@ a noticeable part of the glow (Narasimhan et al. 2006, §5, and the note in
 shared/reference): going up from the most dilute member, a member whose estimate
 disagrees with the joint estimate of the members below it (a χ² p-value below 0.001 on
 its three numbers), or whose fit measured more than 5 % of multiple scattering, marks the
-break; the natural coefficients come from the members below it.
+break; the natural coefficients come from the members below it. Members fitted with the
+multiple-scattering correction (``dilumen fit --multiple-scattering correct``, converged)
+are judged by the linearity test alone, so that the whole series can contribute.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ MS_BREAK = 0.05  # multiple-scattering share of the glow above which single scat
 class SeriesMember:
     estimate: MediumEstimate  # at its concentration (``fraction``)
     ms_fraction: dict | None = None  # per channel, from the fit's diagnostics
+    corrected: dict | None = None  # per channel: fitted with a converged multiple-scattering correction
 
 
 def _moments(est: MediumEstimate, c: int) -> tuple[np.ndarray, np.ndarray]:
@@ -108,8 +111,11 @@ def fit_series(members: list[SeriesMember]) -> dict:
             chi2 = float(r @ np.linalg.solve(s, r))
             p = float(stats.chi2.sf(chi2, 3))
             ms = (members[k].ms_fraction or {}).get(ch)
-            tests.append({"chi2": chi2, "p": p, "multiple_scattering_fraction": ms})
-            if p < P_BREAK or (ms is not None and ms > MS_BREAK):
+            corrected = bool((members[k].corrected or {}).get(ch))
+            tests.append({"chi2": chi2, "p": p, "multiple_scattering_fraction": ms, "corrected": corrected})
+            # A member corrected for multiple scattering (fit.multiple) is judged by the
+            # linearity test alone: its share of multiple scattering is accounted for.
+            if p < P_BREAK or (ms is not None and ms > MS_BREAK and not corrected):
                 break
             n_good = k + 1
         theta, cov_t, chi2 = _gls(ys[:n_good], covs[:n_good], fractions[:n_good])
@@ -135,7 +141,7 @@ def fit_series(members: list[SeriesMember]) -> dict:
         if broken:
             why = tests[n_good]
             reason = (f"multiple scattering {100 * why['multiple_scattering_fraction']:.1f}% of the glow"
-                      if why["multiple_scattering_fraction"] is not None
+                      if why["multiple_scattering_fraction"] is not None and not why["corrected"]
                       and why["multiple_scattering_fraction"] > MS_BREAK else f"p = {why['p']:.2g}")
             out["warnings"].append(
                 f"{ch}: the estimates stop scaling with concentration above volume fraction "

@@ -40,7 +40,8 @@ def test_vectorised_log_prob_equals_one_walker_at_a_time(small):
     n = 48 * 48
     rng = np.random.default_rng(1)
     taylor = glow_taylor(geom, 2e-3, 0.9)
-    m, w, r, path = (jnp.asarray(rng.uniform(0.5, 1.5, n)) for _ in range(4))
+    m, w, ref, path = (jnp.asarray(rng.uniform(0.5, 1.5, n)) for _ in range(4))
+    r = (ref, jnp.asarray(rng.uniform(0.0, 50.0, n)))  # with a multiple-scattering excess (σs·e ≈ 0.1)
     xs = np.column_stack([rng.uniform(0, 1e-4, 16), rng.uniform(1e-3, 3e-3, 16), rng.uniform(0.85, 0.95, 16),
                           rng.normal(0, 0.01, 16), rng.normal(0, 0.1, 16)])
     xs[3, 2] = 1.2  # outside the prior

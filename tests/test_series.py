@@ -66,6 +66,28 @@ def test_series_breaks_on_measured_multiple_scattering():
     assert any("multiple scattering 8.0%" in w for w in res["warnings"])
 
 
+def test_series_keeps_members_corrected_for_multiple_scattering():
+    """Members fitted with the correction (unbiased, ``corrected``) count despite their share
+    of multiple scattering; a biased corrected member is still caught by linearity."""
+    rng = np.random.default_rng(4)
+    cs = [2e-5, 1e-4, 5e-4, 2e-3]
+    ms = [{ch: m for ch in "RGB"} for m in (0.01, 0.06, 0.3, 1.0)]
+    corrected = [{ch: True for ch in "RGB"}] * 4
+    plain = fit_series([SeriesMember(member(c, rng), m) for c, m in zip(cs, ms)])
+    assert all(plain["linearity"][ch]["members_used"] == 1 for ch in "RGB")
+    res = fit_series([SeriesMember(member(c, rng), m, k) for c, m, k in zip(cs, ms, corrected)])
+    for k, ch in enumerate("RGB"):
+        assert res["linearity"][ch]["members_used"] == 4
+        est = res["natural"][ch]["sigma_s"]
+        assert abs(est["value"] - NATURAL[k, 1]) < 3 * est["std"]
+        # four members of 1 % each: half the std of the most dilute one alone
+        assert est["std"] < 0.6 * plain["natural"][ch]["sigma_s"]["std"]
+    biased = [member(c, rng, bias=b) for c, b in zip(cs, (0.0, 0.0, 0.0, 0.3))]
+    res = fit_series([SeriesMember(e, m, k) for e, m, k in zip(biased, ms, corrected)])
+    assert all(res["linearity"][ch]["members_used"] == 3 for ch in "RGB")
+    assert any("p = " in w for w in res["warnings"])
+
+
 def _write_fit(folder, est: MediumEstimate, ms):
     folder.mkdir(parents=True)
     e = est.estimates()

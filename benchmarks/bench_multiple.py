@@ -1,0 +1,135 @@
+"""The fit beyond single scattering at published concentrations (issue 7).
+
+Monte Carlo photographs with all orders of scattering (``dilumen synth``, the project's
+path tracer), taken as 16-bit TIFF exposure stacks by the camera simulator, merged by
+``dilumen measure``, and fitted twice by ``dilumen fit``: with the single-scattering
+model (``--multiple-scattering check``, the default) and with the Monte Carlo correction
+(``--multiple-scattering correct``). Published dilutions of Narasimhan et al. (2006),
+Table 1, in the default tank at 96×96 pixels.
+
+Targets of the corrected fit: σs and σt within 3 %, g within 0.02, at most 5
+corrections, under 5 minutes per image on 2 cores.
+
+Run: ``python benchmarks/bench_multiple.py [WORKDIR] [NAME ...]`` (a WORKDIR keeps the
+photographs: a second run refits them).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+from dilumen.cli import main as dilumen
+from model import DEFAULT_SETUP_TOML, parse_setup, scene_to_toml
+
+# label, material, ml in 23 l (as published), Monte Carlo paths per pixel of the photo
+CASES = [
+    ("apple juice", "Apple Juice", 1799.0, 2048),
+    ("shampoo", "Head & Shoulders Shampoo", 240.0, 1024),
+    ("espresso", "Espresso", 8.0, 1024),
+    ("regular milk", "Regular Milk", 15.0, 1024),
+    ("lowfat milk", "Lowfat Milk", 16.0, 1024),
+]
+RESOLUTION = (96, 96)
+MS_SPP = 512
+
+
+def _run(cli: list[str]) -> None:
+    rc = dilumen(cli)
+    if rc != 0:
+        raise RuntimeError(f"dilumen {' '.join(cli)} exited {rc}")
+
+
+def _errors(result: dict, truth: dict) -> list[dict]:
+    rows = []
+    for ch in result["channels"]:
+        est, true = result["estimates"][ch], truth["tank"][ch]
+        rows.append({"channel": ch, "ms": truth["render"]["glow"][ch]["multiple_scattering_fraction"],
+                     "sigma_s": est["sigma_s"]["value"] / true["sigma_s"] - 1,
+                     "sigma_s_std": est["sigma_s"]["std"] / true["sigma_s"],
+                     "sigma_t": est["sigma_t"]["value"] / true["sigma_t"] - 1,
+                     "sigma_t_std": est["sigma_t"]["std"] / true["sigma_t"],
+                     "g": est["g"]["value"] - true["g"], "g_std": est["g"]["std"],
+                     "correction": result["diagnostics"][ch].get("multiple_scattering_correction")})
+    return rows
+
+
+def _case(work: Path, label: str, material: str, volume: float, spp: int, seed: int) -> dict:
+    folder = work / label.replace(" ", "_")
+    folder.mkdir(exist_ok=True)
+    setup = folder / "setup.toml"
+    data = tomllib.loads(DEFAULT_SETUP_TOML)
+    data["camera"]["resolution"] = list(RESOLUTION)
+    setup.write_text(scene_to_toml(parse_setup(data, "benchmark setup")))
+    t0 = time.perf_counter()
+    if not (folder / "measurement.bundle").exists():
+        _run(["synth", "--setup", str(setup), "--material", material, "--volume-ml", str(volume), "--spp", str(spp),
+              "--stack", "tiff", "--seed", str(seed), "--out", str(folder / "synth")])
+        for name in ("reference", "measurement"):
+            _run(["measure", str(folder / "synth" / name), "--out", str(folder / f"{name}.bundle")])
+    t_synth = time.perf_counter() - t0
+    truth = json.loads((folder / "synth" / "truth.json").read_text())
+    out = {"label": label, "material": material, "volume": volume, "spp": spp, "t_synth": t_synth}
+    for mode in ("check", "correct"):
+        t0 = time.perf_counter()
+        _run(["fit", str(folder / "measurement.bundle"), "--reference", str(folder / "reference.bundle"), "--setup",
+              str(setup), "--volume-ml", str(volume), "--seed", str(seed), "--multiple-scattering", mode,
+              "--ms-spp", str(MS_SPP), "--out", str(folder / f"fit_{mode}")])
+        out[f"t_{mode}"] = time.perf_counter() - t0
+        result = json.loads((folder / f"fit_{mode}" / "fit.json").read_text())
+        out[mode] = _errors(result, truth)
+        out[f"warnings_{mode}"] = result.get("warnings", [])
+    return out
+
+
+def _meets(r: dict) -> bool:
+    return abs(r["sigma_s"]) <= 0.03 and abs(r["sigma_t"]) <= 0.03 and abs(r["g"]) <= 0.02
+
+
+def _text(cases: list[dict]) -> str:
+    lines = []
+    for c in cases:
+        for ss, co in zip(c["check"], c["correct"]):
+            corr = co["correction"] or {}
+            its = f"{corr.get('iterations', '–')}{'' if corr.get('converged') else ' (not converged)'}"
+            lines.append(
+                f"| {c['label']} ({c['volume']:g} ml) | {ss['channel']} | {ss['ms']:.0%} | "
+                f"{ss['sigma_s']:+.1%} / {ss['sigma_t']:+.1%} / {ss['g']:+.3f} | "
+                f"{co['sigma_s']:+.1%} ± {co['sigma_s_std']:.1%} / {co['sigma_t']:+.1%} ± {co['sigma_t_std']:.1%} / "
+                f"{co['g']:+.3f} ± {co['g_std']:.3f} | {its} | {'yes' if _meets(co) else '**no**'} |")
+    n_ok = sum(_meets(r) for c in cases for r in c["correct"])
+    n = sum(len(c["correct"]) for c in cases)
+    times = ", ".join(f"{c['label']}: single {c['t_check']:.0f} s, corrected {c['t_correct']:.0f} s" for c in cases)
+    return f"""## Beyond single scattering: published concentrations (issue 7)
+
+`dilumen synth` (all orders, 1024–2048 paths per pixel, 16-bit TIFF stacks from the camera
+simulator) → `dilumen measure` → `dilumen fit --multiple-scattering check` (the
+single-scattering fit) and `--multiple-scattering correct` ({MS_SPP} Monte Carlo paths per
+pixel per correction, 8 seeds). Default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, the
+published dilutions. Errors of σs / σt (relative) / g (absolute); MS the share multiple
+scattering adds to the single-scattered glow in the truth's render. Targets of the
+corrected fit: σs and σt within 3 %, g within 0.02, ≤ 5 corrections, < 5 minutes.
+
+| case | ch | MS | single scattering σs / σt / g | corrected σs / σt / g | corrections | meets |
+|---|---|---|---|---|---|---|
+{chr(10).join(lines)}
+
+{n_ok} of {n} channels meet the targets. Times: {times}.
+"""
+
+
+def run(work: Path | None = None, names: list[str] | None = None, seed: int = 21) -> str:
+    cases = [c for c in CASES if not names or c[0] in names]
+    if work is None:
+        with tempfile.TemporaryDirectory(prefix="dilumen-multiple-") as tmp:
+            return _text([_case(Path(tmp), *c, seed=seed + i) for i, c in enumerate(cases)])
+    work.mkdir(parents=True, exist_ok=True)
+    return _text([_case(work, *c, seed=seed + i) for i, c in enumerate(cases)])
+
+
+if __name__ == "__main__":
+    print(run(Path(sys.argv[1]) if len(sys.argv) > 1 else None, sys.argv[2:] or None))

@@ -1,0 +1,386 @@
+"""The fit beyond single scattering: the glow corrected by Monte Carlo, iterated.
+
+At the concentrations that give a bright glow, light scattered more than once adds
+10–200 % to the single-scattered glow (issue 7; Narasimhan et al. 2006 dilute until it
+does not, which weakens the glow until noise and stray light win). The correction keeps
+the fast, differentiable single-scattering model and multiplies its glow by what a
+renderer with all orders of scattering finds at the current estimate θ₀:
+
+    measurement ≈ T · reference + σs L Ĝ(σt, g) · (1 + σs · e(x)),
+    e(x) = (c(x) − 1) / σs₀,   c(x) = [glow, all orders](x) / [glow, single](x) at θ₀.
+
+- c comes from one set of Monte Carlo paths that tallies their single-scattering part
+  on the side, so the ratio has far less noise than either image; it is a ratio of
+  Gaussian-weighted local sums over a few pixels of a smaller image (``size`` across),
+  interpolated to the photo's pixels.
+- The excess is scaled with σs to first order (double scattering, the bulk of it, grows
+  as σs² against single scattering's σs): the fit then knows that more σs brings more
+  multiple scattering, and the fixed-point iteration contracts fast. (A factor frozen at
+  θ₀ leaves that to the iteration, which then oscillates about the answer with a ratio
+  near −MS/(1 + MS).)
+- κ, the glow's own extinction (fit.problem), is fixed at 0: the correction, rendered
+  with the medium's σt, is what shapes the far glow now; with κ free the two would shape
+  it twice.
+
+The iteration: fit; render c at the estimate; refit; until σs, σt and g move by less
+than ``tol`` of their standard deviations, at most ``max_iterations`` corrections, each
+next estimate mixed from the earlier ones (Anderson acceleration). Every
+iteration renders with the same seeds (common random numbers), so the correction is a
+smooth function of the estimate and the iteration converges to a fixed point instead of
+wandering with the Monte Carlo noise.
+
+Monte Carlo noise of the correction reaches the estimates and is reported: the paths
+are rendered as ``batches`` independent seeds; each batch's own excess e_b, to first
+order, moves the optimum by δq_b = (JᵀJ)⁻¹ Jᵀ w (model(e_b) − model(ē)) (one Gauss–Newton
+step from the converged fit), and the covariance of the estimate from ē, the mean of the
+batches, is that of the δq_b over the number of batches. It is added to the Laplace
+covariance and reported as ``mc_std``.
+
+fit/ does not import the Monte Carlo renderer (data_synthetic is a sibling stage): the
+caller passes a ``RenderAllOrders`` function (dilumen.cli builds it from
+data_synthetic.montecarlo).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from model import Medium, Scene
+from model.scene import with_resolution
+
+from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_squares
+from .problem import FitProblem, to_theta
+
+__all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "corrected_problem",
+           "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "KAPPA_FIXED"]
+
+# Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
+# orders, its single-scattering part), each (H, W, C) from the same paths.
+RenderAllOrders = Callable[[Scene, Medium, np.ndarray, int, int], tuple[np.ndarray, np.ndarray]]
+
+KAPPA_FIXED = 1e-6  # prior std of κ in the corrected fit: κ = 0 (the module docstring)
+
+
+@dataclass(frozen=True)
+class MsSettings:
+    """Settings of the multiple-scattering correction.
+
+    spp : Monte Carlo paths per pixel of the correction image, all batches together
+    size : pixels across of the correction image
+    batches : independent seeds, whose spread gives the correction's Monte Carlo noise
+    window : largest std of the smoothing, in pixels of the correction image (``_smoothed``)
+    max_iterations : corrections rendered at most
+    tol : the iteration stops when σs, σt and g move by less than this many std
+    seed : first seed of the batches
+    mixing : depth of the Anderson mixing of the iterates (0: the plain iteration)
+    """
+
+    spp: int = 256
+    size: int = 128
+    batches: int = 8
+    window: float = 3.0
+    max_iterations: int = 5
+    tol: float = 0.1
+    seed: int = 0
+    mixing: int = 1
+
+
+@dataclass
+class MsCorrection:
+    """The correction rendered at one estimate."""
+
+    sigma_s0: np.ndarray  # (C,) σs it was rendered at
+    factor: np.ndarray  # (C, P) c(x): glow with all orders over single scattering, all batches
+    excess: np.ndarray  # (C, P) e(x) = (c − 1) / σs₀
+    batch_excess: np.ndarray  # (B, C, P) the same from each batch alone
+    share: np.ndarray  # (C,) the share multiple scattering adds to the glow, image sums
+    seconds: float
+
+
+@dataclass
+class MsFit:
+    """The corrected fit and how it got there."""
+
+    lsq: LsqResult  # the last fit, its covariance including the correction's Monte Carlo noise
+    problem: FitProblem  # the corrected problem it solved (for MCMC and the diagnostics)
+    single: LsqResult  # the single-scattering fit it started from
+    correction: MsCorrection  # the last correction
+    iterations: int  # corrections rendered
+    converged: bool
+    history: list = field(default_factory=list)  # q (C, 5) of the start and of every iteration
+    moved: list = field(default_factory=list)  # per iteration: largest move of σs, σt, g in std
+    mc_std: np.ndarray | None = None  # (C, 5) std of q due to the correction's Monte Carlo noise
+    seconds: float = 0.0
+
+
+def medium_at(q: np.ndarray) -> Medium:
+    """The HG medium of an estimate q (C, 5); a σa below 0 rendered as 0."""
+    return Medium.hg(np.maximum(q[:, 0], 0.0), q[:, 1], np.tanh(q[:, 2]))
+
+
+def _smoothed(img: np.ndarray, window: float, centre: tuple[float, float]) -> np.ndarray:
+    """(H, W, C) smoothed by a Gaussian whose std grows with the distance d from the bulb's
+    image ``centre`` (row, column): d / 4 pixels, at most ``window``. Multiple scattering is
+    sharp near the bulb (double scattering with two forward bounces peaks on its line of
+    sight) and bright, hence precise, there; it is faint and smooth far from it, where the
+    Monte Carlo noise needs the wide window (a fixed 1.5-pixel window moved σs by 30–90 %
+    at 100 % multiple scattering)."""
+    from scipy.ndimage import gaussian_filter
+
+    h, w = img.shape[:2]
+    rows, cols = np.mgrid[0:h, 0:w]
+    want = np.clip(np.hypot(rows + 0.5 - centre[0], cols + 0.5 - centre[1]) / 4.0, 0.0, window)
+    levels = np.unique(np.concatenate([[0.0], np.linspace(0.5, window, max(int(2 * window), 1))]))
+    blurred = np.stack([img if s == 0 else gaussian_filter(img, sigma=(s, s, 0), mode="nearest") for s in levels])
+    # Per pixel, linear between the two levels that bracket the std it wants.
+    j = np.clip(np.searchsorted(levels, want) - 1, 0, len(levels) - 2)
+    f = np.clip((want - levels[j]) / (levels[j + 1] - levels[j]), 0.0, 1.0)[..., None]
+    return (1 - f) * blurred[j, rows, cols] + f * blurred[j + 1, rows, cols]
+
+
+def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrders,
+                      settings: MsSettings = MsSettings()) -> MsCorrection:
+    """c(x) and e(x) at the estimate q (C, 5), from ``settings.batches`` Monte Carlo runs.
+
+    c = 1 + smooth(M / S): M, the glow that orders above one add (Monte Carlo, all orders
+    minus the single-scattering part of the same paths); S the model's own single-scattered
+    glow at q, noiseless. The ratio is what is smoothed (``_smoothed``) and interpolated to
+    the photo's pixels: it varies slowly over the image (from a few per cent at the bulb to
+    a multiple far from it), while M and S are both sharp near the bulb, where smoothing
+    either of them, or a ratio of their local sums, biases c (by 2–5 % at 20–100 %
+    multiple scattering: σs 2–30 % off)."""
+    start = time.perf_counter()
+    scene = problem.scene
+    width, height = scene.camera.resolution
+    k = max(max(width, height) / settings.size, 1.0)
+    small = with_resolution(scene, (max(int(round(width / k)), 8), max(int(round(height / k)), 8)))
+    medium = medium_at(q)
+    radiance = np.exp(q[:, 3])
+    spp = max(settings.spp // settings.batches, 1)
+    runs = [render(small, medium, radiance, spp, settings.seed + b) for b in range(settings.batches)]
+    q_single = np.concatenate([q[:, :4], np.zeros((len(q), 1))], axis=1)  # κ = 0: the medium's own σt
+    model, t = _model_at(dataclasses.replace(problem, ms_excess=None), q_single)
+    ss = model - t * problem.reference  # (C, P) the model's single-scattered glow
+    ss_small = _to_grid(ss, problem.shape, runs[0][0].shape[:2])  # the same on the correction's pixels
+    sigma_s0 = np.asarray(q[:, 1], float)
+    top = np.max(ss_small, axis=(0, 1), keepdims=True)
+    ok = ss_small > 1e-6 * top
+    cov = np.asarray(problem.geom.bulb_coverage, float).reshape(problem.shape)
+    rows, cols = np.mgrid[0:problem.shape[0], 0:problem.shape[1]]
+    centre = tuple(float(np.sum(a * cov) / max(cov.sum(), 1e-300) + 0.5) / k for a in (rows, cols))
+
+    weight = _smoothed(ok.astype(float), settings.window, centre)
+
+    def excess_of(multiple):
+        # Where the single glow is a vanishing part of the image (the tank's far corners,
+        # its outline), a few paths' multiple scattering over it is noise: bounded to 100×.
+        ratio = np.where(ok, np.clip(multiple / np.where(ok, ss_small, 1.0), -0.5, 100.0), 0.0)
+        # normalised by the smoothed mask: no pull toward 0 at the tank's outline
+        smooth = _smoothed(ratio, settings.window, centre) / np.maximum(weight, 1e-3)
+        factor = 1.0 + _to_image(np.where(ok, smooth, 0.0), problem.shape)
+        return factor, (factor - 1.0) / sigma_s0[:, None]
+
+    mean = np.mean([g - s for g, s in runs], axis=0)
+    factor, excess = excess_of(mean)
+    batch_excess = np.stack([excess_of(g - s)[1] for g, s in runs])
+    glow = np.sum([r[0] for r in runs], axis=0).sum(axis=(0, 1))
+    single = np.sum([r[1] for r in runs], axis=0).sum(axis=(0, 1))
+    share = np.where(single > 0, glow / np.where(single > 0, single, 1.0) - 1.0, np.nan)
+    return MsCorrection(sigma_s0=sigma_s0, factor=factor, excess=excess, batch_excess=batch_excess, share=share,
+                        seconds=time.perf_counter() - start)
+
+
+def _to_grid(image: np.ndarray, shape: tuple[int, int], small: tuple[int, int]) -> np.ndarray:
+    """(C, P) on the photo's pixels → (h, w, C) on the correction image's (area means)."""
+    from skimage.transform import resize
+
+    img = np.moveaxis(image.reshape((-1,) + tuple(shape)), 0, -1)
+    if tuple(small) == tuple(shape):
+        return img
+    return resize(img, tuple(small) + (img.shape[-1],), order=1, mode="edge", anti_aliasing=True)
+
+
+def _to_image(c_small: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(h, w, C) on the correction image → (C, P) on the photo's pixels (bilinear; the two
+    images span the same field of view)."""
+    from skimage.transform import resize
+
+    h, w = shape
+    up = resize(c_small, (h, w, c_small.shape[-1]), order=1, mode="edge", anti_aliasing=False)
+    return np.moveaxis(up, -1, 0).reshape(c_small.shape[-1], -1)
+
+
+def corrected_problem(problem: FitProblem, correction: MsCorrection) -> FitProblem:
+    """The problem whose glow carries the correction's excess, κ fixed at 0."""
+    return dataclasses.replace(problem, ms_excess=correction.excess, kappa_std=KAPPA_FIXED)
+
+
+def _stds(cov: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(C, 3) std of σs, σt and g from the covariance of q."""
+    std_s = np.sqrt(cov[:, 1, 1])
+    std_t = np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1] + 2 * cov[:, 0, 1], 1e-300))
+    std_g = (1 - np.tanh(q[:, 2]) ** 2) * np.sqrt(cov[:, 2, 2])
+    return np.stack([std_s, std_t, std_g], axis=-1)
+
+
+def _physical(q: np.ndarray) -> np.ndarray:
+    """(C, 3) σs, σt, g of q."""
+    return np.stack([q[:, 1], q[:, 0] + q[:, 1], np.tanh(q[:, 2])], axis=-1)
+
+
+def moved_by(q_new: np.ndarray, q_old: np.ndarray, cov: np.ndarray) -> float:
+    """The largest change of σs, σt or g between two estimates, in standard deviations."""
+    return float(np.max(np.abs(_physical(q_new) - _physical(q_old)) / _stds(cov, q_new)))
+
+
+def _start(q: np.ndarray) -> np.ndarray:
+    """θ (log σt, logit ϖ, atanh g, log L) of an estimate, to start the next fit from."""
+    sigma_t = np.maximum(q[:, 0] + q[:, 1], 1e-12)
+    return to_theta(sigma_t, q[:, 1] / sigma_t, np.tanh(q[:, 2]), np.exp(q[:, 3]))
+
+
+def mc_covariance(problem: FitProblem, lsq: LsqResult, correction: MsCorrection) -> np.ndarray:
+    """(C, 5, 5) covariance of q due to the correction's Monte Carlo noise (module docstring)."""
+    q = lsq.q
+    path = jnp.asarray(problem.path)
+    w = jnp.asarray(lsq.weights)
+    m = jnp.asarray(problem.measurement)
+    r = tuple(jnp.asarray(a) for a in problem.reference_terms)
+    _, jac = _jacobian_physical(problem.geom, jnp.asarray(q), m, w, r, path, jnp.asarray(problem.log_source),
+                                jnp.asarray(problem.prior_std))
+    jac = np.asarray(jac)  # (C, P + priors, 5), of the residual (m − model)·w
+    hess_inv = np.linalg.pinv(np.einsum("cpi,cpj->cij", jac, jac))
+    model_mean, _ = _model_at(problem, q)
+    shifts = []
+    for e_b in correction.batch_excess:
+        model_b, _ = _model_at(dataclasses.replace(problem, ms_excess=e_b), q)
+        # The residual changes by −w·Δmodel; one Gauss–Newton step: δq = −H⁻¹ Jᵀ δr.
+        dr = -np.asarray(lsq.weights) * (model_b - model_mean)
+        shifts.append(-np.einsum("cij,cpj,cp->ci", hess_inv, jac[:, :-N_PRIORS], dr))
+    shifts = np.stack(shifts)  # (B, C, 5)
+    b = len(shifts)
+    dev = shifts - shifts.mean(axis=0)
+    # Each batch has b times the variance of their mean, which the fit used.
+    return np.einsum("bci,bcj->cij", dev, dev) / max(b - 1, 1) / b
+
+
+def _coords(q: np.ndarray) -> np.ndarray:
+    """(C, 3) the coordinates the iteration moves in: log σs, log σt, atanh g."""
+    return np.stack([np.log(q[:, 1]), np.log(np.maximum(q[:, 0] + q[:, 1], 1e-300)), q[:, 2]], axis=-1)
+
+
+def _from_coords(x: np.ndarray, like: np.ndarray) -> np.ndarray:
+    """q (C, 5) with log σs, log σt, atanh g from x and log L, κ from ``like``."""
+    sigma_s, sigma_t = np.exp(x[:, 0]), np.exp(x[:, 1])
+    return np.stack([sigma_t - sigma_s, sigma_s, x[:, 2], like[:, 3], like[:, 4]], axis=-1)
+
+
+def anderson_step(xs: list, fs: list, depth: int = 3) -> np.ndarray:
+    """The next point of the fixed-point iteration x = F(x) by Anderson mixing (Anderson
+    1965; Walker & Ni 2011), per channel, from the points ``xs`` (each (C, n)) and their
+    images ``fs`` = F(xs): the combination of the last ``depth`` + 1 images whose residuals
+    F(x) − x cancel best. A plain iteration oscillates when the correction over-reacts to the
+    estimate (at 100 % multiple scattering its rate is near −1); this removes it."""
+    x, f = np.asarray(xs[-1]), np.asarray(fs[-1])
+    g = f - x
+    m = min(depth, len(xs) - 1)
+    if m == 0:
+        return f
+    out = np.empty_like(f)
+    for c in range(f.shape[0]):
+        dg = np.stack([(fs[-i][c] - xs[-i][c]) - (fs[-i - 1][c] - xs[-i - 1][c]) for i in range(1, m + 1)], axis=-1)
+        df = np.stack([fs[-i][c] - fs[-i - 1][c] for i in range(1, m + 1)], axis=-1)
+        gamma, *_ = np.linalg.lstsq(dg, g[c], rcond=1e-8)
+        out[c] = f[c] - df @ gamma
+    return out
+
+
+def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, settings: MsSettings = MsSettings(),
+                           single: LsqResult | None = None,
+                           progress: Callable[[str], None] | None = None) -> MsFit:
+    """Fit with the glow corrected for multiple scattering, iterated to a fixed point.
+
+    The estimate q at which a correction is rendered and the corrected fit F(q) that it
+    gives agree at the fixed point: the iteration stops when σs, σt and g of F(q) lie
+    within ``settings.tol`` standard deviations of q's (the fit's and the correction's
+    Monte Carlo noise together). The next q is F(q) mixed with the
+    earlier iterates (``anderson_step``), in log σs, log σt and atanh g, in units of the
+    fit's standard deviations.
+
+    Parameters
+    ----------
+    problem : the single-scattering problem (fit.problem.build_problem)
+    render : renders the glow with all orders and its single-scattering part (``RenderAllOrders``)
+    settings : MsSettings
+    single : the single-scattering fit to start from (fitted here when None)
+    progress : called with a one-line status before every Monte Carlo correction
+
+    Returns
+    -------
+    MsFit, whose ``lsq.cov`` includes the correction's Monte Carlo noise (``mc_std``).
+    """
+    start = time.perf_counter()
+    single = fit_least_squares(problem) if single is None else single
+    at = single.q  # where the next correction is rendered
+    history, moved, xs, fs = [single.q], [], [], []
+    converged = False
+    correction = fixed = lsq = first = None
+    scale = None
+    for it in range(1, settings.max_iterations + 1):
+        if progress is not None:
+            progress(f"multiple scattering: Monte Carlo correction {it} of at most {settings.max_iterations}")
+        correction = render_correction(problem, at, render, settings)
+        fixed = corrected_problem(problem, correction)
+        # The first corrected fit weighs the pixels by its own residuals; the later ones keep
+        # those weights, so that the iteration's map moves with the correction only (with
+        # weights re-estimated from every fit's residuals it jittered by ~0.5 std).
+        lsq = fit_least_squares(fixed, theta0=_start(at), weights_of=first)
+        first = lsq if first is None else first
+        # Moves within the correction's own Monte Carlo noise mean nothing: the test is in
+        # units of the whole standard deviation.
+        cov_mc = mc_covariance(fixed, lsq, correction)
+        moved.append(moved_by(lsq.q, at, lsq.cov + cov_mc))
+        history.append(lsq.q)
+        if moved[-1] < settings.tol:
+            converged = True
+            break
+        if scale is None:  # std of the coordinates, fixed for the whole iteration
+            std = np.sqrt(np.einsum("cii->ci", lsq.cov))
+            scale = np.stack([std[:, 1] / lsq.q[:, 1],
+                              np.sqrt(lsq.cov[:, 0, 0] + lsq.cov[:, 1, 1] + 2 * lsq.cov[:, 0, 1])
+                              / (lsq.q[:, 0] + lsq.q[:, 1]), std[:, 2]], axis=-1)
+        xs.append(_coords(at) / scale)
+        fs.append(_coords(lsq.q) / scale)
+        at = _from_coords(anderson_step(xs, fs, settings.mixing) * scale, lsq.q)
+    lsq = dataclasses.replace(lsq, cov=lsq.cov + cov_mc, cov_unscaled=lsq.cov_unscaled + cov_mc)
+    return MsFit(lsq=lsq, problem=fixed, single=single, correction=correction, iterations=len(moved),
+                 converged=converged, history=history, moved=moved,
+                 mc_std=np.sqrt(np.maximum(np.einsum("cii->ci", cov_mc), 0.0)),
+                 seconds=time.perf_counter() - start)
+
+
+def correction_summary(fit: MsFit, channels) -> dict:
+    """Per channel, what fit.json's diagnostics say of the correction: iterations, whether
+    it converged, the Monte Carlo part of the standard deviations, the share multiple
+    scattering adds at the estimate, and the single-scattering estimate beside it."""
+    out = {}
+    std_mc = fit.mc_std
+    q0 = fit.single.q
+    for c, ch in enumerate(channels):
+        g = float(np.tanh(fit.lsq.q[c, 2]))
+        out[ch] = {"method": "monte carlo ratio, iterated", "iterations": fit.iterations,
+                   "converged": bool(fit.converged), "moved_std": [float(m) for m in fit.moved],
+                   "multiple_scattering_fraction": float(fit.correction.share[c]),
+                   "monte_carlo_std": {"sigma_s": float(std_mc[c, 1]),
+                                       "sigma_t": float(np.hypot(std_mc[c, 0], std_mc[c, 1])),
+                                       "g": float((1 - g * g) * std_mc[c, 2])},
+                   "single_scattering": {"sigma_s": float(q0[c, 1]), "sigma_t": float(q0[c, 0] + q0[c, 1]),
+                                         "g": float(np.tanh(q0[c, 2]))},
+                   "seconds": float(fit.seconds)}
+    return out

@@ -1,0 +1,205 @@
+"""The multiple-scattering correction (fit.multiple) and the dilution plan (fit.plan).
+
+The correction's iteration is checked against a known answer that its model does not
+contain: photos whose glow carries an analytic "multiple scattering" growing as σs²
+(more of it far from the bulb), which a stand-in renderer returns with noise of its own
+per seed. The single-scattering fit is biased on them; the corrected fit must find the
+truth, converge in a few corrections, and carry the stand-in's noise into its std.
+The real Monte Carlo renderer is exercised on the command line and, at published
+concentrations, in benchmarks/bench_multiple.py.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from fit import build_problem, fit_least_squares
+from fit.multiple import MsSettings, _smoothed, anderson_step, fit_with_ms_correction
+from model import Medium, prepare_render, render_components
+from model.bundle import Bundle
+from tests.conftest import make_scene, run_cli, write_setup
+
+MS_AMPLITUDE = 80.0  # the stand-in's multiple scattering adds A·σs to the glow (16–22 % here)
+
+
+def _multiple(single, sigma_s):
+    """The stand-in's multiple scattering: a diffuse halo, the single-scattered glow
+    spread by a 2-pixel Gaussian, of total A·σs times the glow's (so it grows as σs²)."""
+    from scipy.ndimage import gaussian_filter
+
+    halo = gaussian_filter(single, sigma=(2, 2, 0), mode="constant")
+    norm = single.sum(axis=(0, 1)) / np.maximum(halo.sum(axis=(0, 1)), 1e-300)
+    return halo * norm * MS_AMPLITUDE * np.asarray(sigma_s)[None, None, :]
+
+
+def _stand_in(noise: float):
+    """A RenderAllOrders: the model's single-scattered glow and, on top, the analytic
+    multiple scattering, with relative noise ``noise`` per pixel that depends on the seed."""
+    def render(scene, medium, radiance, spp, seed):
+        glow, _ = render_components(prepare_render(scene), medium, radiance)
+        single = np.asarray(glow, np.float64)
+        extra = _multiple(single, medium.sigma_s)
+        rng = np.random.default_rng(seed)
+        extra = extra * (1 + noise * rng.standard_normal(extra.shape))
+        return single + extra, single
+    return render
+
+
+def _ms_photos(resolution=48):
+    """Reference and measurement of a milk-like medium whose glow has 25–35 % extra light."""
+    scene = make_scene(**{"camera.resolution": [resolution, resolution]})
+    geom = prepare_render(scene)
+    c = scene.n_channels
+    sigma_s, g = np.array([2.0e-3, 2.4e-3, 2.8e-3]), np.array([0.9, 0.88, 0.85])
+    medium = Medium.hg(np.full(c, 1e-5), sigma_s, g)
+    radiance = 1e4
+    clear = render_components(geom, Medium.hg(np.zeros(c), np.zeros(c), np.zeros(c)), radiance)
+    glow, bulb = (np.asarray(a, np.float64) for a in render_components(geom, medium, radiance))
+    glow = glow + _multiple(glow, sigma_s)
+    rng = np.random.default_rng(3)
+    out = []
+    for img in (np.asarray(clear[0] + clear[1], np.float64), glow + bulb):
+        top = img.max(axis=(0, 1))
+        var = 1e-4 * (np.abs(img) * top * 1e-3 + (1e-4 * top) ** 2)
+        out.append(Bundle(radiance=img + rng.standard_normal(img.shape) * np.sqrt(var), variance=var,
+                          channels=tuple(scene.channels)))
+    problem = build_problem(scene, out[1], out[0], geom=geom, flux_accuracy=0.0)
+    return problem, medium
+
+
+@pytest.fixture(scope="module")
+def ms_photos():
+    return _ms_photos()
+
+
+def test_anderson_mixing_converges_where_the_plain_iteration_oscillates():
+    # F(x) = x* + A (x − x*), with A's eigenvalues −0.95 and 0.5: the plain iteration
+    # needs ~270 steps to 1e-6; Anderson mixing as deep as the map solves it in 4 evaluations.
+    rng = np.random.default_rng(0)
+    basis = np.linalg.qr(rng.standard_normal((3, 3)))[0]
+    a = basis @ np.diag([-0.95, 0.5, 0.2]) @ basis.T
+    target = np.array([[1.0, -2.0, 0.5]])
+
+    def f(x):
+        return target + (x - target) @ a.T
+
+    xs, fs = [np.zeros((1, 3))], []
+    for _ in range(5):
+        fs.append(f(xs[-1]))
+        xs.append(anderson_step(xs, fs))
+    assert np.max(np.abs(xs[-1] - target)) < 1e-6
+    plain = np.zeros((1, 3))
+    for _ in range(5):
+        plain = f(plain)
+    assert np.max(np.abs(plain - target)) > 0.1
+
+
+def test_smoothing_keeps_constant_images_and_the_bulbs_own_pixels():
+    img = np.full((32, 32, 2), 3.0)
+    assert np.allclose(_smoothed(img, 3.0, (16.0, 16.0)), 3.0)
+    spike = np.zeros((32, 32, 1))
+    spike[16, 16] = 1.0
+    spike[5, 5] = 1.0
+    out = _smoothed(spike, 3.0, (16.5, 16.5))
+    assert out[16, 16, 0] == pytest.approx(1.0)  # no smoothing at the bulb, where it is sharp
+    assert out[5, 5, 0] < 0.05  # far from it, spread over ~3 pixels
+    assert 0.8 < out[:12, :12].sum() < 1.2  # and kept (to first order: the window varies over it)
+    ramp = np.broadcast_to(np.arange(32.0)[None, :, None], (32, 32, 1))
+    # a smooth field (in the interior, away from the image's edges) comes out as it went in
+    assert np.allclose(_smoothed(ramp, 3.0, (16.5, 16.5))[8:24, 8:24], ramp[8:24, 8:24], atol=0.01)
+
+
+def test_corrected_fit_recovers_the_truth_the_single_scattering_fit_misses(ms_photos):
+    problem, medium = ms_photos
+    single = fit_least_squares(problem)
+    fitted = fit_with_ms_correction(problem, _stand_in(noise=0.05), MsSettings(batches=4, size=64), single=single)
+    sigma_s, g = np.asarray(medium.sigma_s), np.asarray(medium.g)
+    err_single = single.q[:, 1] / sigma_s - 1
+    err = fitted.lsq.q[:, 1] / sigma_s - 1
+    std = np.sqrt(fitted.lsq.cov[:, 1, 1]) / sigma_s
+    # 25-35 % extra glow: the single-scattering fit is off by far more than the target
+    assert np.all(np.abs(err_single) > 0.1)
+    # measured: σs within 0.7 %, σt within 0.5 %, g within 0.001 (the single fit: σs +63-69 %)
+    assert np.all(np.abs(err) < 0.01), err
+    assert np.all(np.abs(err) < 5 * std)  # what is left: the smoothing of the correction
+    assert np.all(np.abs(np.tanh(fitted.lsq.q[:, 2]) - g) < 0.005)
+    sigma_t = np.asarray(medium.sigma_a) + sigma_s
+    assert np.all(np.abs((fitted.lsq.q[:, 0] + fitted.lsq.q[:, 1]) / sigma_t - 1) < 0.01)
+    assert fitted.converged and fitted.iterations <= 5
+    assert fitted.moved[-1] < 0.1
+    # The stand-in's 5 % noise per pixel reaches the estimates and is counted.
+    assert np.all(fitted.mc_std[:, 1] > 0)
+    quiet = fit_with_ms_correction(problem, _stand_in(noise=0.0), MsSettings(batches=4, size=64), single=single)
+    assert np.all(quiet.mc_std[:, 1] < 1e-3 * fitted.mc_std[:, 1] + 1e-12)
+    share = fitted.correction.share
+    assert np.allclose(share, MS_AMPLITUDE * sigma_s, rtol=0.05)
+
+
+def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
+    scene = make_scene(**{"camera.resolution": [40, 40]})
+    setup = write_setup(tmp_path / "setup.toml", scene)
+    rc, err = run_cli(capsys, "synth", "--setup", str(setup), "--material", "Lowfat Milk", "--volume-ml", "1",
+                      "--spp", "32", "--stack", "none", "--seed", "2", "--out", str(tmp_path / "s"))
+    assert rc == 0, err
+    base = [str(tmp_path / "s" / "measurement"), "--reference", str(tmp_path / "s" / "reference"), "--setup",
+            str(setup)]
+    rc, err = run_cli(capsys, "fit", *base, "--multiple-scattering", "correct", "--ms-spp", "32",
+                      "--out", str(tmp_path / "fit"))
+    assert rc == 0, err
+    result = json.loads((tmp_path / "fit" / "fit.json").read_text())
+    assert result["multiple_scattering"] == "correct"
+    for ch in result["channels"]:
+        corr = result["diagnostics"][ch]["multiple_scattering_correction"]
+        assert 1 <= corr["iterations"] <= 5
+        assert corr["monte_carlo_std"]["sigma_s"] > 0
+        assert corr["multiple_scattering_fraction"] > 0
+        assert set(corr["single_scattering"]) == {"sigma_s", "sigma_t", "g"}
+    rc, err = run_cli(capsys, "fit", *base, "--ms-spp", "0", "--out", str(tmp_path / "bad"))
+    assert rc == 2 and "--ms-spp" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "bad").exists()
+    rc, err = run_cli(capsys, "fit", *base, "--multiple-scattering", "sometimes", "--out", str(tmp_path / "bad"))
+    assert rc == 2 and "sometimes" in err
+
+
+def test_expected_std_is_the_scatter_of_fits_with_that_noise():
+    """fit.plan's Cramér–Rao std against the std of fits to photos with its noise model."""
+    from fit.plan import _photos, expected_std
+
+    scene = make_scene(**{"camera.resolution": [48, 48]})
+    geom = prepare_render(scene)
+    medium = Medium.hg([1e-4, 2e-4, 3e-4], [1.5e-3, 2e-3, 2.5e-3], [0.9, 0.85, 0.8])
+    electrons = 5000.0
+    std, dynamic = expected_std(scene, medium, electrons, geom)
+    ref, meas = _photos(scene, geom, medium, electrons)
+    rng = np.random.default_rng(1)
+    noisy = [Bundle(radiance=b.radiance + rng.standard_normal(b.radiance.shape) * np.sqrt(b.variance),
+                    variance=b.variance, channels=b.channels) for b in (ref, meas)]
+    lsq = fit_least_squares(build_problem(scene, noisy[1], noisy[0], geom=geom), excess_noise=False)
+    fit_std = np.sqrt(lsq.cov_unscaled[:, 1, 1]) / np.asarray(medium.sigma_s)
+    assert np.allclose(std["sigma_s"], fit_std, rtol=0.15), (std["sigma_s"], fit_std)
+    assert np.all(std["g"] > 0) and dynamic > 10
+
+
+def test_plan_recommends_less_milk_than_published_and_rejects_bad_requests(tmp_path, capsys):
+    setup = write_setup(tmp_path / "setup.toml", make_scene(**{"camera.resolution": [48, 48]}))
+    rc, err = run_cli(capsys, "plan", "--setup", str(setup), "--material", "Lowfat Milk", "--out",
+                      str(tmp_path / "plan.json"))
+    assert rc == 0, err
+    plan = json.loads((tmp_path / "plan.json").read_text())
+    best = plan["recommended"]
+    # The published 16 ml in 23 l roughly doubles the glow by multiple scattering.
+    assert 0.05 < best["volume_ml"] < 4.0
+    assert all(v["multiple_scattering_fraction"] < 0.15 for v in best["channels"].values())
+    assert best["frames"] >= 3
+    errors = [r["expected_relative_error"] for r in plan["rows"]]
+    assert best["expected_relative_error"] == min(errors)
+    assert errors[-1] > 3 * best["expected_relative_error"]
+    for argv, word in [(["--material", "Lowfat Milk", "--guess", "0,0.1,0.9"], "one of"),
+                       ([], "one of"),
+                       (["--material", "Liquid Unobtainium"], "Unobtainium"),
+                       (["--guess", "0,0.1"], "--guess"),
+                       (["--guess", "0,0.1,1.5"], "--guess"),
+                       (["--material", "Lowfat Milk", "--electrons", "-1"], "--electrons")]:
+        rc, err = run_cli(capsys, "plan", "--setup", str(setup), *argv)
+        assert rc == 2 and word in err and len(err.splitlines()) == 1, (argv, err)
