@@ -14,6 +14,7 @@ Run: ``python benchmarks/bench_mitsuba_fit.py [WORKDIR]`` (needs ``pip install m
 from __future__ import annotations
 
 import json
+import os
 import sys
 import tempfile
 import time
@@ -56,7 +57,7 @@ def _mitsuba_pair(scene, medium, folder: Path) -> float:
 
 
 def _case(work: Path, label: str, material: str, volume: float) -> dict:
-    folder = work / label.replace(" ", "_")
+    folder = work / ("mitsuba_" + label.replace(" ", "_"))
     folder.mkdir(parents=True, exist_ok=True)
     scene = default_scene(resolution=RESOLUTION)
     setup = folder / "setup.toml"
@@ -98,6 +99,8 @@ def run(work: Path | None = None) -> str:
         import mitsuba  # noqa: F401
     except ImportError:
         return "## Fits of Mitsuba 3 photographs (issue 7)\n\nMitsuba 3 is not installed: skipped.\n"
+    if work is None and os.environ.get("DILUMEN_BENCH_WORK"):
+        work = Path(os.environ["DILUMEN_BENCH_WORK"])  # keep the photographs for a rerun
     if work is None:
         with tempfile.TemporaryDirectory(prefix="dilumen-mitsuba-") as tmp:
             cases = [_case(Path(tmp), *c) for c in CASES]

@@ -17,6 +17,7 @@ photographs: a second run refits them).
 from __future__ import annotations
 
 import json
+import os
 import sys
 import tempfile
 import time
@@ -58,7 +59,8 @@ def _errors(result: dict, truth: dict) -> list[dict]:
     return rows
 
 
-def _case(work: Path, label: str, material: str, volume: float, spp: int, seed: int) -> dict:
+def _case(work: Path, label: str, material: str, volume: float, spp: int, seed: int, reuse_fits: bool = False,
+          modes: tuple[str, ...] = ("check", "correct")) -> dict:
     folder = work / label.replace(" ", "_")
     folder.mkdir(exist_ok=True)
     setup = folder / "setup.toml"
@@ -74,11 +76,12 @@ def _case(work: Path, label: str, material: str, volume: float, spp: int, seed: 
     t_synth = time.perf_counter() - t0
     truth = json.loads((folder / "synth" / "truth.json").read_text())
     out = {"label": label, "material": material, "volume": volume, "spp": spp, "t_synth": t_synth}
-    for mode in ("check", "correct"):
+    for mode in modes:
         t0 = time.perf_counter()
+        done = reuse_fits and (folder / f"fit_{mode}" / "fit.json").exists()
         _run(["fit", str(folder / "measurement.bundle"), "--reference", str(folder / "reference.bundle"), "--setup",
               str(setup), "--volume-ml", str(volume), "--seed", str(seed), "--multiple-scattering", mode,
-              "--ms-spp", str(MS_SPP), "--out", str(folder / f"fit_{mode}")])
+              "--ms-spp", str(MS_SPP), "--out", str(folder / f"fit_{mode}")]) if not done else None
         out[f"t_{mode}"] = time.perf_counter() - t0
         result = json.loads((folder / f"fit_{mode}" / "fit.json").read_text())
         out[mode] = _errors(result, truth)
@@ -124,6 +127,8 @@ corrected fit: σs and σt within 3 %, g within 0.02, ≤ 5 corrections, < 5 min
 
 def run(work: Path | None = None, names: list[str] | None = None, seed: int = 21) -> str:
     cases = [c for c in CASES if not names or c[0] in names]
+    if work is None and os.environ.get("DILUMEN_BENCH_WORK"):
+        work = Path(os.environ["DILUMEN_BENCH_WORK"])  # keep the photographs for a rerun
     if work is None:
         with tempfile.TemporaryDirectory(prefix="dilumen-multiple-") as tmp:
             return _text([_case(Path(tmp), *c, seed=seed + i) for i, c in enumerate(cases)])

@@ -58,7 +58,7 @@ from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_s
 from .problem import FitProblem, to_theta
 
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "corrected_problem",
-           "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "KAPPA_FIXED"]
+           "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance", "KAPPA_FIXED"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths.

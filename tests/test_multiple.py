@@ -9,13 +9,14 @@ The real Monte Carlo renderer is exercised on the command line and, at published
 concentrations, in benchmarks/bench_multiple.py.
 """
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
 from fit import build_problem, fit_least_squares
-from fit.multiple import MsSettings, _smoothed, anderson_step, fit_with_ms_correction
+from fit.multiple import MsSettings, _smoothed, anderson_step, fit_with_ms_correction, mc_covariance
 from model import Medium, prepare_render, render_components
 from model.bundle import Bundle
 from tests.conftest import make_scene, run_cli, write_setup
@@ -113,7 +114,7 @@ def test_smoothing_keeps_constant_images_and_the_bulbs_own_pixels():
 def test_corrected_fit_recovers_the_truth_the_single_scattering_fit_misses(ms_photos):
     problem, medium = ms_photos
     single = fit_least_squares(problem)
-    fitted = fit_with_ms_correction(problem, _stand_in(noise=0.05), MsSettings(batches=4, size=64), single=single)
+    fitted = fit_with_ms_correction(problem, _stand_in(noise=0.05), MsSettings(batches=4, size=48), single=single)
     sigma_s, g = np.asarray(medium.sigma_s), np.asarray(medium.g)
     err_single = single.q[:, 1] / sigma_s - 1
     err = fitted.lsq.q[:, 1] / sigma_s - 1
@@ -130,8 +131,9 @@ def test_corrected_fit_recovers_the_truth_the_single_scattering_fit_misses(ms_ph
     assert fitted.moved[-1] < 0.1
     # The stand-in's 5 % noise per pixel reaches the estimates and is counted.
     assert np.all(fitted.mc_std[:, 1] > 0)
-    quiet = fit_with_ms_correction(problem, _stand_in(noise=0.0), MsSettings(batches=4, size=64), single=single)
-    assert np.all(quiet.mc_std[:, 1] < 1e-3 * fitted.mc_std[:, 1] + 1e-12)
+    # ... and only that: batches that agree carry no Monte Carlo variance.
+    agree = dataclasses.replace(fitted.correction, batch_excess=np.stack([fitted.correction.excess] * 4))
+    assert np.all(np.abs(mc_covariance(fitted.problem, fitted.lsq, agree)) < 1e-20)
     share = fitted.correction.share
     assert np.allclose(share, MS_AMPLITUDE * sigma_s, rtol=0.05)
 

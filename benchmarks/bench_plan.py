@@ -1,0 +1,86 @@
+"""`dilumen plan`'s recommendation, rendered and fitted, against the published dilution (issue 7).
+
+For lowfat milk in the default tank (96×96): `dilumen plan` picks an amount; Monte Carlo
+photographs (all orders, camera simulator, `dilumen measure`) at that amount and at the
+published 16 ml in 23 l are fitted by `dilumen fit` (single scattering with the check;
+at 16 ml also with the correction, from bench_multiple's work folder when it is there).
+The recommendation should be at least as accurate as the published dilution.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_multiple  # noqa: E402
+from dilumen.cli import main as dilumen  # noqa: E402
+
+MATERIAL, PUBLISHED_ML = "Lowfat Milk", 16.0
+
+
+def _worst(rows: list[dict]) -> dict:
+    return {k: max(abs(r[k]) for r in rows) for k in ("sigma_s", "sigma_t", "g")}
+
+
+def run(work: Path | None = None) -> str:
+    if work is None and os.environ.get("DILUMEN_BENCH_WORK"):
+        work = Path(os.environ["DILUMEN_BENCH_WORK"])
+    tmp = None
+    if work is None:
+        tmp = tempfile.TemporaryDirectory(prefix="dilumen-plan-")
+        work = Path(tmp.name)
+    work.mkdir(parents=True, exist_ok=True)
+    setup = work / "plan_setup.toml"
+    import tomllib
+
+    from model import DEFAULT_SETUP_TOML, parse_setup, scene_to_toml
+
+    data = tomllib.loads(DEFAULT_SETUP_TOML)
+    data["camera"]["resolution"] = list(bench_multiple.RESOLUTION)
+    setup.write_text(scene_to_toml(parse_setup(data, "benchmark setup")))
+    if dilumen(["plan", "--setup", str(setup), "--material", MATERIAL, "--out", str(work / "plan.json")]) != 0:
+        raise RuntimeError("dilumen plan failed")
+    plan = json.loads((work / "plan.json").read_text())
+    best = plan["recommended"]
+    volume = round(best["volume_ml"], 3)
+    planned = bench_multiple._case(work, "planned milk", MATERIAL, volume, 1024, seed=41, modes=("check",))
+    # bench_multiple's photographs and fits of the published dilution, when they are there
+    published = bench_multiple._case(work, "lowfat milk", MATERIAL, PUBLISHED_ML, 1024, seed=25, reuse_fits=True)
+    if tmp is not None:
+        tmp.cleanup()
+    w_plan, w_pub, w_cor = _worst(planned["check"]), _worst(published["check"]), _worst(published["correct"])
+    exp = best["channels"]
+
+    def fmt(w):
+        return f"{w['sigma_s']:.1%} / {w['sigma_t']:.1%} / {w['g']:.3f}"
+
+    better = all(w_plan[k] <= min(w_pub[k], w_cor[k]) for k in ("sigma_s", "g"))
+    return f"""## `dilumen plan` against the published dilution (issue 7)
+
+`dilumen plan --material "{MATERIAL}"` on the default tank at {bench_multiple.RESOLUTION[0]}×{bench_multiple.RESOLUTION[1]}
+recommends **{best['volume_ml']:.3g} ml** in 23 l (expected std of σs
+{100 * max(v['std_sigma_s_relative'] for v in exp.values()):.2f} %, of σt
+{100 * max(v['std_sigma_t_relative'] for v in exp.values()):.1f} %, multiple scattering
+{100 * max(v['multiple_scattering_fraction'] for v in exp.values()):.1f} %, {best['frames']} frames); multiple
+scattering stays below 5 % up to {plan['ms_limit_ml']:.3g} ml. Both amounts rendered with all orders
+(1024 paths per pixel), taken by the camera simulator, merged and fitted; worst channel's
+|error| of σs / σt / g:
+
+| amount | fit | worst σs / σt / g |
+|---|---|---|
+| {volume:g} ml (plan) | single scattering | {fmt(w_plan)} |
+| {PUBLISHED_ML:g} ml (published) | single scattering | {fmt(w_pub)} |
+| {PUBLISHED_ML:g} ml (published) | corrected | {fmt(w_cor)} |
+
+The recommendation is {'at least as accurate as' if better else '**not** more accurate than'} the published
+dilution in σs and g.
+"""
+
+
+if __name__ == "__main__":
+    print(run(Path(sys.argv[1]) if len(sys.argv) > 1 else None))
