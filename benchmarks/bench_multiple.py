@@ -82,8 +82,11 @@ def _case(work: Path, label: str, material: str, volume: float, spp: int, seed: 
         _run(["fit", str(folder / "measurement.bundle"), "--reference", str(folder / "reference.bundle"), "--setup",
               str(setup), "--volume-ml", str(volume), "--seed", str(seed), "--multiple-scattering", mode,
               "--ms-spp", str(MS_SPP), "--out", str(folder / f"fit_{mode}")]) if not done else None
-        out[f"t_{mode}"] = time.perf_counter() - t0
         result = json.loads((folder / f"fit_{mode}" / "fit.json").read_text())
+        timing = folder / f"fit_{mode}.seconds"
+        if not done:
+            timing.write_text(f"{time.perf_counter() - t0:.1f}\n")
+        out[f"t_{mode}"] = float(timing.read_text()) if timing.exists() else float("nan")
         out[mode] = _errors(result, truth)
         out[f"warnings_{mode}"] = result.get("warnings", [])
     return out
@@ -106,7 +109,10 @@ def _text(cases: list[dict]) -> str:
                 f"{co['g']:+.3f} ± {co['g_std']:.3f} | {its} | {'yes' if _meets(co) else '**no**'} |")
     n_ok = sum(_meets(r) for c in cases for r in c["correct"])
     n = sum(len(c["correct"]) for c in cases)
-    times = ", ".join(f"{c['label']}: single {c['t_check']:.0f} s, corrected {c['t_correct']:.0f} s" for c in cases)
+    def secs(t):
+        return "–" if t != t else f"{t:.0f} s"
+
+    times = ", ".join(f"{c['label']}: single {secs(c['t_check'])}, corrected {secs(c['t_correct'])}" for c in cases)
     return f"""## Beyond single scattering: published concentrations (issue 7)
 
 `dilumen synth` (all orders, 1024–2048 paths per pixel, 16-bit TIFF stacks from the camera
@@ -127,13 +133,14 @@ corrected fit: σs and σt within 3 %, g within 0.02, ≤ 5 corrections, < 5 min
 
 def run(work: Path | None = None, names: list[str] | None = None, seed: int = 21) -> str:
     cases = [c for c in CASES if not names or c[0] in names]
+    reuse = bool(os.environ.get("DILUMEN_BENCH_REUSE"))  # with a WORKDIR: report the fits already there
     if work is None and os.environ.get("DILUMEN_BENCH_WORK"):
         work = Path(os.environ["DILUMEN_BENCH_WORK"])  # keep the photographs for a rerun
     if work is None:
         with tempfile.TemporaryDirectory(prefix="dilumen-multiple-") as tmp:
             return _text([_case(Path(tmp), *c, seed=seed + i) for i, c in enumerate(cases)])
     work.mkdir(parents=True, exist_ok=True)
-    return _text([_case(work, *c, seed=seed + i) for i, c in enumerate(cases)])
+    return _text([_case(work, *c, seed=seed + i, reuse_fits=reuse) for i, c in enumerate(cases)])
 
 
 if __name__ == "__main__":

@@ -116,6 +116,11 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
             corr = correction[ch]
             diag["multiple_scattering_correction"] = corr
             diag["multiple_scattering_fraction"] = ms = corr["multiple_scattering_fraction"]
+            if ms is not None and ms < MS_WARN:
+                warnings.append(f"{ch}: multiple scattering adds only {100 * ms:.1f}% to the glow: the correction "
+                                f"(and its Monte Carlo noise) may cost more than it removes; the single-scattering "
+                                f"estimate is in the diagnostics (on Monte Carlo photos at 1-2 %, sigma_s and "
+                                f"sigma_t came out 3-5 % worse corrected)")
             if not corr["converged"]:
                 warnings.append(f"{ch}: the multiple-scattering correction did not converge in {corr['iterations']} "
                                 f"iterations (last move {corr['moved_std'][-1]:.2f} std): the estimates are the last "
