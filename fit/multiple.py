@@ -7,27 +7,31 @@ the fast, differentiable single-scattering model and multiplies its glow by what
 renderer with all orders of scattering finds at the current estimate θ₀:
 
     measurement ≈ T · reference + σs L Ĝ(σt, g) · (1 + σs · e(x)),
-    e(x) = (c(x) − 1) / σs₀,   c(x) = [glow, all orders](x) / [glow, single](x) at θ₀.
+    e(x) = smooth(M / S)(x) / σs₀ at θ₀,
 
-- c comes from one set of Monte Carlo paths that tallies their single-scattering part
-  on the side, so the ratio has far less noise than either image; it is a ratio of
-  Gaussian-weighted local sums over a few pixels of a smaller image (``size`` across),
+M the glow that orders above one add (Monte Carlo: all orders minus the single-
+scattering tally of the same paths), S the model's own single-scattered glow.
+
+- The ratio M/S is what is smoothed (``render_correction``, ``_smoothed``: a window that
+  grows with the distance from the bulb), on an image of at most ``size`` pixels across,
   interpolated to the photo's pixels.
 - The excess is scaled with σs to first order (double scattering, the bulk of it, grows
   as σs² against single scattering's σs): the fit then knows that more σs brings more
-  multiple scattering, and the fixed-point iteration contracts fast. (A factor frozen at
-  θ₀ leaves that to the iteration, which then oscillates about the answer with a ratio
-  near −MS/(1 + MS).)
+  multiple scattering. (A factor frozen at θ₀ leaves that to the iteration, which then
+  oscillates about the answer with a ratio near −MS/(1 + MS).)
 - κ, the glow's own extinction (fit.problem), is fixed at 0: the correction, rendered
-  with the medium's σt, is what shapes the far glow now; with κ free the two would shape
-  it twice.
+  with the medium's σt, is what shapes the far glow now; with κ free the two shape it
+  twice (σs 21–39 % off on apple juice).
 
-The iteration: fit; render c at the estimate; refit; until σs, σt and g move by less
-than ``tol`` of their standard deviations, at most ``max_iterations`` corrections, each
-next estimate mixed from the earlier ones (Anderson acceleration). Every
-iteration renders with the same seeds (common random numbers), so the correction is a
-smooth function of the estimate and the iteration converges to a fixed point instead of
-wandering with the Monte Carlo noise.
+The iteration: fit; render the correction at the estimate; refit (the pixel weights of
+the first corrected fit kept); until σs, σt and g move by less than ``tol`` of their
+standard deviations, at most ``max_iterations`` corrections, each next estimate mixed
+from the earlier ones (Anderson acceleration). Every iteration renders with the same
+seeds (common random numbers), so that the correction is a deterministic function of the
+estimate. Measured (benchmarks/RESULTS.md, "Beyond single scattering"): at 20–25 %
+multiple scattering σs from 10–14 % low to within 0–5 % and g within 0.005, σt 3–11 %
+high, the iteration wandering at 0.5–1.4 std after 5 corrections; it cannot leave a
+wrong basin of the single-scattering fit it starts from (the milks at 100–300 %).
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own excess e_b, to first
