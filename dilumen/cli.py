@@ -338,7 +338,7 @@ def cmd_fit(args) -> int:
     from data_synthetic.montecarlo import multiple_scattering_share
     from fit import build_problem, fit_least_squares
     from fit.result import fit_summary
-    from model import Medium, load_setup
+    from model import load_setup
     from model.bundle import read_bundle
     from model.imageio import atomic_directory
 
@@ -370,9 +370,9 @@ def cmd_fit(args) -> int:
         ms = None
         if mode == "check":
             bar.update(task, description="multiple-scattering check (Monte Carlo)")
-            q = lsq.q
-            medium = Medium.hg(np.maximum(q[:, 0], 0), q[:, 1], np.tanh(q[:, 2]))
-            ms = multiple_scattering_share(scene, medium, np.exp(q[:, 3]), seed=args.seed)
+            from fit.multiple import medium_at
+
+            ms = multiple_scattering_share(scene, medium_at(lsq.q), np.exp(lsq.q[:, 3]), seed=args.seed)
         elif mode == "correct":
             from data_synthetic.montecarlo import render_glow_orders
             from fit.multiple import MsSettings, correction_summary, fit_with_ms_correction

@@ -50,7 +50,7 @@ from model.render import restrict_to_pixels
 
 from .problem import FitProblem, glow_shape, predict_q, to_physical, to_theta
 
-__all__ = ["LsqResult", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q", "to_q",
+__all__ = ["LsqResult", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q", "to_q", "physical_std",
            "G_SCAN", "sample_pixels", "estimate_excess_noise", "stated_variance", "local_mean"]
 
 N_PARAMS = 5  # per channel: σa, σs, g, L and the glow's extinction ratio κ (fit.problem.predict_q)
@@ -453,6 +453,15 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     return LsqResult(theta=u, q=q, cov=cov, cov_unscaled=cov_u, chi2=chi2, n_pixels=n_pix, chi2_reduced=chi2_red,
                      converged=np.asarray(converged), steps=np.asarray(steps), model=model, weights=w,
                      theta0=theta0, excess_noise=excess, chi2_reduced_stated=chi2_stated)
+
+
+def physical_std(cov: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(C, 3) standard deviations of σs, σt = σa + σs and g from a covariance (C, 5, 5) of
+    q = (σa, σs, atanh g, ...) at q (C, 5), to first order."""
+    std_s = np.sqrt(cov[:, 1, 1])
+    std_t = np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1] + 2 * cov[:, 0, 1], 0.0))
+    std_g = (1 - np.tanh(q[:, 2]) ** 2) * np.sqrt(cov[:, 2, 2])
+    return np.stack([std_s, std_t, std_g], axis=-1)
 
 
 def laplace_draws(q: np.ndarray, cov: np.ndarray, n: int = 20000, seed: int = 0, truncate: bool = True) -> np.ndarray:

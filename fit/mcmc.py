@@ -150,9 +150,10 @@ def run_mcmc(problem: FitProblem, lsq: LsqResult, settings: McmcSettings | None 
         taylor = glow_taylor(problem.geom, sigma_t0, g0)
         scale = float(max(lsq.chi2_reduced[c], 1.0))
         w = lsq.weights[c]
+        # arrays, not floats: one compilation for all channels
         args = (taylor, jnp.asarray([sigma_t0, g0]), jnp.asarray(problem.measurement[c]), jnp.asarray(w),
-                tuple(jnp.asarray(a[c]) for a in problem.reference_terms), path, jnp.asarray(scale), jnp.asarray(problem.log_source[c]),
-                jnp.asarray(problem.prior_std[c]))  # arrays, not floats: one compilation for all channels
+                tuple(jnp.asarray(a[c]) for a in problem.reference_terms), path, jnp.asarray(scale),
+                jnp.asarray(problem.log_source[c]), jnp.asarray(problem.prior_std[c]))
 
         def log_prob(xs, args=args):
             return np.asarray(_log_prob(jnp.asarray(xs), *args))

@@ -58,7 +58,7 @@ import numpy as np
 from model import Medium, Scene
 from model.scene import with_resolution
 
-from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_squares
+from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_squares, physical_std
 from .problem import FitProblem, to_theta
 
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "corrected_problem",
@@ -100,11 +100,15 @@ class MsCorrection:
     """The correction rendered at one estimate."""
 
     sigma_s0: np.ndarray  # (C,) σs it was rendered at
-    factor: np.ndarray  # (C, P) c(x): glow with all orders over single scattering, all batches
-    excess: np.ndarray  # (C, P) e(x) = (c − 1) / σs₀
+    excess: np.ndarray  # (C, P) e(x) = smooth(M / S) / σs₀, all batches
     batch_excess: np.ndarray  # (B, C, P) the same from each batch alone
     share: np.ndarray  # (C,) the share multiple scattering adds to the glow, image sums
     seconds: float
+
+    @property
+    def factor(self) -> np.ndarray:
+        """(C, P) c(x) = 1 + σs₀·e(x), the glow's factor at the σs it was rendered at."""
+        return 1.0 + self.sigma_s0[:, None] * self.excess
 
 
 @dataclass
@@ -119,8 +123,13 @@ class MsFit:
     converged: bool
     history: list = field(default_factory=list)  # q (C, 5) of the start and of every iteration
     moved: list = field(default_factory=list)  # per iteration: largest move of σs, σt, g in std
-    mc_std: np.ndarray | None = None  # (C, 5) std of q due to the correction's Monte Carlo noise
+    mc_cov: np.ndarray | None = None  # (C, 5, 5) covariance of q due to the correction's Monte Carlo noise
     seconds: float = 0.0
+
+    @property
+    def mc_std(self) -> np.ndarray:
+        """(C, 5) standard deviations of q due to the correction's Monte Carlo noise."""
+        return np.sqrt(np.maximum(np.einsum("cii->ci", self.mc_cov), 0.0))
 
 
 def medium_at(q: np.ndarray) -> Medium:
@@ -187,16 +196,14 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
         ratio = np.where(ok, np.clip(multiple / np.where(ok, ss_small, 1.0), -0.5, 100.0), 0.0)
         # normalised by the smoothed mask: no pull toward 0 at the tank's outline
         smooth = _smoothed(ratio, settings.window, centre) / np.maximum(weight, 1e-3)
-        factor = 1.0 + _to_image(np.where(ok, smooth, 0.0), problem.shape)
-        return factor, (factor - 1.0) / sigma_s0[:, None]
+        return _to_image(np.where(ok, smooth, 0.0), problem.shape) / sigma_s0[:, None]
 
-    mean = np.mean([g - s for g, s in runs], axis=0)
-    factor, excess = excess_of(mean)
-    batch_excess = np.stack([excess_of(g - s)[1] for g, s in runs])
+    excess = excess_of(np.mean([g - s for g, s in runs], axis=0))
+    batch_excess = np.stack([excess_of(g - s) for g, s in runs])
     glow = np.sum([r[0] for r in runs], axis=0).sum(axis=(0, 1))
     single = np.sum([r[1] for r in runs], axis=0).sum(axis=(0, 1))
     share = np.where(single > 0, glow / np.where(single > 0, single, 1.0) - 1.0, np.nan)
-    return MsCorrection(sigma_s0=sigma_s0, factor=factor, excess=excess, batch_excess=batch_excess, share=share,
+    return MsCorrection(sigma_s0=sigma_s0, excess=excess, batch_excess=batch_excess, share=share,
                         seconds=time.perf_counter() - start)
 
 
@@ -225,14 +232,6 @@ def corrected_problem(problem: FitProblem, correction: MsCorrection) -> FitProbl
     return dataclasses.replace(problem, ms_excess=correction.excess, kappa_std=KAPPA_FIXED)
 
 
-def _stds(cov: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """(C, 3) std of σs, σt and g from the covariance of q."""
-    std_s = np.sqrt(cov[:, 1, 1])
-    std_t = np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1] + 2 * cov[:, 0, 1], 1e-300))
-    std_g = (1 - np.tanh(q[:, 2]) ** 2) * np.sqrt(cov[:, 2, 2])
-    return np.stack([std_s, std_t, std_g], axis=-1)
-
-
 def _physical(q: np.ndarray) -> np.ndarray:
     """(C, 3) σs, σt, g of q."""
     return np.stack([q[:, 1], q[:, 0] + q[:, 1], np.tanh(q[:, 2])], axis=-1)
@@ -240,7 +239,7 @@ def _physical(q: np.ndarray) -> np.ndarray:
 
 def moved_by(q_new: np.ndarray, q_old: np.ndarray, cov: np.ndarray) -> float:
     """The largest change of σs, σt or g between two estimates, in standard deviations."""
-    return float(np.max(np.abs(_physical(q_new) - _physical(q_old)) / _stds(cov, q_new)))
+    return float(np.max(np.abs(_physical(q_new) - _physical(q_old)) / np.maximum(physical_std(cov, q_new), 1e-150)))
 
 
 def _start(q: np.ndarray) -> np.ndarray:
@@ -259,13 +258,15 @@ def mc_covariance(problem: FitProblem, lsq: LsqResult, correction: MsCorrection)
     _, jac = _jacobian_physical(problem.geom, jnp.asarray(q), m, w, r, path, jnp.asarray(problem.log_source),
                                 jnp.asarray(problem.prior_std))
     jac = np.asarray(jac)  # (C, P + priors, 5), of the residual (m − model)·w
-    hess_inv = np.linalg.pinv(np.einsum("cpi,cpj->cij", jac, jac))
-    model_mean, _ = _model_at(problem, q)
+    hess_inv = lsq.cov_unscaled  # (JᵀJ)⁻¹ at the same point and weights (fit_least_squares)
+    # The model is T·reference + glow·(1 + σs e): another excess e_b changes it by
+    # glow·σs (e_b − ē) / (1 + σs ē) — no render per batch.
+    glow = lsq.model - np.exp(-(q[:, 0] + q[:, 1])[:, None] * problem.path[None]) * problem.reference
+    per_excess = glow * q[:, 1:2] / (1.0 + q[:, 1:2] * correction.excess)
     shifts = []
     for e_b in correction.batch_excess:
-        model_b, _ = _model_at(dataclasses.replace(problem, ms_excess=e_b), q)
         # The residual changes by −w·Δmodel; one Gauss–Newton step: δq = −H⁻¹ Jᵀ δr.
-        dr = -np.asarray(lsq.weights) * (model_b - model_mean)
+        dr = -np.asarray(lsq.weights) * per_excess * (e_b - correction.excess)
         shifts.append(-np.einsum("cij,cpj,cp->ci", hess_inv, jac[:, :-N_PRIORS], dr))
     shifts = np.stack(shifts)  # (B, C, 5)
     b = len(shifts)
@@ -354,19 +355,17 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         if moved[-1] < settings.tol:
             converged = True
             break
-        if scale is None:  # std of the coordinates, fixed for the whole iteration
-            std = np.sqrt(np.einsum("cii->ci", lsq.cov))
-            scale = np.stack([std[:, 1] / lsq.q[:, 1],
-                              np.sqrt(lsq.cov[:, 0, 0] + lsq.cov[:, 1, 1] + 2 * lsq.cov[:, 0, 1])
-                              / (lsq.q[:, 0] + lsq.q[:, 1]), std[:, 2]], axis=-1)
+        if scale is None:  # std of the coordinates log σs, log σt, atanh g, fixed for the whole iteration
+            std = physical_std(lsq.cov, lsq.q)
+            scale = np.stack([std[:, 0] / lsq.q[:, 1], std[:, 1] / (lsq.q[:, 0] + lsq.q[:, 1]),
+                              np.sqrt(lsq.cov[:, 2, 2])], axis=-1)
         xs.append(_coords(at) / scale)
         fs.append(_coords(lsq.q) / scale)
         at = _from_coords(anderson_step(xs, fs, settings.mixing) * scale, lsq.q)
     lsq = dataclasses.replace(lsq, cov=lsq.cov + cov_mc, cov_unscaled=lsq.cov_unscaled + cov_mc)
     return MsFit(lsq=lsq, problem=fixed, single=single, correction=correction, iterations=len(moved),
                  converged=converged, history=history, moved=moved,
-                 mc_std=np.sqrt(np.maximum(np.einsum("cii->ci", cov_mc), 0.0)),
-                 seconds=time.perf_counter() - start)
+                 mc_cov=cov_mc, seconds=time.perf_counter() - start)
 
 
 def correction_summary(fit: MsFit, channels) -> dict:
@@ -374,16 +373,14 @@ def correction_summary(fit: MsFit, channels) -> dict:
     it converged, the Monte Carlo part of the standard deviations, the share multiple
     scattering adds at the estimate, and the single-scattering estimate beside it."""
     out = {}
-    std_mc = fit.mc_std
+    std_mc = physical_std(fit.mc_cov, fit.lsq.q)  # σs, σt (with σa and σs's covariance), g
     q0 = fit.single.q
     for c, ch in enumerate(channels):
-        g = float(np.tanh(fit.lsq.q[c, 2]))
         out[ch] = {"method": "monte carlo ratio, iterated", "iterations": fit.iterations,
                    "converged": bool(fit.converged), "moved_std": [float(m) for m in fit.moved],
                    "multiple_scattering_fraction": float(fit.correction.share[c]),
-                   "monte_carlo_std": {"sigma_s": float(std_mc[c, 1]),
-                                       "sigma_t": float(np.hypot(std_mc[c, 0], std_mc[c, 1])),
-                                       "g": float((1 - g * g) * std_mc[c, 2])},
+                   "monte_carlo_std": {"sigma_s": float(std_mc[c, 0]), "sigma_t": float(std_mc[c, 1]),
+                                       "g": float(std_mc[c, 2])},
                    "single_scattering": {"sigma_s": float(q0[c, 1]), "sigma_t": float(q0[c, 0] + q0[c, 1]),
                                          "g": float(np.tanh(q0[c, 2]))},
                    "seconds": float(fit.seconds)}

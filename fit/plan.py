@@ -37,7 +37,7 @@ import numpy as np
 from model import Medium, Scene, prepare_render, render_components
 from model.bundle import Bundle
 
-from .lsq import _jacobian_physical
+from .lsq import _jacobian_physical, physical_std
 from .problem import build_problem
 
 __all__ = ["PlanRow", "Plan", "expected_std", "plan_dilution", "MS_LIMIT"]
@@ -101,9 +101,8 @@ def expected_std(scene: Scene, medium: Medium, electrons: float = 20000.0, geom=
     jac = np.asarray(jac)
     cov = np.linalg.pinv(np.einsum("cpi,cpj->cij", jac, jac))
     sigma_s, sigma_t = q[:, 1], q[:, 0] + q[:, 1]
-    std = {"sigma_s": np.sqrt(cov[:, 1, 1]) / sigma_s,
-           "sigma_t": np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1] + 2 * cov[:, 0, 1], 0.0)) / sigma_t,
-           "g": (1 - np.tanh(q[:, 2]) ** 2) * np.sqrt(cov[:, 2, 2])}
+    phys = physical_std(cov, q)
+    std = {"sigma_s": phys[:, 0] / sigma_s, "sigma_t": phys[:, 1] / sigma_t, "g": phys[:, 2]}
     glow = problem.measurement - np.exp(-sigma_t[:, None] * problem.path[None]) * problem.reference
     inside = problem.mask & ~problem.near_bulb[None]
     faint = np.array([np.percentile(glow[i][inside[i]], 5) if inside[i].any() else np.nan for i in range(c)])
