@@ -126,7 +126,8 @@ def stated_variance(problem: FitProblem, model: np.ndarray, transmittance: np.nd
     while a variance that follows the signal (a merged stack's) is left as it is."""
     var_m = local_mean(problem.var_measurement, model, problem.mask, problem.shape)
     glow = model - transmittance * problem.reference
-    return var_m + transmittance**2 * problem.var_reference + (problem.model_error * glow) ** 2
+    var_model = 0.0 if problem.var_model is None else problem.var_model
+    return var_m + transmittance**2 * problem.var_reference + (problem.model_error * glow) ** 2 + var_model
 
 
 def estimate_excess_noise(problem: FitProblem, residual: np.ndarray, variance: np.ndarray, model: np.ndarray,

@@ -23,15 +23,37 @@ scattering tally of the same paths), S the model's own single-scattered glow.
   with the medium's σt, is what shapes the far glow now; with κ free the two shape it
   twice (σs 21–39 % off on apple juice).
 
-The iteration: fit; render the correction at the estimate; refit (the pixel weights of
-the first corrected fit kept); until σs, σt and g move by less than ``tol`` of their
-standard deviations, at most ``max_iterations`` corrections, each next estimate mixed
-from the earlier ones (Anderson acceleration). Every iteration renders with the same
-seeds (common random numbers), so that the correction is a deterministic function of the
-estimate. Measured (benchmarks/RESULTS.md, "Beyond single scattering"): at 20–25 %
-multiple scattering σs from 10–14 % low to within 0–5 % and g within 0.005, σt 3–11 %
-high, the iteration wandering at 0.5–1.4 std after 5 corrections; it cannot leave a
-wrong basin of the single-scattering fit it starts from (the milks at 100–300 %).
+The iteration: fit; render the correction at the estimate; refit; until σs, σt and g
+move by less than ``tol`` of their standard deviations (the data's and the correction's
+Monte Carlo noise together), at most ``max_iterations`` corrections. Every correction has seeds of its own,
+and the batches of all corrections rendered within ``pool_within`` std of the latest
+estimate are pooled into its map, so that the map's noise falls as the iteration settles
+(the same seeds every time — common random numbers — left the estimate wandering by
+0.5–1.4 std: the tracer's discrete choices make the map a discontinuous function of the
+estimate). A move then holds the noise the newest correction adds; once a move lies within
+twice that noise for every parameter, the iteration has nothing left to do but average
+noise, and it stops (``stopped_by``: "moves_within_monte_carlo_noise").
+
+The pixels are weighted by the correction's noise too: Var(model) = (S σs₀)² Var(ē)
+from the spread of the batches, added to each pixel's variance (``corrected_problem``).
+Without it, far pixels — where the map is noisiest, with the heavy tail of near misses of
+the bulb — pulled σs 8–12 % low on Monte Carlo photos of shampoo at the truth's own map
+(presumably the bias of least squares with a noisy multiplicative model, whose noise
+term grows with the fitted amplitude); with it, σs within 0.3–4 % and the correction's part of σt's
+std from 10–12 % to 7 % (64×64, 512 paths per pixel). The weights of the first fit
+are kept for the rest of the iteration (weights re-estimated
+from every fit's residuals made the map jitter). The weighting has a price where the
+correction's noise is white and the excess sharp near the bulb (tests/test_multiple.py's
+stand-in: σs 1.2–1.5 % off with it, 0.4 % without; it downweighs the bright pixels by the
+bulb, where the ratio is not smoothed), hence ``MsSettings.weigh_noise``.
+
+Measured (benchmarks/RESULTS.md, "Beyond single scattering"; Monte Carlo photos, 64×64,
+8192 paths per pixel; 512 per correction): at 21–26 % multiple scattering σs from 14–20 %
+low to within 0.1–5.9 %, g from 0.015–0.022 low to within 0.001, σt within 0.2–10.9 %
+(std 3–7 %, mostly the correction's noise), stopped in 4–5 corrections, 1.5–4 minutes. At
+100–300 % (milk) it fails — σt 64–83 % low — even from the truth's own correction: the
+excess, most of the glow there, enters to first order in the parameters only, and the
+fit finds a far better χ² elsewhere (fit.result warns above 50 %).
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own excess e_b, to first
@@ -61,7 +83,7 @@ from model.scene import with_resolution
 from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_squares, physical_std
 from .problem import FitProblem, to_theta
 
-__all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "corrected_problem",
+__all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections", "corrected_problem",
            "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance", "KAPPA_FIXED"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
@@ -83,6 +105,9 @@ class MsSettings:
     tol : the iteration stops when σs, σt and g move by less than this many std
     seed : first seed of the batches
     mixing : depth of the Anderson mixing of the iterates (0: the plain iteration)
+    pool_within : the batches of every correction rendered within this many std (σs, σt, g)
+        of the latest estimate are pooled into its map (0: the latest correction alone)
+    weigh_noise : weigh the pixels by the correction's Monte Carlo noise too (``corrected_problem``)
     """
 
     spp: int = 256
@@ -92,7 +117,9 @@ class MsSettings:
     max_iterations: int = 5
     tol: float = 0.1
     seed: int = 0
-    mixing: int = 1
+    mixing: int = 0
+    pool_within: float = 4.0
+    weigh_noise: bool = True
 
 
 @dataclass
@@ -104,6 +131,15 @@ class MsCorrection:
     batch_excess: np.ndarray  # (B, C, P) the same from each batch alone
     share: np.ndarray  # (C,) the share multiple scattering adds to the glow, image sums
     seconds: float
+    single_glow: np.ndarray | None = None  # (C, P) the model's single-scattered glow it was rendered with
+
+    @property
+    def model_variance(self) -> np.ndarray:
+        """(C, P) variance of the corrected glow due to the Monte Carlo noise of the excess,
+        (S σs₀)² Var(ē), Var(ē) from the spread of the batches."""
+        b = len(self.batch_excess)
+        var_e = np.var(self.batch_excess, axis=0, ddof=1) / b if b > 1 else np.zeros_like(self.excess)
+        return (self.single_glow * self.sigma_s0[:, None]) ** 2 * var_e
 
     @property
     def factor(self) -> np.ndarray:
@@ -124,6 +160,8 @@ class MsFit:
     history: list = field(default_factory=list)  # q (C, 5) of the start and of every iteration
     moved: list = field(default_factory=list)  # per iteration: largest move of σs, σt, g in std
     mc_cov: np.ndarray | None = None  # (C, 5, 5) covariance of q due to the correction's Monte Carlo noise
+    stopped_by: str = ""  # moved_below_tol | moves_within_monte_carlo_noise | max_iterations
+    pooled: int = 1  # corrections pooled into the last map
     seconds: float = 0.0
 
     @property
@@ -158,7 +196,8 @@ def _smoothed(img: np.ndarray, window: float, centre: tuple[float, float]) -> np
 
 
 def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrders,
-                      settings: MsSettings = MsSettings()) -> MsCorrection:
+                      settings: MsSettings = MsSettings(), seed: int | None = None,
+                      batches: int | None = None) -> MsCorrection:
     """c(x) and e(x) at the estimate q (C, 5), from ``settings.batches`` Monte Carlo runs.
 
     c = 1 + smooth(M / S): M, the glow that orders above one add (Monte Carlo, all orders
@@ -167,8 +206,13 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     the photo's pixels: it varies slowly over the image (from a few per cent at the bulb to
     a multiple far from it), while M and S are both sharp near the bulb, where smoothing
     either of them, or a ratio of their local sums, biases c (by 2–5 % at 20–100 %
-    multiple scattering: σs 2–30 % off)."""
+    multiple scattering: σs 2–30 % off).
+
+    ``batches`` runs (default ``settings.batches``) of ``settings.spp / settings.batches``
+    paths per pixel each, with the seeds ``seed``, ``seed`` + 1, ... (default ``settings.seed``)."""
     start = time.perf_counter()
+    seed = settings.seed if seed is None else seed
+    batches = settings.batches if batches is None else batches
     scene = problem.scene
     width, height = scene.camera.resolution
     k = max(max(width, height) / settings.size, 1.0)
@@ -176,7 +220,7 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     medium = medium_at(q)
     radiance = np.exp(q[:, 3])
     spp = max(settings.spp // settings.batches, 1)
-    runs = [render(small, medium, radiance, spp, settings.seed + b) for b in range(settings.batches)]
+    runs = [render(small, medium, radiance, spp, seed + b) for b in range(batches)]
     q_single = np.concatenate([q[:, :4], np.zeros((len(q), 1))], axis=1)  # κ = 0: the medium's own σt
     model, t = _model_at(dataclasses.replace(problem, ms_excess=None), q_single)
     ss = model - t * problem.reference  # (C, P) the model's single-scattered glow
@@ -198,13 +242,28 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
         smooth = _smoothed(ratio, settings.window, centre) / np.maximum(weight, 1e-3)
         return _to_image(np.where(ok, smooth, 0.0), problem.shape) / sigma_s0[:, None]
 
-    excess = excess_of(np.mean([g - s for g, s in runs], axis=0))
     batch_excess = np.stack([excess_of(g - s) for g, s in runs])
+    excess = np.mean(batch_excess, axis=0)
     glow = np.sum([r[0] for r in runs], axis=0).sum(axis=(0, 1))
     single = np.sum([r[1] for r in runs], axis=0).sum(axis=(0, 1))
     share = np.where(single > 0, glow / np.where(single > 0, single, 1.0) - 1.0, np.nan)
     return MsCorrection(sigma_s0=sigma_s0, excess=excess, batch_excess=batch_excess, share=share,
-                        seconds=time.perf_counter() - start)
+                        seconds=time.perf_counter() - start, single_glow=ss)
+
+
+def pool_corrections(corrections: list) -> MsCorrection:
+    """One correction from several rendered with different seeds at nearby estimates, each
+    batch of the same paths per pixel: the excess the mean of all their batches (e is
+    already scaled by σs₀, so estimates a few std apart agree on it to first order), the
+    Monte Carlo noise that of all of them."""
+    if len(corrections) == 1:
+        return corrections[0]
+    batch_excess = np.concatenate([c.batch_excess for c in corrections])
+    n = np.array([len(c.batch_excess) for c in corrections], float)
+    latest = corrections[-1]
+    return MsCorrection(sigma_s0=latest.sigma_s0, excess=np.mean(batch_excess, axis=0), batch_excess=batch_excess,
+                        share=np.sum([k * c.share for k, c in zip(n, corrections)], axis=0) / n.sum(),
+                        seconds=sum(c.seconds for c in corrections), single_glow=latest.single_glow)
 
 
 def _to_grid(image: np.ndarray, shape: tuple[int, int], small: tuple[int, int]) -> np.ndarray:
@@ -227,9 +286,12 @@ def _to_image(c_small: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return np.moveaxis(up, -1, 0).reshape(c_small.shape[-1], -1)
 
 
-def corrected_problem(problem: FitProblem, correction: MsCorrection) -> FitProblem:
-    """The problem whose glow carries the correction's excess, κ fixed at 0."""
-    return dataclasses.replace(problem, ms_excess=correction.excess, kappa_std=KAPPA_FIXED)
+def corrected_problem(problem: FitProblem, correction: MsCorrection, weigh_noise: bool = True) -> FitProblem:
+    """The problem whose glow carries the correction's excess, κ fixed at 0; with
+    ``weigh_noise``, the pixels weighted by the correction's Monte Carlo noise too
+    (``MsCorrection.model_variance``)."""
+    var_model = correction.model_variance if weigh_noise and correction.single_glow is not None else None
+    return dataclasses.replace(problem, ms_excess=correction.excess, kappa_std=KAPPA_FIXED, var_model=var_model)
 
 
 def _physical(q: np.ndarray) -> np.ndarray:
@@ -334,14 +396,28 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     single = fit_least_squares(problem) if single is None else single
     at = single.q  # where the next correction is rendered
     history, moved, xs, fs = [single.q], [], [], []
-    converged = False
+    rendered = []  # (estimate it was rendered at, correction) of every iteration
+    converged, stopped_by = False, "max_iterations"
     correction = fixed = lsq = first = None
-    scale = None
+    scale = cov_total = None
+    pool_prev = []
     for it in range(1, settings.max_iterations + 1):
         if progress is not None:
             progress(f"multiple scattering: Monte Carlo correction {it} of at most {settings.max_iterations}")
-        correction = render_correction(problem, at, render, settings)
-        fixed = corrected_problem(problem, correction)
+        # Every correction has its own seeds, and those rendered near the latest estimate
+        # are pooled, so that the map's Monte Carlo noise falls as the iteration settles
+        # (with the same seeds every time it stayed, and the estimate wandered by 0.5-1.4
+        # std). (A first correction of a quarter of the batches, to carry the estimate most
+        # of the way cheaply, threw σt 20-35 % off on shampoo and espresso.)
+        n_batches = settings.batches
+        new = render_correction(problem, at, render, settings, seed=settings.seed + 1000 * it, batches=n_batches)
+        rendered.append((at, new))
+        near = [i for i, (q_c, _) in enumerate(rendered[:-1])
+                if cov_total is not None and settings.pool_within > 0
+                and moved_by(q_c, at, cov_total) <= settings.pool_within]
+        pool = near + [len(rendered) - 1]
+        correction = pool_corrections([rendered[i][1] for i in pool])
+        fixed = corrected_problem(problem, correction, settings.weigh_noise)
         # The first corrected fit weighs the pixels by its own residuals; the later ones keep
         # those weights, so that the iteration's map moves with the correction only (with
         # weights re-estimated from every fit's residuals it jittered by ~0.5 std).
@@ -350,11 +426,27 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # Moves within the correction's own Monte Carlo noise mean nothing: the test is in
         # units of the whole standard deviation.
         cov_mc = mc_covariance(fixed, lsq, correction)
-        moved.append(moved_by(lsq.q, at, lsq.cov + cov_mc))
+        cov_total = lsq.cov + cov_mc
+        moved.append(moved_by(lsq.q, at, cov_total))
         history.append(lsq.q)
         if moved[-1] < settings.tol:
-            converged = True
+            converged, stopped_by = True, "moved_below_tol"
             break
+        # Once the map pools earlier corrections, a move may be nothing but the Monte Carlo
+        # noise the newest one added: then the iteration has nothing left to do but average
+        # noise (which the reported std carries). The move's own noise: for pools that nest,
+        # Cov(ē_old) − Cov(ē_new) = Cov(ē_new)(k_new / k_old − 1) with k batches each;
+        # otherwise about twice Cov(ē_new). Only a move below one std counts so.
+        if len(pool) >= 2 and pool_prev and moved[-1] <= 1.0:
+            k_new = sum(len(rendered[i][1].batch_excess) for i in pool)
+            k_old = sum(len(rendered[i][1].batch_excess) for i in pool_prev)
+            nested = set(pool_prev) <= set(pool)
+            noise = physical_std(cov_mc * ((k_new / k_old - 1.0) if nested else 2.0), lsq.q)
+            step = np.abs(_physical(lsq.q) - _physical(history[-2]))
+            if np.all(step <= 2.0 * noise):
+                converged, stopped_by = True, "moves_within_monte_carlo_noise"
+                break
+        pool_prev = pool
         if scale is None:  # std of the coordinates log σs, log σt, atanh g, fixed for the whole iteration
             std = physical_std(lsq.cov, lsq.q)
             scale = np.stack([std[:, 0] / lsq.q[:, 1], std[:, 1] / (lsq.q[:, 0] + lsq.q[:, 1]),
@@ -364,8 +456,8 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         at = _from_coords(anderson_step(xs, fs, settings.mixing) * scale, lsq.q)
     lsq = dataclasses.replace(lsq, cov=lsq.cov + cov_mc, cov_unscaled=lsq.cov_unscaled + cov_mc)
     return MsFit(lsq=lsq, problem=fixed, single=single, correction=correction, iterations=len(moved),
-                 converged=converged, history=history, moved=moved,
-                 mc_cov=cov_mc, seconds=time.perf_counter() - start)
+                 converged=converged, history=history, moved=moved, mc_cov=cov_mc, stopped_by=stopped_by,
+                 pooled=len(pool), seconds=time.perf_counter() - start)
 
 
 def correction_summary(fit: MsFit, channels) -> dict:
@@ -377,7 +469,8 @@ def correction_summary(fit: MsFit, channels) -> dict:
     q0 = fit.single.q
     for c, ch in enumerate(channels):
         out[ch] = {"method": "monte carlo ratio, iterated", "iterations": fit.iterations,
-                   "converged": bool(fit.converged), "moved_std": [float(m) for m in fit.moved],
+                   "converged": bool(fit.converged), "stopped_by": fit.stopped_by,
+                   "corrections_pooled": int(fit.pooled), "moved_std": [float(m) for m in fit.moved],
                    "multiple_scattering_fraction": float(fit.correction.share[c]),
                    "monte_carlo_std": {"sigma_s": float(std_mc[c, 0]), "sigma_t": float(std_mc[c, 1]),
                                        "g": float(std_mc[c, 2])},

@@ -71,6 +71,9 @@ class FitProblem:
     # (C, P) the glow's multiple-scattering excess per unit σs, e(x) (predict_q, fit.multiple);
     # None: single scattering
     ms_excess: np.ndarray | None = None
+    # (C, P) variance of the model itself (the correction's Monte Carlo noise), added to the
+    # pixels' variance in the weights; None: none
+    var_model: np.ndarray | None = None
 
     @property
     def n_channels(self) -> int:

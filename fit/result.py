@@ -14,6 +14,7 @@ __all__ = ["fit_summary", "natural_estimates", "posterior_samples", "physical_dr
 
 CHI2_WARN = 2.0  # reduced χ² above which the model misses something the noise does not explain
 MS_WARN = 0.05  # multiple-scattering share of the glow above which single scattering is not enough
+MS_CORRECTABLE = 0.5  # the Monte Carlo ratio correction was shown at 20-25 %, failed at 100-300 % (fit.multiple)
 
 
 def natural_estimates(estimates: dict, concentration: float) -> dict:
@@ -125,6 +126,20 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                 warnings.append(f"{ch}: the multiple-scattering correction did not converge in {corr['iterations']} "
                                 f"iterations (last move {corr['moved_std'][-1]:.2f} std): the estimates are the last "
                                 f"iterate's")
+            if ms is not None and ms > MS_CORRECTABLE:
+                warnings.append(f"{ch}: multiple scattering adds {100 * ms:.0f}% to the single-scattered glow: "
+                                f"the correction, shown at 20-25%, fails beyond ~{100 * MS_CORRECTABLE:.0f}% (its "
+                                f"excess depends on the parameters to first order only: on Monte Carlo photos of "
+                                f"milk at 100-300% sigma_t came out 46-79% low, even from the truth's own "
+                                f"correction); dilute (dilumen plan)")
+            # The correction's own noise: when it is most of the error, more paths pay.
+            for name in ("sigma_s", "sigma_t"):
+                total, mc = est[name]["std"], corr["monte_carlo_std"][name]
+                if total > 0 and mc > 0.7 * total:
+                    warnings.append(f"{ch}: the Monte Carlo noise of the multiple-scattering correction is "
+                                    f"{100 * mc / total:.0f}% of the std of {name}: raise --ms-spp (its variance "
+                                    f"falls as 1/spp)")
+                    break
         elif ms is not None and ms > MS_WARN:
             warnings.append(f"{ch}: multiple scattering adds {100 * ms:.1f}% to the single-scattered glow at the "
                             f"fitted parameters (above {100 * MS_WARN:.0f}%): the single-scattering estimates are "

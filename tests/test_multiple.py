@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from fit import build_problem, fit_least_squares
-from fit.multiple import MsSettings, _smoothed, anderson_step, fit_with_ms_correction, mc_covariance
+from fit.multiple import (MsCorrection, MsSettings, _smoothed, anderson_step, corrected_problem, fit_with_ms_correction,
+                          mc_covariance, pool_corrections)
 from model import Medium, prepare_render, render_components
 from model.bundle import Bundle
 from tests.conftest import make_scene, run_cli, write_setup
@@ -114,7 +115,11 @@ def test_smoothing_keeps_constant_images_and_the_bulbs_own_pixels():
 def test_corrected_fit_recovers_the_truth_the_single_scattering_fit_misses(ms_photos):
     problem, medium = ms_photos
     single = fit_least_squares(problem)
-    fitted = fit_with_ms_correction(problem, _stand_in(noise=0.05), MsSettings(batches=4, size=48), single=single)
+    # The stand-in's noise is white, and its halo sharp by the bulb where the ratio is not
+    # smoothed: weighing the pixels by that noise (the default, which the heavy-tailed noise
+    # of real Monte Carlo needs) moves σs by 1.2-1.5 % here; the iteration is tested without.
+    fitted = fit_with_ms_correction(problem, _stand_in(noise=0.05), MsSettings(batches=4, size=48, weigh_noise=False),
+                                    single=single)
     sigma_s, g = np.asarray(medium.sigma_s), np.asarray(medium.g)
     err_single = single.q[:, 1] / sigma_s - 1
     err = fitted.lsq.q[:, 1] / sigma_s - 1
@@ -128,7 +133,11 @@ def test_corrected_fit_recovers_the_truth_the_single_scattering_fit_misses(ms_ph
     sigma_t = np.asarray(medium.sigma_a) + sigma_s
     assert np.all(np.abs((fitted.lsq.q[:, 0] + fitted.lsq.q[:, 1]) / sigma_t - 1) < 0.01)
     assert fitted.converged and fitted.iterations <= 5
-    assert fitted.moved[-1] < 0.1
+    if fitted.stopped_by == "moved_below_tol":
+        assert fitted.moved[-1] < 0.1
+    else:  # the last move is the newest correction's Monte Carlo noise, averaged into a pool
+        assert fitted.stopped_by == "moves_within_monte_carlo_noise" and fitted.moved[-1] < 0.5
+        assert fitted.pooled >= 2 and len(fitted.correction.batch_excess) >= 8
     # The stand-in's 5 % noise per pixel reaches the estimates and is counted.
     assert np.all(fitted.mc_std[:, 1] > 0)
     # ... and only that: batches that agree carry no Monte Carlo variance.
@@ -157,6 +166,16 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
         assert corr["monte_carlo_std"]["sigma_s"] > 0
         assert corr["multiple_scattering_fraction"] > 0
         assert set(corr["single_scattering"]) == {"sigma_s", "sigma_t", "g"}
+        assert corr["stopped_by"] in ("moved_below_tol", "moves_within_monte_carlo_noise", "max_iterations")
+        assert corr["converged"] == (corr["stopped_by"] != "max_iterations")
+        # the warnings say when the correction's own noise is most of the std, and when the
+        # share is beyond what the correction was shown to do
+        est = result["estimates"][ch]
+        noisy = any(corr["monte_carlo_std"][k] > 0.7 * est[k]["std"] for k in ("sigma_s", "sigma_t"))
+        said = [w for w in result["warnings"] if w.startswith(f"{ch}: the Monte Carlo noise of the multiple")]
+        assert bool(said) == noisy
+        beyond = [w for w in result["warnings"] if w.startswith(f"{ch}:") and "fails beyond" in w]
+        assert bool(beyond) == (corr["multiple_scattering_fraction"] > 0.5)
     rc, err = run_cli(capsys, "fit", *base, "--ms-spp", "0", "--out", str(tmp_path / "bad"))
     assert rc == 2 and "--ms-spp" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "bad").exists()
@@ -205,3 +224,35 @@ def test_plan_recommends_less_milk_than_published_and_rejects_bad_requests(tmp_p
                        (["--material", "Lowfat Milk", "--electrons", "-1"], "--electrons")]:
         rc, err = run_cli(capsys, "plan", "--setup", str(setup), *argv)
         assert rc == 2 and word in err and len(err.splitlines()) == 1, (argv, err)
+
+
+def test_pooled_corrections_and_the_noise_they_weigh_with():
+    rng = np.random.default_rng(0)
+    c, p = 2, 50
+    single = rng.uniform(1.0, 2.0, (c, p))
+
+    def correction(batches, noise):
+        e = 10.0 + noise * rng.standard_normal((batches, c, p))
+        return MsCorrection(sigma_s0=np.array([0.01, 0.02]), excess=e.mean(axis=0), batch_excess=e,
+                            share=np.array([0.1, 0.2]), seconds=1.0, single_glow=single)
+
+    a, b = correction(2, 1.0), correction(8, 1.0)
+    pooled = pool_corrections([a, b])
+    assert pooled.batch_excess.shape == (10, c, p)
+    # the mean of all batches: each batch the same paths per pixel
+    np.testing.assert_allclose(pooled.excess, (2 * a.excess + 8 * b.excess) / 10)
+    np.testing.assert_allclose(pooled.share, [0.1, 0.2])
+    # Var(model) = (S σs₀)² Var(ē), Var(ē) = per-batch variance / batches: 1/10 here
+    var = pooled.model_variance / (single * pooled.sigma_s0[:, None]) ** 2
+    assert 0.07 < var.mean() < 0.13
+    agree = correction(8, 0.0)
+    assert np.all(agree.model_variance == 0)
+    problem, _ = _ms_photos(resolution=16)
+    nc, npx = problem.reference.shape
+    e = 5.0 + rng.standard_normal((4, nc, npx))
+    corr = MsCorrection(sigma_s0=np.full(nc, 0.01), excess=e.mean(axis=0), batch_excess=e, share=np.zeros(nc),
+                        seconds=0.0, single_glow=np.ones((nc, npx)))
+    fixed = corrected_problem(problem, corr)
+    np.testing.assert_allclose(fixed.var_model, corr.model_variance)
+    assert np.all(fixed.var_model > 0) and fixed.kappa_std < 1e-3
+    assert corrected_problem(problem, corr, weigh_noise=False).var_model is None
