@@ -29,13 +29,16 @@ from model import DEFAULT_SETUP_TOML, parse_setup, scene_to_toml
 
 # label, material, ml in 23 l (as published), Monte Carlo paths per pixel of the photo
 CASES = [
-    ("apple juice", "Apple Juice", 1799.0, 2048),
-    ("shampoo", "Head & Shoulders Shampoo", 240.0, 1024),
-    ("espresso", "Espresso", 8.0, 1024),
-    ("regular milk", "Regular Milk", 15.0, 1024),
-    ("lowfat milk", "Lowfat Milk", 16.0, 1024),
+    ("apple juice", "Apple Juice", 1799.0, 8192),
+    ("shampoo", "Head & Shoulders Shampoo", 240.0, 8192),
+    ("espresso", "Espresso", 8.0, 8192),
+    ("regular milk", "Regular Milk", 15.0, 8192),
+    ("lowfat milk", "Lowfat Milk", 16.0, 8192),
 ]
-RESOLUTION = (96, 96)
+# The photographs' own Monte Carlo noise must stay below the 3 % it tests: at 96×96 and
+# 1024 paths per pixel it was 36–56× the camera's noise and σs's std 3–5 %; 64×64 at
+# 8192 paths has 3.6× the paths per channel.
+RESOLUTION = (64, 64)
 MS_SPP = 512
 
 
@@ -101,7 +104,9 @@ def _text(cases: list[dict]) -> str:
     for c in cases:
         for ss, co in zip(c["check"], c["correct"]):
             corr = co["correction"] or {}
-            its = f"{corr.get('iterations', '–')}{'' if corr.get('converged') else ' (not converged)'}"
+            its = (f"{corr.get('iterations', '–')}"
+                   f"{'' if corr.get('converged') else ' (not converged)'}"
+                   f"{' (to the MC noise)' if corr.get('stopped_by') == 'moves_within_monte_carlo_noise' else ''}")
             lines.append(
                 f"| {c['label']} ({c['volume']:g} ml) | {ss['channel']} | {ss['ms']:.0%} | "
                 f"{ss['sigma_s']:+.1%} / {ss['sigma_t']:+.1%} / {ss['g']:+.3f} | "
@@ -113,15 +118,19 @@ def _text(cases: list[dict]) -> str:
         return "–" if t != t else f"{t:.0f} s"
 
     times = ", ".join(f"{c['label']}: single {secs(c['t_check'])}, corrected {secs(c['t_correct'])}" for c in cases)
+    spps = sorted({c["spp"] for c in cases})
+    spp_text = "–".join(f"{x}" for x in (spps[0], spps[-1])) if len(spps) > 1 else f"{spps[0]}"
     return f"""## Beyond single scattering: published concentrations (issue 7)
 
-`dilumen synth` (all orders, 1024–2048 paths per pixel, 16-bit TIFF stacks from the camera
+`dilumen synth` (all orders, {spp_text} paths per pixel, 16-bit TIFF stacks from the camera
 simulator) → `dilumen measure` → `dilumen fit --multiple-scattering check` (the
 single-scattering fit) and `--multiple-scattering correct` ({MS_SPP} Monte Carlo paths per
-pixel per correction, 8 seeds). Default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, the
-published dilutions. Errors of σs / σt (relative) / g (absolute); MS the share multiple
-scattering adds to the single-scattered glow in the truth's render. Targets of the
-corrected fit: σs and σt within 3 %, g within 0.02, ≤ 5 corrections, < 5 minutes.
+pixel per correction in 8 seeds; the corrections within 4 std of the latest
+estimate pooled). Default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, the published
+dilutions. Errors of σs / σt (relative) / g (absolute), ± the reported std (data and the
+correction's Monte Carlo noise); MS the share multiple scattering adds to the
+single-scattered glow in the truth's render. Targets of the corrected fit: σs and σt
+within 3 %, g within 0.02, ≤ 5 corrections, < 5 minutes.
 
 | case | ch | MS | single scattering σs / σt / g | corrected σs / σt / g | corrections | meets |
 |---|---|---|---|---|---|---|
