@@ -5,7 +5,7 @@ path tracer), taken as 16-bit TIFF exposure stacks by the camera simulator, merg
 ``dilumen measure``, and fitted twice by ``dilumen fit``: with the single-scattering
 model (``--multiple-scattering check``, the default) and with the Monte Carlo correction
 (``--multiple-scattering correct``). Published dilutions of Narasimhan et al. (2006),
-Table 1, in the default tank at 96×96 pixels.
+Table 1, in the default tank at 64×64 pixels, 8192 paths per pixel.
 
 Targets of the corrected fit: σs and σt within 3 %, g within 0.02, at most 5
 corrections, under 5 minutes per image on 2 cores.
