@@ -25,9 +25,9 @@ scattering tally of the same paths), S the model's own single-scattered glow.
 
 The iteration: fit; render the correction at the estimate; refit; until σs, σt and g
 move by less than ``tol`` of their standard deviations (the data's and the correction's
-Monte Carlo noise together), at most ``max_iterations`` corrections. Every correction has seeds of its own,
-and the batches of all corrections rendered within ``pool_within`` std of the latest
-estimate are pooled into its map, so that the map's noise falls as the iteration settles
+Monte Carlo noise together), at most ``max_iterations`` corrections. Every correction
+has seeds of its own, and the batches of all corrections rendered within ``pool_within``
+std of the latest estimate are pooled into its map, so that the map's noise falls as the iteration settles
 (the same seeds every time — common random numbers — left the estimate wandering by
 0.5–1.4 std: the tracer's discrete choices make the map a discontinuous function of the
 estimate). A move then holds the noise the newest correction adds; once a move lies within
@@ -39,10 +39,10 @@ from the spread of the batches, added to each pixel's variance (``corrected_prob
 Without it, far pixels — where the map is noisiest, with the heavy tail of near misses of
 the bulb — pulled σs 8–12 % low on Monte Carlo photos of shampoo at the truth's own map
 (presumably the bias of least squares with a noisy multiplicative model, whose noise
-term grows with the fitted amplitude); with it, σs within 0.3–4 % and the correction's part of σt's
-std from 10–12 % to 7 % (64×64, 512 paths per pixel). The weights of the first fit
-are kept for the rest of the iteration (weights re-estimated
-from every fit's residuals made the map jitter). The weighting has a price where the
+term grows with the fitted amplitude); with it, σs within 0.3–4 % and the correction's
+part of σt's std from 10–12 % to 7 % (64×64, 512 paths per pixel). The weights of the
+first fit are kept for the rest of the iteration (weights re-estimated from every fit's
+residuals made the map jitter). The weighting has a price where the
 correction's noise is white and the excess sharp near the bulb (tests/test_multiple.py's
 stand-in: σs 1.2–1.5 % off with it, 0.4 % without; it downweighs the bright pixels by the
 bulb, where the ratio is not smoothed), hence ``MsSettings.weigh_noise``.
@@ -83,8 +83,8 @@ from model.scene import with_resolution
 from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_squares, physical_std
 from .problem import FitProblem, to_theta
 
-__all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections", "corrected_problem",
-           "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance", "KAPPA_FIXED"]
+__all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
+           "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance", "KAPPA_FIXED"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths.
@@ -131,7 +131,7 @@ class MsCorrection:
     batch_excess: np.ndarray  # (B, C, P) the same from each batch alone
     share: np.ndarray  # (C,) the share multiple scattering adds to the glow, image sums
     seconds: float
-    single_glow: np.ndarray | None = None  # (C, P) the model's single-scattered glow it was rendered with
+    single_glow: np.ndarray  # (C, P) the model's single-scattered glow S at that estimate
 
     @property
     def model_variance(self) -> np.ndarray:
@@ -156,13 +156,17 @@ class MsFit:
     single: LsqResult  # the single-scattering fit it started from
     correction: MsCorrection  # the last correction
     iterations: int  # corrections rendered
-    converged: bool
     history: list = field(default_factory=list)  # q (C, 5) of the start and of every iteration
     moved: list = field(default_factory=list)  # per iteration: largest move of σs, σt, g in std
     mc_cov: np.ndarray | None = None  # (C, 5, 5) covariance of q due to the correction's Monte Carlo noise
-    stopped_by: str = ""  # moved_below_tol | moves_within_monte_carlo_noise | max_iterations
+    stopped_by: str = "max_iterations"  # moved_below_tol | moves_within_monte_carlo_noise | max_iterations
     pooled: int = 1  # corrections pooled into the last map
     seconds: float = 0.0
+
+    @property
+    def converged(self) -> bool:
+        """Whether the iteration stopped by one of its rules before ``max_iterations``."""
+        return self.stopped_by != "max_iterations"
 
     @property
     def mc_std(self) -> np.ndarray:
@@ -196,8 +200,7 @@ def _smoothed(img: np.ndarray, window: float, centre: tuple[float, float]) -> np
 
 
 def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrders,
-                      settings: MsSettings = MsSettings(), seed: int | None = None,
-                      batches: int | None = None) -> MsCorrection:
+                      settings: MsSettings = MsSettings(), seed: int | None = None) -> MsCorrection:
     """c(x) and e(x) at the estimate q (C, 5), from ``settings.batches`` Monte Carlo runs.
 
     c = 1 + smooth(M / S): M, the glow that orders above one add (Monte Carlo, all orders
@@ -208,11 +211,10 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     either of them, or a ratio of their local sums, biases c (by 2–5 % at 20–100 %
     multiple scattering: σs 2–30 % off).
 
-    ``batches`` runs (default ``settings.batches``) of ``settings.spp / settings.batches``
-    paths per pixel each, with the seeds ``seed``, ``seed`` + 1, ... (default ``settings.seed``)."""
+    Each run has ``settings.spp / settings.batches`` paths per pixel, the seeds ``seed``,
+    ``seed`` + 1, ... (default ``settings.seed``)."""
     start = time.perf_counter()
     seed = settings.seed if seed is None else seed
-    batches = settings.batches if batches is None else batches
     scene = problem.scene
     width, height = scene.camera.resolution
     k = max(max(width, height) / settings.size, 1.0)
@@ -220,7 +222,7 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     medium = medium_at(q)
     radiance = np.exp(q[:, 3])
     spp = max(settings.spp // settings.batches, 1)
-    runs = [render(small, medium, radiance, spp, seed + b) for b in range(batches)]
+    runs = [render(small, medium, radiance, spp, seed + b) for b in range(settings.batches)]
     q_single = np.concatenate([q[:, :4], np.zeros((len(q), 1))], axis=1)  # κ = 0: the medium's own σt
     model, t = _model_at(dataclasses.replace(problem, ms_excess=None), q_single)
     ss = model - t * problem.reference  # (C, P) the model's single-scattered glow
@@ -290,7 +292,7 @@ def corrected_problem(problem: FitProblem, correction: MsCorrection, weigh_noise
     """The problem whose glow carries the correction's excess, κ fixed at 0; with
     ``weigh_noise``, the pixels weighted by the correction's Monte Carlo noise too
     (``MsCorrection.model_variance``)."""
-    var_model = correction.model_variance if weigh_noise and correction.single_glow is not None else None
+    var_model = correction.model_variance if weigh_noise else None
     return dataclasses.replace(problem, ms_excess=correction.excess, kappa_std=KAPPA_FIXED, var_model=var_model)
 
 
@@ -376,9 +378,11 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     The estimate q at which a correction is rendered and the corrected fit F(q) that it
     gives agree at the fixed point: the iteration stops when σs, σt and g of F(q) lie
     within ``settings.tol`` standard deviations of q's (the fit's and the correction's
-    Monte Carlo noise together). The next q is F(q) mixed with the
-    earlier iterates (``anderson_step``), in log σs, log σt and atanh g, in units of the
-    fit's standard deviations.
+    Monte Carlo noise together), or when, the map pooling earlier corrections, every move
+    lies within twice the noise the newest correction added (module docstring). The next
+    q is F(q), or with ``settings.mixing`` F(q) mixed with the earlier iterates
+    (``anderson_step``) in log σs, log σt and atanh g, in units of the fit's standard
+    deviations.
 
     Parameters
     ----------
@@ -397,7 +401,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     at = single.q  # where the next correction is rendered
     history, moved, xs, fs = [single.q], [], [], []
     rendered = []  # (estimate it was rendered at, correction) of every iteration
-    converged, stopped_by = False, "max_iterations"
+    stopped_by = "max_iterations"
     correction = fixed = lsq = first = None
     scale = cov_total = None
     pool_prev = []
@@ -409,8 +413,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # (with the same seeds every time it stayed, and the estimate wandered by 0.5-1.4
         # std). (A first correction of a quarter of the batches, to carry the estimate most
         # of the way cheaply, threw σt 20-35 % off on shampoo and espresso.)
-        n_batches = settings.batches
-        new = render_correction(problem, at, render, settings, seed=settings.seed + 1000 * it, batches=n_batches)
+        new = render_correction(problem, at, render, settings, seed=settings.seed + 1000 * it)
         rendered.append((at, new))
         near = [i for i, (q_c, _) in enumerate(rendered[:-1])
                 if cov_total is not None and settings.pool_within > 0
@@ -430,7 +433,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         moved.append(moved_by(lsq.q, at, cov_total))
         history.append(lsq.q)
         if moved[-1] < settings.tol:
-            converged, stopped_by = True, "moved_below_tol"
+            stopped_by = "moved_below_tol"
             break
         # Once the map pools earlier corrections, a move may be nothing but the Monte Carlo
         # noise the newest one added: then the iteration has nothing left to do but average
@@ -444,7 +447,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
             noise = physical_std(cov_mc * ((k_new / k_old - 1.0) if nested else 2.0), lsq.q)
             step = np.abs(_physical(lsq.q) - _physical(history[-2]))
             if np.all(step <= 2.0 * noise):
-                converged, stopped_by = True, "moves_within_monte_carlo_noise"
+                stopped_by = "moves_within_monte_carlo_noise"
                 break
         pool_prev = pool
         if scale is None:  # std of the coordinates log σs, log σt, atanh g, fixed for the whole iteration
@@ -456,7 +459,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         at = _from_coords(anderson_step(xs, fs, settings.mixing) * scale, lsq.q)
     lsq = dataclasses.replace(lsq, cov=lsq.cov + cov_mc, cov_unscaled=lsq.cov_unscaled + cov_mc)
     return MsFit(lsq=lsq, problem=fixed, single=single, correction=correction, iterations=len(moved),
-                 converged=converged, history=history, moved=moved, mc_cov=cov_mc, stopped_by=stopped_by,
+                 history=history, moved=moved, mc_cov=cov_mc, stopped_by=stopped_by,
                  pooled=len(pool), seconds=time.perf_counter() - start)
 
 
