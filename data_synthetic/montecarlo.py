@@ -162,6 +162,7 @@ class MCResult(eqx.Module):
     single_variance: np.ndarray
     direct: np.ndarray  # the bulb seen without scattering
     glow_variance: np.ndarray  # variance of image − direct
+    tallies: np.ndarray  # (H, W, C, 5) the derivative tallies (``_TALLIES``, ``glow_derivatives``)
     paths: int = eqx.field(static=True)
     seconds: float = eqx.field(static=True)
     spp: int = eqx.field(static=True, default=0)  # paths per pixel and channel
@@ -283,6 +284,9 @@ class _State(eqx.Module):
     total: Array  # this path's contribution so far
     single: Array  # ... from exactly one scattering event
     direct: Array  # ... from no scattering event
+    length: Array  # water path length of the path so far, mm (the derivative tallies)
+    score_g: Array  # Σ ∂ log p(μ_i) / ∂g over its sampled directions so far
+    tally: Array  # (slots, 5) derivative tallies of this path's contribution (``_TALLIES``)
     channel: Array
     pixel: Array
     alive: Array
@@ -291,7 +295,7 @@ class _State(eqx.Module):
     next_path: Array  # scalar: index of the next path to start
     seed: int = eqx.field(static=True)
     # accumulators per (pixel, channel): sums of totals and their squares
-    acc: Array  # (n_pixels, C, 6): total, total², single, single², direct, (total − direct)²
+    acc: Array  # (n_pixels, C, 6 + 5): total, total², single, single², direct, (total − direct)², tallies
 
 
 class _Params(eqx.Module):
@@ -303,7 +307,14 @@ class _Params(eqx.Module):
 
 
 _RESET = ("pos", "dir", "beta", "beta0", "order", "mirror", "mirror_prob", "pdf_phase", "pdf_direct", "pdf_mirror1",
-          "pdf_mirror2", "total", "single", "direct", "channel", "pixel", "alive", "path_id", "event")
+          "pdf_mirror2", "total", "single", "direct", "length", "score_g", "tally", "channel", "pixel", "alive",
+          "path_id", "event")
+
+# The derivative tallies, per path: its contribution c times the score ∂ log f / ∂θ of its
+# measurement contribution f ∝ Π σs p(μ_i; g) · e^{−σt L}, split by order — Σ c·k, Σ c·L,
+# Σ c·G over contributions with two or more scattering events (k of them, water path L,
+# G = Σ ∂ log p(μ_i)/∂g), and Σ c·L, Σ c·G over those with exactly one.
+_TALLIES = ("multiple_k", "multiple_length", "multiple_g", "single_length", "single_g")
 
 
 # Roberts' R2 sequence (the plastic number ρ, ρ³ = ρ + 1): a 2D low-discrepancy sequence
@@ -345,7 +356,8 @@ def _start_paths(st: _State, mask, rays, n_paths, n_channels, n_sources):
     fresh = dict(pos=o.astype(dtype), dir=d.astype(dtype), beta=w.astype(dtype),
                  beta0=jnp.maximum(w.astype(dtype), 1e-30), order=jnp.zeros_like(st.order),
                  mirror=jnp.zeros_like(st.mirror), mirror_prob=zero, pdf_phase=zero, pdf_direct=zero,
-                 pdf_mirror1=zero, pdf_mirror2=zero, total=zero, single=zero, direct=zero, channel=channel,
+                 pdf_mirror1=zero, pdf_mirror2=zero, total=zero, single=zero, direct=zero, length=zero,
+                 score_g=zero, tally=jnp.zeros_like(st.tally), channel=channel,
                  pixel=pix.astype(jnp.int32), alive=w > 0, path_id=index.astype(st.path_id.dtype),
                  event=jnp.ones_like(st.event))
 
@@ -361,7 +373,8 @@ def _start_paths(st: _State, mask, rays, n_paths, n_channels, n_sources):
 def _finish_paths(st: _State, ending):
     """Add the totals of ending paths to the per-pixel accumulators."""
     glow = st.total - st.direct
-    vals = jnp.stack([st.total, st.total**2, st.single, st.single**2, st.direct, glow * glow], axis=-1)
+    vals = jnp.concatenate([jnp.stack([st.total, st.total**2, st.single, st.single**2, st.direct, glow * glow],
+                                      axis=-1), st.tally], axis=-1)
     vals = jnp.where(ending[:, None], vals, 0.0)
     acc = st.acc.at[st.pixel, st.channel].add(vals.astype(st.acc.dtype))
     return eqx.tree_at(lambda s: s.acc, st, acc)
@@ -435,6 +448,25 @@ def _via_wall(x, omega, face, geo: _Geometry):
 
 def _phase(mu, lobe_w, lobe_g):
     return jnp.sum(lobe_w * _hg(mu[:, None], lobe_g), axis=-1)
+
+
+def _phase_score_g(mu, lobe_w, lobe_g):
+    """∂ log p(μ) / ∂g, every lobe's g moved together: for one HG lobe
+    −2g / (1 − g²) − 3 (g − μ) / (1 + g² − 2gμ)."""
+    g = lobe_g
+    d = 1.0 + g * g - 2.0 * g * mu[:, None]
+    hg = _hg(mu[:, None], g)
+    dhg = hg * (-2.0 * g / jnp.maximum(1.0 - g * g, 1e-12) - 3.0 * (g - mu[:, None]) / d)
+    return jnp.sum(lobe_w * dhg, axis=-1) / jnp.maximum(jnp.sum(lobe_w * hg, axis=-1), 1e-30)
+
+
+def _add_tally(tally, c, order, length, score_g):
+    """The derivative tallies (``_TALLIES``) of a contribution c of ``order`` scattering
+    events, water path ``length`` and phase score ``score_g``."""
+    multiple = (order >= 2).astype(c.dtype) * c
+    single = (order == 1).astype(c.dtype) * c
+    return tally + jnp.stack([multiple * order.astype(c.dtype), multiple * length, multiple * score_g,
+                              single * length, single * score_g], axis=-1)
 
 
 def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: float):
@@ -522,13 +554,13 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     w0, cos0 = sample_cone(u[:, 1], u[:, 2], axis0, omc0)
     ell0 = d0 * cos0 - jnp.sqrt(jnp.maximum(geo.radius**2 - d0 * d0 * (1.0 - cos0 * cos0), 0.0))
     p0 = _phase(jnp.sum(w0 * w, axis=-1), lobe_w, lobe_g)
-    light = p0 * cone0 * jnp.exp(-sigma_t * ell0) / ((1.0 + rho_eq) + cone0 * p0)
+    light0 = p0 * cone0 * jnp.exp(-sigma_t * ell0) / ((1.0 + rho_eq) + cone0 * p0)
     image1 = geo.center * jnp.asarray([1.0, 1.0, -1.0], x.dtype)
     axis1, omc1, cone1, _ = _cone(x, image1, geo.radius)
     w1, _ = sample_cone(u[:, 7], u[:, 8], axis1, omc1)
     hit1, ell1, refl1 = _via_wall(x, w1, 1, geo)
     p1 = _phase(jnp.sum(w1 * w, axis=-1), lobe_w, lobe_g)
-    light = light + jnp.where(hit1, p1 * refl1 * cone1 * jnp.exp(-sigma_t * ell1) / (1.0 + cone1 * p1 * refl1), 0.0)
+    light1 = jnp.where(hit1, p1 * refl1 * cone1 * jnp.exp(-sigma_t * ell1) / (1.0 + cone1 * p1 * refl1), 0.0)
     axis2, path2 = _outer_face_axis(x, geo)
     sin2 = jnp.minimum((1.25 * geo.radius / path2) ** 2, 1.0)
     omc2 = sin2 / (1.0 + jnp.sqrt(1.0 - sin2))
@@ -536,9 +568,10 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     w2, _ = sample_cone(u[:, 9], u[:, 10], axis2, omc2)
     hit2, ell2, refl2 = _via_wall(x, w2, 2, geo)
     p2 = _phase(jnp.sum(w2 * w, axis=-1), lobe_w, lobe_g)
-    light = light + jnp.where(hit2 & (cone2 > 0),
-                              p2 * refl2 * cone2 * jnp.exp(-sigma_t * ell2) / (1.0 + cone2 * p2 * refl2), 0.0)
-    nee = jnp.where(scatters, beta_s * radiance * light, 0.0)
+    light2 = jnp.where(hit2 & (cone2 > 0),
+                       p2 * refl2 * cone2 * jnp.exp(-sigma_t * ell2) / (1.0 + cone2 * p2 * refl2), 0.0)
+    nee_k = [jnp.where(scatters, beta_s * radiance * light, 0.0) for light in (light0, light1, light2)]
+    nee = nee_k[0] + nee_k[1] + nee_k[2]
     # New direction from the HG mixture: pick a lobe, then its cos θ; the pdfs of all
     # strategies for it are kept for the MIS weight of a later hit.
     cum = jnp.cumsum(lobe_w, axis=-1)
@@ -581,6 +614,16 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     kind = jnp.where(first, 1, jnp.where(passes == 1, 2, 3)).astype(st.mirror.dtype)
     kind_prob = jnp.where(first, r_b, t_b * t_b * r_a)
 
+    # --- derivative tallies of every contribution of this event (``_TALLIES``)
+    length_x = st.length + s
+    tally = _add_tally(st.tally, emission, st.order, st.length + t_surf, st.score_g)
+    tally = _add_tally(tally, nee_eq, order_s, st.length + t_eq + ell_e,
+                       st.score_g + _phase_score_g(jnp.sum(w_e * w, axis=-1), lobe_w, lobe_g))
+    for c_k, ell_k, w_k in zip(nee_k, (ell0, ell1, ell2), (w0, w1, w2)):
+        tally = _add_tally(tally, c_k, order_s, length_x + ell_k,
+                           st.score_g + _phase_score_g(jnp.sum(w_k * w, axis=-1), lobe_w, lobe_g))
+    score_new = st.score_g + _phase_score_g(mu_new, lobe_w, lobe_g)
+
     # --- update
     nee = nee + nee_eq
     total = st.total + nee + emission
@@ -601,7 +644,9 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
         pdf_phase=choose(pdf_new, st.pdf_phase, st.pdf_phase), pdf_direct=choose(pdf_c0, st.pdf_direct, st.pdf_direct),
         pdf_mirror1=choose(pdf_c1, st.pdf_mirror1, st.pdf_mirror1),
         pdf_mirror2=choose(pdf_c2, st.pdf_mirror2, st.pdf_mirror2),
-        total=total, single=single, direct=direct, alive=new_alive, event=st.event + 1)
+        total=total, single=single, direct=direct, alive=new_alive, event=st.event + 1,
+        length=choose(length_x, st.length + t_front, st.length), score_g=choose(score_new, st.score_g, st.score_g),
+        tally=tally)
     names = tuple(updates)
     return eqx.tree_at(lambda t: tuple(getattr(t, n) for n in names), st, tuple(updates[n] for n in names))
 
@@ -646,10 +691,11 @@ def _trace(scene: Scene, medium: Medium, radiance, rays, n_sources: int, n_pixel
     st = _State(pos=jnp.zeros((slots, 3), dtype), dir=jnp.zeros((slots, 3), dtype), beta=zeros, beta0=zeros + 1,
                 order=jnp.zeros(slots, jnp.int32), mirror=jnp.zeros(slots, jnp.int32), mirror_prob=zeros,
                 pdf_phase=zeros, pdf_direct=zeros, pdf_mirror1=zeros, pdf_mirror2=zeros,
-                total=zeros, single=zeros, direct=zeros, channel=jnp.zeros(slots, jnp.int32),
+                total=zeros, single=zeros, direct=zeros, length=zeros, score_g=zeros,
+                tally=jnp.zeros((slots, len(_TALLIES)), dtype), channel=jnp.zeros(slots, jnp.int32),
                 pixel=jnp.zeros(slots, jnp.int32), alive=jnp.zeros(slots, bool), path_id=jnp.zeros(slots, jnp.int64),
                 event=jnp.zeros(slots, jnp.int32), next_path=jnp.array(0, jnp.int64), seed=int(settings.seed),
-                acc=jnp.zeros((n_pixels, c, 6), jnp.float64))
+                acc=jnp.zeros((n_pixels, c, 6 + len(_TALLIES)), jnp.float64))
     geo = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if isinstance(a, jax.Array) else a, geo)
     start = time.perf_counter()
     progress = _Progress(description, n_paths, settings.progress)
@@ -670,7 +716,8 @@ def _trace(scene: Scene, medium: Medium, radiance, rays, n_sources: int, n_pixel
     single_var = np.maximum(acc[..., 3] / n - single**2, 0.0) / max(n - 1, 1)
     direct = acc[..., 4] / n
     glow_var = np.maximum(acc[..., 5] / n - (mean - direct) ** 2, 0.0) / max(n - 1, 1)
-    return mean, var, single, single_var, direct, glow_var, n_paths, time.perf_counter() - start
+    tallies = acc[..., 6:] / n
+    return mean, var, single, single_var, direct, glow_var, tallies, n_paths, time.perf_counter() - start
 
 
 class _Progress:
@@ -725,12 +772,13 @@ def render_mc(scene: Scene, medium: Medium, source_radiance=1.0, settings: MCSet
     seen = centres.reshape(ny, nx) | corners[:-1, :-1] | corners[1:, :-1] | corners[:-1, 1:] | corners[1:, 1:]
     pixels = np.flatnonzero(seen.ravel())
     rays = CameraRays(scene=scene, pixels=jnp.asarray(pixels, jnp.int32))
-    mean, var, single, single_var, direct, glow_var, n_paths, secs = _trace(
+    mean, var, single, single_var, direct, glow_var, tallies, n_paths, secs = _trace(
         scene, medium, source_radiance, rays, len(pixels), nx * ny, settings, "Monte Carlo")
     shape = (ny, nx, medium.n_channels)
     return MCResult(image=mean.reshape(shape), variance=var.reshape(shape), single=single.reshape(shape),
                     single_variance=single_var.reshape(shape), direct=direct.reshape(shape),
-                    glow_variance=glow_var.reshape(shape), paths=n_paths, seconds=secs, spp=settings.spp)
+                    glow_variance=glow_var.reshape(shape), tallies=tallies.reshape(shape + (len(_TALLIES),)),
+                    paths=n_paths, seconds=secs, spp=settings.spp)
 
 
 def multiple_scattering_share(scene: Scene, medium: Medium, source_radiance=1.0, spp: int = 16, size: int = 64,
@@ -748,22 +796,29 @@ def multiple_scattering_share(scene: Scene, medium: Medium, source_radiance=1.0,
             for ch, f in zip(scene.channels, result.multiple_scattering_fraction)}
 
 
-def fluence_mc(scene: Scene, medium: Medium, points, source_radiance=1.0, settings: MCSettings | None = None):
+def fluence_mc(scene: Scene, medium: Medium, points, source_radiance=1.0, settings: MCSettings | None = None,
+               with_tallies: bool = False):
     """Fluence φ = ∫ L dω at points in the water, by the same path tracer (for checks).
 
     Returns (fluence, variance, scattered, scattered_variance), each (N, C): the total and
-    the part of it carried by light that scattered at least once.
+    the part of it carried by light that scattered at least once; ``with_tallies``: also
+    the once-scattered part (N, C) and the derivative tallies (N, C, 5) (``_TALLIES``).
     """
     settings = settings or MCSettings()
     pts = jnp.asarray(np.atleast_2d(points), float)
     rays = ProbeRays(points=pts)
-    mean, var, _, _, direct, glow_var, *_ = _trace(scene, medium, source_radiance, rays, pts.shape[0], pts.shape[0],
-                                                   settings, "fluence")
+    mean, var, single, _, direct, glow_var, tallies, *_ = _trace(scene, medium, source_radiance, rays, pts.shape[0],
+                                                                 pts.shape[0], settings, "fluence")
+    if with_tallies:
+        return mean, var, mean - direct, glow_var, single, tallies
     return mean, var, mean - direct, glow_var
 
 
-def render_glow_orders(scene: Scene, medium: Medium, source_radiance, spp: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """The glow with all orders of scattering and its single-scattering part, (H, W, C)
-    each, from the same paths (fit.multiple's ``RenderAllOrders``)."""
+def render_glow_orders(scene: Scene, medium: Medium, source_radiance, spp: int,
+                       seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The glow with all orders of scattering, its single-scattering part, (H, W, C) each,
+    and the derivative tallies (H, W, C, 5) (``_TALLIES``), from the same paths
+    (fit.multiple's ``RenderAllOrders``)."""
     result = render_mc(scene, medium, source_radiance, MCSettings(spp=spp, seed=seed, progress=False))
-    return np.asarray(result.glow, np.float64), np.asarray(result.single, np.float64)
+    return (np.asarray(result.glow, np.float64), np.asarray(result.single, np.float64),
+            np.asarray(result.tallies, np.float64))

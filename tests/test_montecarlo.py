@@ -154,3 +154,84 @@ def test_orders_and_roulette_are_consistent(centred_96):
     se2 = np.sqrt(full.glow_variance.sum() + lazy.glow_variance.sum())
     assert abs(glow_full - lazy.glow.sum()) < 3.5 * se2  # Russian roulette does not bias
     assert np.all(full.image >= full.single - 1e-12)
+
+
+def test_derivative_tallies_match_the_infinite_medium_solution():
+    # The tallies Σ c·k and Σ c·L of the light scattered at least once are the derivatives
+    # of its fluence: ∂φ/∂σa = −Σ c L, ∂φ/∂σs = Σ c (k/σs − L) (a path's contribution goes
+    # as σs^k e^{−σt L}); against central differences of the closed form (Case & Zweifel).
+    # Measured over seeds 4-6: ∂φ/∂σa within 0.6 %, ∂φ/∂σs within 4.5 % (its Monte Carlo noise).
+    sigma_t, albedo, radius = 0.01, 0.9, 0.2
+    scene = _point_source_scene(radius)
+    sigma_a, sigma_s = sigma_t * (1 - albedo), sigma_t * albedo
+    medium = Medium.hg([sigma_a], [sigma_s], [0.0])
+    distances = np.array([50.0, 150.0])
+    points = np.stack([distances, 0 * distances, -1e5 + 0 * distances], axis=1)
+    _, _, scattered, _, single, tallies = fluence_mc(scene, medium, points, 1.0,
+                                                     MCSettings(spp=60_000, seed=4, progress=False), with_tallies=True)
+    power = 4 * np.pi * radius**2 * np.pi
+
+    def exact(s_a, s_s, r):
+        s_t = s_a + s_s
+        return power * s_t**2 * _scattered_fluence_case(s_t * r, s_s / s_t)
+
+    for k, r in enumerate(distances):
+        t = tallies[k, 0]
+        sum_k = t[0] + single[k, 0]  # Σ c·k: the once-scattered light counts k = 1
+        sum_l = t[1] + t[3]
+        h_a, h_s = 0.02 * sigma_a, 0.01 * sigma_s
+        d_a = (exact(sigma_a + h_a, sigma_s, r) - exact(sigma_a - h_a, sigma_s, r)) / (2 * h_a)
+        d_s = (exact(sigma_a, sigma_s + h_s, r) - exact(sigma_a, sigma_s - h_s, r)) / (2 * h_s)
+        assert abs(scattered[k, 0] / exact(sigma_a, sigma_s, r) - 1) < 0.03
+        assert abs(-sum_l / d_a - 1) < 0.02, (r, -sum_l, d_a)
+        assert abs((sum_k / sigma_s - sum_l) / d_s - 1) < 0.08, (r, sum_k / sigma_s - sum_l, d_s)
+
+
+def test_single_scattering_length_tally_is_the_models_derivative():
+    # Σ c·L of the once-scattered light is −∂S/∂σt (σs fixed) of the single-scattered glow:
+    # against central differences of the model's quadrature (measured: within 0.3 %).
+    scene = make_scene(**{"camera.resolution": [32, 32]})
+    sigma_a, sigma_s, g = 3e-5, 0.003, 0.85
+    geom = prepare_render(scene, dtype=jnp.float64)
+
+    def model_sum(s_a):
+        return float(np.sum(np.asarray(render_components(geom, Medium.hg([s_a], [sigma_s], [g]))[0])))
+
+    exact = (model_sum(sigma_a + 2e-4) - model_sum(sigma_a - 2e-4)) / 4e-4
+    res = render_mc(scene, Medium.hg([sigma_a], [sigma_s], [g]),
+                    settings=MCSettings(spp=512, max_order=1, seed=20, progress=False))
+    assert np.all(res.tallies[..., :3] == 0)  # no multiple scattering at max_order = 1
+    assert abs(-res.tallies[..., 0, 3].sum() / exact - 1) < 0.02
+
+
+def test_phase_score_tally_is_the_derivative_in_g():
+    # Σ c·G of the once-scattered light at a point 40 mm from a small bulb in an infinite
+    # HG medium is ∂φ₁/∂g of its once-scattered fluence, φ₁ = ∫ dV φ₀(x) σs p(cos θ) e^{−σt s}/s²
+    # (quadrature; the scattering angle from the two legs); as a z-score of 6 seeds' mean.
+    sigma_t, albedo, radius, r, g = 0.01, 0.9, 0.2, 40.0, 0.6
+    scene = _point_source_scene(radius)
+    power = 4 * np.pi * radius**2 * np.pi
+
+    def hg(mu, gg):
+        return (1 - gg * gg) / (4 * np.pi * (1 + gg * gg - 2 * gg * mu) ** 1.5)
+
+    def fluence(gg):
+        def inner(mu):
+            def f(rho):
+                s = np.sqrt(r * r + rho * rho - 2 * r * rho * mu)
+                return np.exp(-sigma_t * (rho + s)) * hg((r * mu - rho) / s, gg) / s**2
+            return quad(f, 0, r, limit=300)[0] + quad(f, r, np.inf, limit=300)[0]
+        return 2 * np.pi * albedo * sigma_t / (4 * np.pi) * power * quad(inner, -1, 1, points=[0.9, 0.99, 0.999],
+                                                                           limit=300, epsrel=1e-9)[0]
+
+    exact = (fluence(g + 0.01) - fluence(g - 0.01)) / 0.02
+    medium = Medium.hg([sigma_t * (1 - albedo)], [sigma_t * albedo], [g])
+    runs = []
+    for seed in range(6):
+        *_, single, tallies = fluence_mc(scene, medium, [[r, 0.0, -1e5]], 1.0,
+                                         MCSettings(spp=40_000, seed=30 + seed, max_order=1, progress=False),
+                                         with_tallies=True)
+        runs.append(tallies[0, 0, 4])
+    mean, se = np.mean(runs), np.std(runs, ddof=1) / np.sqrt(len(runs))
+    print("PG", mean / exact - 1, se / exact)
+    assert abs(mean - exact) < 4 * se and abs(mean / exact - 1) < 0.1, (mean, se, exact)
