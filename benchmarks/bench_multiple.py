@@ -147,9 +147,10 @@ def run(work: Path | None = None, names: list[str] | None = None, seed: int = 21
         work = Path(os.environ["DILUMEN_BENCH_WORK"])  # keep the photographs for a rerun
     if work is None:
         with tempfile.TemporaryDirectory(prefix="dilumen-multiple-") as tmp:
-            return _text([_case(Path(tmp), *c, seed=seed + i) for i, c in enumerate(cases)])
+            return _text([_case(Path(tmp), *c, seed=seed + CASES.index(c)) for c in cases])
     work.mkdir(parents=True, exist_ok=True)
-    return _text([_case(work, *c, seed=seed + i, reuse_fits=reuse) for i, c in enumerate(cases)])
+    # each case its own seed, whichever subset runs
+    return _text([_case(work, *c, seed=seed + CASES.index(c), reuse_fits=reuse) for c in cases])
 
 
 if __name__ == "__main__":

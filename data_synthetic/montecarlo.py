@@ -42,6 +42,7 @@ the rounding of differently vectorised float32 code.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -142,6 +143,7 @@ class MCSettings:
     slots : number of path slots processed together (memory ∝ slots)
     iterations_per_call : loop iterations per jitted call (the progress bar's granularity)
     roulette_floor : smallest survival probability of Russian roulette
+    tallies : also tally the derivatives of every contribution (``_TALLIES``; ~20 % slower)
     """
 
     spp: int = 64
@@ -151,6 +153,7 @@ class MCSettings:
     iterations_per_call: int = 64
     roulette_floor: float = 0.05
     progress: bool = True
+    tallies: bool = False
 
 
 class MCResult(eqx.Module):
@@ -162,7 +165,7 @@ class MCResult(eqx.Module):
     single_variance: np.ndarray
     direct: np.ndarray  # the bulb seen without scattering
     glow_variance: np.ndarray  # variance of image − direct
-    tallies: np.ndarray  # (H, W, C, 5) the derivative tallies (``_TALLIES``, ``glow_derivatives``)
+    tallies: np.ndarray | None  # (H, W, C, 5) the derivative tallies (``_TALLIES``), with MCSettings.tallies
     paths: int = eqx.field(static=True)
     seconds: float = eqx.field(static=True)
     spp: int = eqx.field(static=True, default=0)  # paths per pixel and channel
@@ -373,8 +376,9 @@ def _start_paths(st: _State, mask, rays, n_paths, n_channels, n_sources):
 def _finish_paths(st: _State, ending):
     """Add the totals of ending paths to the per-pixel accumulators."""
     glow = st.total - st.direct
-    vals = jnp.concatenate([jnp.stack([st.total, st.total**2, st.single, st.single**2, st.direct, glow * glow],
-                                      axis=-1), st.tally], axis=-1)
+    vals = jnp.stack([st.total, st.total**2, st.single, st.single**2, st.direct, glow * glow], axis=-1)
+    if st.acc.shape[-1] > vals.shape[-1]:  # the derivative tallies too
+        vals = jnp.concatenate([vals, st.tally], axis=-1)
     vals = jnp.where(ending[:, None], vals, 0.0)
     acc = st.acc.at[st.pixel, st.channel].add(vals.astype(st.acc.dtype))
     return eqx.tree_at(lambda s: s.acc, st, acc)
@@ -469,7 +473,7 @@ def _add_tally(tally, c, order, length, score_g):
                               single * length, single * score_g], axis=-1)
 
 
-def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: float):
+def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: float, tallies: bool = False):
     """One event for every live path."""
     u = uniforms(st.seed, st.path_id, st.event, 16, st.pos.dtype)
     c = st.channel
@@ -616,13 +620,15 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
 
     # --- derivative tallies of every contribution of this event (``_TALLIES``)
     length_x = st.length + s
-    tally = _add_tally(st.tally, emission, st.order, st.length + t_surf, st.score_g)
-    tally = _add_tally(tally, nee_eq, order_s, st.length + t_eq + ell_e,
-                       st.score_g + _phase_score_g(jnp.sum(w_e * w, axis=-1), lobe_w, lobe_g))
-    for c_k, ell_k, w_k in zip(nee_k, (ell0, ell1, ell2), (w0, w1, w2)):
-        tally = _add_tally(tally, c_k, order_s, length_x + ell_k,
-                           st.score_g + _phase_score_g(jnp.sum(w_k * w, axis=-1), lobe_w, lobe_g))
-    score_new = st.score_g + _phase_score_g(mu_new, lobe_w, lobe_g)
+    tally, score_new = st.tally, st.score_g
+    if tallies:
+        tally = _add_tally(tally, emission, st.order, st.length + t_surf, st.score_g)
+        tally = _add_tally(tally, nee_eq, order_s, st.length + t_eq + ell_e,
+                           st.score_g + _phase_score_g(jnp.sum(w_e * w, axis=-1), lobe_w, lobe_g))
+        for c_k, ell_k, w_k in zip(nee_k, (ell0, ell1, ell2), (w0, w1, w2)):
+            tally = _add_tally(tally, c_k, order_s, length_x + ell_k,
+                               st.score_g + _phase_score_g(jnp.sum(w_k * w, axis=-1), lobe_w, lobe_g))
+        score_new = st.score_g + _phase_score_g(mu_new, lobe_w, lobe_g)
 
     # --- update
     nee = nee + nee_eq
@@ -653,14 +659,14 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
 
 @eqx.filter_jit
 def _run_chunk(st: _State, geo: _Geometry, par: _Params, rays, n_paths, n_channels, n_sources, iterations,
-               max_order, roulette_floor):
+               max_order, roulette_floor, tallies):
     """Up to ``iterations`` events for every slot; stops early once every path has ended."""
 
     def body(carry):
         i, s = carry
         s = _start_paths(s, ~s.alive, rays, n_paths, n_channels, n_sources)
         was_alive = s.alive
-        s = _step(s, geo, par, max_order, roulette_floor)
+        s = _step(s, geo, par, max_order, roulette_floor, tallies)
         return i + 1, _finish_paths(s, was_alive & ~s.alive)
 
     def more(carry):
@@ -695,13 +701,13 @@ def _trace(scene: Scene, medium: Medium, radiance, rays, n_sources: int, n_pixel
                 tally=jnp.zeros((slots, len(_TALLIES)), dtype), channel=jnp.zeros(slots, jnp.int32),
                 pixel=jnp.zeros(slots, jnp.int32), alive=jnp.zeros(slots, bool), path_id=jnp.zeros(slots, jnp.int64),
                 event=jnp.zeros(slots, jnp.int32), next_path=jnp.array(0, jnp.int64), seed=int(settings.seed),
-                acc=jnp.zeros((n_pixels, c, 6 + len(_TALLIES)), jnp.float64))
+                acc=jnp.zeros((n_pixels, c, 6 + (len(_TALLIES) if settings.tallies else 0)), jnp.float64))
     geo = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if isinstance(a, jax.Array) else a, geo)
     start = time.perf_counter()
     progress = _Progress(description, n_paths, settings.progress)
     while True:
         st = _run_chunk(st, geo, par, rays, n_paths, c, n_sources, settings.iterations_per_call, settings.max_order,
-                        settings.roulette_floor)
+                        settings.roulette_floor, bool(settings.tallies))
         started = int(st.next_path)
         live = int(jnp.sum(st.alive))
         progress.update(started - live)
@@ -716,7 +722,7 @@ def _trace(scene: Scene, medium: Medium, radiance, rays, n_sources: int, n_pixel
     single_var = np.maximum(acc[..., 3] / n - single**2, 0.0) / max(n - 1, 1)
     direct = acc[..., 4] / n
     glow_var = np.maximum(acc[..., 5] / n - (mean - direct) ** 2, 0.0) / max(n - 1, 1)
-    tallies = acc[..., 6:] / n
+    tallies = acc[..., 6:] / n if settings.tallies else None
     return mean, var, single, single_var, direct, glow_var, tallies, n_paths, time.perf_counter() - start
 
 
@@ -777,7 +783,8 @@ def render_mc(scene: Scene, medium: Medium, source_radiance=1.0, settings: MCSet
     shape = (ny, nx, medium.n_channels)
     return MCResult(image=mean.reshape(shape), variance=var.reshape(shape), single=single.reshape(shape),
                     single_variance=single_var.reshape(shape), direct=direct.reshape(shape),
-                    glow_variance=glow_var.reshape(shape), tallies=tallies.reshape(shape + (len(_TALLIES),)),
+                    glow_variance=glow_var.reshape(shape),
+                    tallies=None if tallies is None else tallies.reshape(shape + (len(_TALLIES),)),
                     paths=n_paths, seconds=secs, spp=settings.spp)
 
 
@@ -805,6 +812,8 @@ def fluence_mc(scene: Scene, medium: Medium, points, source_radiance=1.0, settin
     the once-scattered part (N, C) and the derivative tallies (N, C, 5) (``_TALLIES``).
     """
     settings = settings or MCSettings()
+    if with_tallies:
+        settings = dataclasses.replace(settings, tallies=True)
     pts = jnp.asarray(np.atleast_2d(points), float)
     rays = ProbeRays(points=pts)
     mean, var, single, _, direct, glow_var, tallies, *_ = _trace(scene, medium, source_radiance, rays, pts.shape[0],
@@ -814,11 +823,11 @@ def fluence_mc(scene: Scene, medium: Medium, points, source_radiance=1.0, settin
     return mean, var, mean - direct, glow_var
 
 
-def render_glow_orders(scene: Scene, medium: Medium, source_radiance, spp: int,
-                       seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The glow with all orders of scattering, its single-scattering part, (H, W, C) each,
-    and the derivative tallies (H, W, C, 5) (``_TALLIES``), from the same paths
-    (fit.multiple's ``RenderAllOrders``)."""
-    result = render_mc(scene, medium, source_radiance, MCSettings(spp=spp, seed=seed, progress=False))
-    return (np.asarray(result.glow, np.float64), np.asarray(result.single, np.float64),
-            np.asarray(result.tallies, np.float64))
+def render_glow_orders(scene: Scene, medium: Medium, source_radiance, spp: int, seed: int,
+                       tallies: bool = False) -> tuple:
+    """The glow with all orders of scattering and its single-scattering part, (H, W, C)
+    each, from the same paths (fit.multiple's ``RenderAllOrders``); with ``tallies`` also
+    their derivative tallies (H, W, C, 5) (``_TALLIES``)."""
+    result = render_mc(scene, medium, source_radiance, MCSettings(spp=spp, seed=seed, progress=False, tallies=tallies))
+    out = (np.asarray(result.glow, np.float64), np.asarray(result.single, np.float64))
+    return out + (np.asarray(result.tallies, np.float64),) if tallies else out

@@ -276,7 +276,7 @@ def _loss_of(problem: FitProblem, model: np.ndarray, w: np.ndarray, q: np.ndarra
 def _residual_physical(q, args):
     """The residual in q = (σa, σs, atanh g, log L, κ), where the Laplace approximation is
     taken: linear in the coefficients, so that σa near 0 keeps a finite width."""
-    geom, m, w, r, path, log_l, prior_std = args  # r: (reference, ms_excess); prior_std: of log L and of κ
+    geom, m, w, r, path, log_l, prior_std = args  # r: (reference, ms_terms); prior_std: of log L and of κ
     prior = jnp.stack([(q[3] - log_l) / prior_std[0], q[4] / prior_std[1]])
     return jnp.concatenate([(m - predict_q(geom, q, r[0], path, r[1])) * w, prior])
 

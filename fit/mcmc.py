@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .lsq import N_PARAMS, LsqResult, laplace_draws
-from .problem import FitProblem, _glow_and_partials
+from .problem import FitProblem, _glow_and_partials, ms_factor
 
 __all__ = ["McmcSettings", "McmcResult", "run_mcmc", "glow_taylor", "log_likelihood_exact"]
 
@@ -93,8 +93,9 @@ def _surrogate_loglike(x, taylor, centre, m, w, r, path, scale):
     ds, dg = sigma_t * jnp.exp(x[4]) - centre[0], g - centre[1]
     glow = (taylor[0] + taylor[1] * ds + taylor[2] * dg
             + 0.5 * taylor[3] * ds * ds + taylor[4] * ds * dg + 0.5 * taylor[5] * dg * dg)
-    reference, excess = r  # the reference photo and the glow's multiple-scattering excess
-    model = jnp.exp(-sigma_t * path) * reference + sigma_s * jnp.exp(log_l) * glow * (1.0 + sigma_s * excess)
+    reference, ms_terms = r  # the reference photo and the glow's multiple-scattering correction
+    q = jnp.stack([sigma_a, sigma_s, jnp.arctanh(jnp.clip(g, -0.999999, 0.999999)), log_l, x[4]])
+    model = jnp.exp(-sigma_t * path) * reference + sigma_s * jnp.exp(log_l) * glow * ms_factor(q, ms_terms)
     return -0.5 * jnp.sum(((m - model) * w) ** 2) / scale
 
 

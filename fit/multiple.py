@@ -6,19 +6,31 @@ does not, which weakens the glow until noise and stray light win). The correctio
 the fast, differentiable single-scattering model and multiplies its glow by what a
 renderer with all orders of scattering finds at the current estimate θ₀:
 
-    measurement ≈ T · reference + σs L Ĝ(σt, g) · (1 + σs · e(x)),
-    e(x) = smooth(M / S)(x) / σs₀ at θ₀,
+    measurement ≈ T · reference + σs L Ĝ(σt, g) · (1 + r₀(x) · growth(θ)),
+    r₀(x) = smooth(M / S)(x) at θ₀,
 
 M the glow that orders above one add (Monte Carlo: all orders minus the single-
-scattering tally of the same paths), S the model's own single-scattered glow.
+scattering tally of the same paths), S the model's own single-scattered glow, and
+growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (``fit.problem.ms_factor``).
 
 - The ratio M/S is what is smoothed (``render_correction``, ``_smoothed``: a window that
   grows with the distance from the bulb), on an image of at most ``size`` pixels across,
-  interpolated to the photo's pixels.
-- The excess is scaled with σs to first order (double scattering, the bulk of it, grows
-  as σs² against single scattering's σs): the fit then knows that more σs brings more
-  multiple scattering. (A factor frozen at θ₀ leaves that to the iteration, which then
-  oscillates about the answer with a ratio near −MS/(1 + MS).)
+  interpolated to the photo's pixels. It is not bounded: far from the bulb the excess rides
+  on rare paths of large contribution, and a bound of 100× the single glow per pixel and
+  batch had dropped 30–65 % of it 16–40 pixels from the bulb on lowfat milk.
+- By default the excess is scaled with σs to first order (a_k = 1, a_L = a_g = 0: double
+  scattering, the bulk of it, grows as σs² against single scattering's σs): the fit then
+  knows that more σs brings more multiple scattering. (A factor frozen at θ₀ leaves that
+  to the iteration, which then oscillates about the answer with a ratio near −MS/(1 + MS).)
+- With ``MsSettings.derivatives`` the slopes come from the renderer's derivative tallies
+  (score functions of the path contributions, which go as Π σs p(μ_i; g) · e^{−σt L}):
+  a_k = ⟨k⟩_M − 1, a_L = ⟨L⟩_M − ⟨L⟩_S, a_g = ⟨G⟩_M − ⟨G⟩_S — a first-order differentiable
+  Monte Carlo estimate of the excess, re-centred at every correction. It is not the
+  default because it measured worse: from the truth's own correction (two seeds, 512 paths
+  per pixel, 64×64), σs and σt came out 1–42 % off on lowfat milk and up to 7.6 % on
+  shampoo with the tallies' slopes (image means or per pixel) against 0.1–15 % and ≤ 5 %
+  with the σs scaling; the slopes, though unbiased (tests/test_montecarlo.py), let the
+  fit trade the map's Monte Carlo noise for σs, σt and g (g moved up to 0.09 on milk).
 - κ, the glow's own extinction (fit.problem), is fixed at 0: the correction, rendered
   with the medium's σt, is what shapes the far glow now; with κ free the two shape it
   twice (σs 21–39 % off on apple juice).
@@ -34,7 +46,7 @@ estimate). A move then holds the noise the newest correction adds; once a move l
 twice that noise for every parameter, the iteration has nothing left to do but average
 noise, and it stops (``stopped_by``: "moves_within_monte_carlo_noise").
 
-The pixels are weighted by the correction's noise too: Var(model) = (S σs₀)² Var(ē)
+The pixels are weighted by the correction's noise too: Var(model) = S² Var(r̄)
 from the spread of the batches, added to each pixel's variance (``corrected_problem``).
 Without it, far pixels — where the map is noisiest, with the heavy tail of near misses of
 the bulb — pulled σs 8–12 % low on Monte Carlo photos of shampoo at the truth's own map
@@ -56,9 +68,9 @@ excess, most of the glow there, enters to first order in the parameters only, an
 fit finds a far better χ² elsewhere (fit.result warns above 50 %).
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
-are rendered as ``batches`` independent seeds; each batch's own excess e_b, to first
-order, moves the optimum by δq_b = (JᵀJ)⁻¹ Jᵀ w (model(e_b) − model(ē)) (one Gauss–Newton
-step from the converged fit), and the covariance of the estimate from ē, the mean of the
+are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
+order, moves the optimum by δq_b = (JᵀJ)⁻¹ Jᵀ w (model(r_b) − model(r̄)) (one Gauss–Newton
+step from the converged fit), and the covariance of the estimate from r̄, the mean of the
 batches, is that of the δq_b over the number of batches. It is added to the Laplace
 covariance and reported as ``mc_std``.
 
@@ -87,8 +99,11 @@ __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_cor
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance", "KAPPA_FIXED"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
-# orders, its single-scattering part), each (H, W, C) from the same paths.
-RenderAllOrders = Callable[[Scene, Medium, np.ndarray, int, int], tuple[np.ndarray, np.ndarray]]
+# orders, its single-scattering part), each (H, W, C) from the same paths, and, for
+# ``MsSettings.derivatives``, their derivative tallies (H, W, C, 5): Σ c·k, Σ c·L, Σ c·G
+# over the contributions c of two or more scattering events, Σ c·L, Σ c·G over those of one
+# (k events, water path L in mm, G = Σ ∂ log p(μ_i)/∂g; data_synthetic.montecarlo._TALLIES).
+RenderAllOrders = Callable[[Scene, Medium, np.ndarray, int, int], tuple]
 
 KAPPA_FIXED = 1e-6  # prior std of κ in the corrected fit: κ = 0 (the module docstring)
 
@@ -108,6 +123,9 @@ class MsSettings:
     pool_within : the batches of every correction rendered within this many std (σs, σt, g)
         of the latest estimate are pooled into its map (0: the latest correction alone)
     weigh_noise : weigh the pixels by the correction's Monte Carlo noise too (``corrected_problem``)
+    derivatives : let the excess depend on σs, σt and g as the renderer's derivative tallies
+        say (``fit.problem.ms_factor``); False: scaled with σs alone
+    local_slopes : the slopes per pixel (smoothed like the ratio) instead of the image's means
     """
 
     spp: int = 256
@@ -120,31 +138,48 @@ class MsSettings:
     mixing: int = 0
     pool_within: float = 4.0
     weigh_noise: bool = True
+    derivatives: bool = False
+    local_slopes: bool = False
 
 
 @dataclass
 class MsCorrection:
-    """The correction rendered at one estimate."""
+    """The correction rendered at one estimate (``fit.problem.ms_factor``)."""
 
-    sigma_s0: np.ndarray  # (C,) σs it was rendered at
-    excess: np.ndarray  # (C, P) e(x) = smooth(M / S) / σs₀, all batches
-    batch_excess: np.ndarray  # (B, C, P) the same from each batch alone
+    at: np.ndarray  # (C, 3) σs₀, σt₀, g₀ it was rendered at
+    ratio: np.ndarray  # (C, P) r₀ = smooth(M / S), all batches
+    batch_ratio: np.ndarray  # (B, C, P) the same from each batch alone
+    slopes: np.ndarray  # (C, 3, P) a_k, a_L, a_g: the derivatives of log r (``ms_factor``)
     share: np.ndarray  # (C,) the share multiple scattering adds to the glow, image sums
     seconds: float
     single_glow: np.ndarray  # (C, P) the model's single-scattered glow S at that estimate
 
     @property
-    def model_variance(self) -> np.ndarray:
-        """(C, P) variance of the corrected glow due to the Monte Carlo noise of the excess,
-        (S σs₀)² Var(ē), Var(ē) from the spread of the batches."""
-        b = len(self.batch_excess)
-        var_e = np.var(self.batch_excess, axis=0, ddof=1) / b if b > 1 else np.zeros_like(self.excess)
-        return (self.single_glow * self.sigma_s0[:, None]) ** 2 * var_e
+    def sigma_s0(self) -> np.ndarray:
+        return self.at[:, 0]
 
     @property
-    def factor(self) -> np.ndarray:
-        """(C, P) c(x) = 1 + σs₀·e(x), the glow's factor at the σs it was rendered at."""
-        return 1.0 + self.sigma_s0[:, None] * self.excess
+    def model_variance(self) -> np.ndarray:
+        """(C, P) variance of the corrected glow due to the Monte Carlo noise of the ratio,
+        S² Var(r̄), Var(r̄) from the spread of the batches."""
+        b = len(self.batch_ratio)
+        var_r = np.var(self.batch_ratio, axis=0, ddof=1) / b if b > 1 else np.zeros_like(self.ratio)
+        return self.single_glow**2 * var_r
+
+    @property
+    def terms(self) -> np.ndarray:
+        """(C, MS_TERMS, P) the rows of ``fit.problem.ms_factor``."""
+        c, p = self.ratio.shape
+        const = np.stack([np.log(self.at[:, 0]), self.at[:, 1], self.at[:, 2]], axis=-1)  # (C, 3)
+        return np.concatenate([self.ratio[:, None], self.slopes, np.broadcast_to(const[:, :, None], (c, 3, p))], axis=1)
+
+    def growth(self, q: np.ndarray) -> np.ndarray:
+        """(C, P) r(q) / r₀ = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀))."""
+        d = _physical(q) - self.at  # (C, 3): Δσs, Δσt, Δg
+        a_k, a_l, a_g = (self.slopes[:, i] for i in range(3))
+        expo = (a_k * np.log(np.maximum(q[:, 1], 1e-12) / self.at[:, 0])[:, None] - a_l * d[:, 1:2]
+                + a_g * d[:, 2:3])
+        return np.exp(np.clip(expo, -30.0, 30.0))
 
 
 @dataclass
@@ -161,6 +196,7 @@ class MsFit:
     mc_cov: np.ndarray | None = None  # (C, 5, 5) covariance of q due to the correction's Monte Carlo noise
     stopped_by: str = "max_iterations"  # moved_below_tol | moves_within_monte_carlo_noise | max_iterations
     pooled: int = 1  # corrections pooled into the last map
+    derivatives: bool = False  # whether the excess's slopes came from derivative tallies (MsSettings)
     seconds: float = 0.0
 
     @property
@@ -201,15 +237,23 @@ def _smoothed(img: np.ndarray, window: float, centre: tuple[float, float]) -> np
 
 def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrders,
                       settings: MsSettings = MsSettings(), seed: int | None = None) -> MsCorrection:
-    """c(x) and e(x) at the estimate q (C, 5), from ``settings.batches`` Monte Carlo runs.
+    """r₀(x) and the slopes of log r at the estimate q (C, 5), from ``settings.batches``
+    Monte Carlo runs.
 
-    c = 1 + smooth(M / S): M, the glow that orders above one add (Monte Carlo, all orders
+    r₀ = smooth(M / S): M, the glow that orders above one add (Monte Carlo, all orders
     minus the single-scattering part of the same paths); S the model's own single-scattered
     glow at q, noiseless. The ratio is what is smoothed (``_smoothed``) and interpolated to
     the photo's pixels: it varies slowly over the image (from a few per cent at the bulb to
     a multiple far from it), while M and S are both sharp near the bulb, where smoothing
     either of them, or a ratio of their local sums, biases c (by 2–5 % at 20–100 %
     multiple scattering: σs 2–30 % off).
+
+    The slopes (``fit.problem.ms_factor``) come from the renderer's derivative tallies of
+    all batches, each a ratio of smoothed sums: a_k = ⟨k⟩_M − 1, a_L = ⟨L⟩_M − ⟨L⟩_S,
+    a_g = ⟨G⟩_M − ⟨G⟩_S, the means over the multiply (M) and singly (S) scattered light
+    of its number of events, water path and phase score; where M is too faint to say, the
+    image's own means (per pixel with ``settings.local_slopes``). With ``settings.derivatives``
+    False: 1, 0, 0.
 
     Each run has ``settings.spp / settings.batches`` paths per pixel, the seeds ``seed``,
     ``seed`` + 1, ... (default ``settings.seed``)."""
@@ -224,10 +268,9 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     spp = max(settings.spp // settings.batches, 1)
     runs = [render(small, medium, radiance, spp, seed + b) for b in range(settings.batches)]
     q_single = np.concatenate([q[:, :4], np.zeros((len(q), 1))], axis=1)  # κ = 0: the medium's own σt
-    model, t = _model_at(dataclasses.replace(problem, ms_excess=None), q_single)
+    model, t = _model_at(dataclasses.replace(problem, ms_terms=None), q_single)
     ss = model - t * problem.reference  # (C, P) the model's single-scattered glow
     ss_small = _to_grid(ss, problem.shape, runs[0][0].shape[:2])  # the same on the correction's pixels
-    sigma_s0 = np.asarray(q[:, 1], float)
     top = np.max(ss_small, axis=(0, 1), keepdims=True)
     ok = ss_small > 1e-6 * top
     cov = np.asarray(problem.geom.bulb_coverage, float).reshape(problem.shape)
@@ -236,36 +279,77 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
 
     weight = _smoothed(ok.astype(float), settings.window, centre)
 
-    def excess_of(multiple):
-        # Where the single glow is a vanishing part of the image (the tank's far corners,
-        # its outline), a few paths' multiple scattering over it is noise: bounded to 100×.
-        ratio = np.where(ok, np.clip(multiple / np.where(ok, ss_small, 1.0), -0.5, 100.0), 0.0)
+    def smooth(img):
         # normalised by the smoothed mask: no pull toward 0 at the tank's outline
-        smooth = _smoothed(ratio, settings.window, centre) / np.maximum(weight, 1e-3)
-        return _to_image(np.where(ok, smooth, 0.0), problem.shape) / sigma_s0[:, None]
+        return np.where(ok, _smoothed(np.where(ok, img, 0.0), settings.window, centre) / np.maximum(weight, 1e-3), 0.0)
 
-    batch_excess = np.stack([excess_of(g - s) for g, s in runs])
-    excess = np.mean(batch_excess, axis=0)
+    def ratio_of(multiple):
+        # Unbounded: the excess far from the bulb is carried by rare paths with a large
+        # contribution (near misses of the bulb), so one batch's pixel may hold 1000× its
+        # single glow; a bound of 100× there dropped 30-65 % of the excess 16-40 pixels from
+        # the bulb on lowfat milk (64 paths per pixel and batch) and pulled σt 50-80 % low.
+        # The mean over batches and the smoothing, both linear, keep the ratio unbiased.
+        return _to_image(smooth(np.where(ok, multiple / np.where(ok, ss_small, 1.0), 0.0)), problem.shape)
+
+    batch_ratio = np.stack([ratio_of(r[0] - r[1]) for r in runs])
+    n_ch = len(q)
+    slopes = np.zeros((n_ch, 3, ss.shape[1]))
+    slopes[:, 0] = 1.0
+    if settings.derivatives and len(runs[0]) < 3:
+        raise ValueError("MsSettings.derivatives needs a renderer that returns the derivative tallies "
+                         "(data_synthetic.montecarlo.render_glow_orders with tallies=True)")
+    if settings.derivatives:
+        multiple = smooth(np.mean([r[0] - r[1] for r in runs], axis=0))
+        single = smooth(np.mean([r[1] for r in runs], axis=0))
+        tallies = np.mean([r[2] for r in runs], axis=0)  # (h, w, C, 5)
+        sm = [smooth(tallies[..., i]) for i in range(tallies.shape[-1])]
+        # image means, for where M is too faint to give its own
+        m_sum, s_sum = np.sum(multiple, axis=(0, 1)), np.sum(single, axis=(0, 1))
+        mean = [np.sum(a, axis=(0, 1)) / np.maximum(b, 1e-300) for a, b in
+                ((sm[0], m_sum), (sm[1], m_sum), (sm[2], m_sum), (sm[3], s_sum), (sm[4], s_sum))]
+        faint = multiple <= 1e-3 * np.max(multiple, axis=(0, 1), keepdims=True)
+        dim = single <= 1e-6 * np.max(single, axis=(0, 1), keepdims=True)
+
+        def local(i, den, low):
+            return np.where(low, mean[i], sm[i] / np.where(low, 1.0, den))
+
+        a_k = local(0, multiple, faint) - 1.0
+        a_l = local(1, multiple, faint) - local(3, single, dim | faint)
+        a_g = local(2, multiple, faint) - local(4, single, dim | faint)
+        if settings.local_slopes:
+            slopes = np.stack([_to_image(a, problem.shape) for a in (a_k, a_l, a_g)], axis=1)
+        else:  # the image's own: Σ c·k / Σ c etc. over all pixels
+            const = np.stack([mean[0] - 1.0, mean[1] - mean[3], mean[2] - mean[4]], axis=-1)  # (C, 3)
+            slopes = np.broadcast_to(const[:, :, None], (n_ch, 3, ss.shape[1])).copy()
     glow = np.sum([r[0] for r in runs], axis=0).sum(axis=(0, 1))
-    single = np.sum([r[1] for r in runs], axis=0).sum(axis=(0, 1))
-    share = np.where(single > 0, glow / np.where(single > 0, single, 1.0) - 1.0, np.nan)
-    return MsCorrection(sigma_s0=sigma_s0, excess=excess, batch_excess=batch_excess, share=share,
-                        seconds=time.perf_counter() - start, single_glow=ss)
+    single_sum = np.sum([r[1] for r in runs], axis=0).sum(axis=(0, 1))
+    share = np.where(single_sum > 0, glow / np.where(single_sum > 0, single_sum, 1.0) - 1.0, np.nan)
+    return MsCorrection(at=_physical(q), ratio=np.mean(batch_ratio, axis=0), batch_ratio=batch_ratio, slopes=slopes,
+                        share=share, seconds=time.perf_counter() - start, single_glow=ss)
 
 
 def pool_corrections(corrections: list) -> MsCorrection:
     """One correction from several rendered with different seeds at nearby estimates, each
-    batch of the same paths per pixel: the excess the mean of all their batches (e is
-    already scaled by σs₀, so estimates a few std apart agree on it to first order), the
-    Monte Carlo noise that of all of them."""
+    batch of the same paths per pixel: every batch's ratio carried to the latest estimate
+    by its own correction's slopes (``MsCorrection.growth``), the ratio the mean of all
+    batches, the slopes their mean weighted by batches, the Monte Carlo noise that of all
+    of them."""
     if len(corrections) == 1:
         return corrections[0]
-    batch_excess = np.concatenate([c.batch_excess for c in corrections])
-    n = np.array([len(c.batch_excess) for c in corrections], float)
     latest = corrections[-1]
-    return MsCorrection(sigma_s0=latest.sigma_s0, excess=np.mean(batch_excess, axis=0), batch_excess=batch_excess,
+    q_latest = _q_of(latest.at)
+    batch_ratio = np.concatenate([c.batch_ratio * c.growth(q_latest)[None] for c in corrections])
+    n = np.array([len(c.batch_ratio) for c in corrections], float)
+    slopes = np.sum([k * c.slopes for k, c in zip(n, corrections)], axis=0) / n.sum()
+    return MsCorrection(at=latest.at, ratio=np.mean(batch_ratio, axis=0), batch_ratio=batch_ratio, slopes=slopes,
                         share=np.sum([k * c.share for k, c in zip(n, corrections)], axis=0) / n.sum(),
                         seconds=sum(c.seconds for c in corrections), single_glow=latest.single_glow)
+
+
+def _q_of(at: np.ndarray) -> np.ndarray:
+    """q (C, 5) with the σs, σt, g of ``at`` (C, 3) (log L, κ = 0: ``growth`` uses neither)."""
+    sigma_s, sigma_t, g = at[:, 0], at[:, 1], at[:, 2]
+    return np.stack([sigma_t - sigma_s, sigma_s, np.arctanh(g), 0 * g, 0 * g], axis=-1)
 
 
 def _to_grid(image: np.ndarray, shape: tuple[int, int], small: tuple[int, int]) -> np.ndarray:
@@ -293,7 +377,7 @@ def corrected_problem(problem: FitProblem, correction: MsCorrection, weigh_noise
     ``weigh_noise``, the pixels weighted by the correction's Monte Carlo noise too
     (``MsCorrection.model_variance``)."""
     var_model = correction.model_variance if weigh_noise else None
-    return dataclasses.replace(problem, ms_excess=correction.excess, kappa_std=KAPPA_FIXED, var_model=var_model)
+    return dataclasses.replace(problem, ms_terms=correction.terms, kappa_std=KAPPA_FIXED, var_model=var_model)
 
 
 def _physical(q: np.ndarray) -> np.ndarray:
@@ -323,14 +407,15 @@ def mc_covariance(problem: FitProblem, lsq: LsqResult, correction: MsCorrection)
                                 jnp.asarray(problem.prior_std))
     jac = np.asarray(jac)  # (C, P + priors, 5), of the residual (m − model)·w
     hess_inv = lsq.cov_unscaled  # (JᵀJ)⁻¹ at the same point and weights (fit_least_squares)
-    # The model is T·reference + glow·(1 + σs e): another excess e_b changes it by
-    # glow·σs (e_b − ē) / (1 + σs ē) — no render per batch.
+    # The model is T·reference + glow·(1 + r̄·E(q)), E the ratio's growth from where it was
+    # rendered: another ratio r_b changes it by glow·E (r_b − r̄) / (1 + r̄ E) — no render per batch.
     glow = lsq.model - np.exp(-(q[:, 0] + q[:, 1])[:, None] * problem.path[None]) * problem.reference
-    per_excess = glow * q[:, 1:2] / (1.0 + q[:, 1:2] * correction.excess)
+    growth = correction.growth(q)
+    per_ratio = glow * growth / (1.0 + correction.ratio * growth)
     shifts = []
-    for e_b in correction.batch_excess:
+    for r_b in correction.batch_ratio:
         # The residual changes by −w·Δmodel; one Gauss–Newton step: δq = −H⁻¹ Jᵀ δr.
-        dr = -np.asarray(lsq.weights) * per_excess * (e_b - correction.excess)
+        dr = -np.asarray(lsq.weights) * per_ratio * (r_b - correction.ratio)
         shifts.append(-np.einsum("cij,cpj,cp->ci", hess_inv, jac[:, :-N_PRIORS], dr))
     shifts = np.stack(shifts)  # (B, C, 5)
     b = len(shifts)
@@ -441,8 +526,8 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # Cov(ē_old) − Cov(ē_new) = Cov(ē_new)(k_new / k_old − 1) with k batches each;
         # otherwise about twice Cov(ē_new). Only a move below one std counts so.
         if len(pool) >= 2 and pool_prev and moved[-1] <= 1.0:
-            k_new = sum(len(rendered[i][1].batch_excess) for i in pool)
-            k_old = sum(len(rendered[i][1].batch_excess) for i in pool_prev)
+            k_new = sum(len(rendered[i][1].batch_ratio) for i in pool)
+            k_old = sum(len(rendered[i][1].batch_ratio) for i in pool_prev)
             nested = set(pool_prev) <= set(pool)
             noise = physical_std(cov_mc * ((k_new / k_old - 1.0) if nested else 2.0), lsq.q)
             step = np.abs(_physical(lsq.q) - _physical(history[-2]))
@@ -460,7 +545,8 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     lsq = dataclasses.replace(lsq, cov=lsq.cov + cov_mc, cov_unscaled=lsq.cov_unscaled + cov_mc)
     return MsFit(lsq=lsq, problem=fixed, single=single, correction=correction, iterations=len(moved),
                  history=history, moved=moved, mc_cov=cov_mc, stopped_by=stopped_by,
-                 pooled=len(pool), seconds=time.perf_counter() - start)
+                 pooled=len(pool), seconds=time.perf_counter() - start,
+                 derivatives=settings.derivatives)
 
 
 def correction_summary(fit: MsFit, channels) -> dict:
@@ -468,10 +554,14 @@ def correction_summary(fit: MsFit, channels) -> dict:
     it converged, the Monte Carlo part of the standard deviations, the share multiple
     scattering adds at the estimate, and the single-scattering estimate beside it."""
     out = {}
+    corr = fit.correction
+    w = corr.single_glow * corr.ratio  # the excess, M
+    slopes = np.sum(corr.slopes * w[:, None], axis=-1) / np.maximum(np.sum(w, axis=-1), 1e-300)[:, None]
     std_mc = physical_std(fit.mc_cov, fit.lsq.q)  # σs, σt (with σa and σs's covariance), g
     q0 = fit.single.q
     for c, ch in enumerate(channels):
-        out[ch] = {"method": "monte carlo ratio, iterated", "iterations": fit.iterations,
+        out[ch] = {"method": "monte carlo ratio with derivative tallies, iterated" if fit.derivatives
+                   else "monte carlo ratio, iterated", "iterations": fit.iterations,
                    "converged": bool(fit.converged), "stopped_by": fit.stopped_by,
                    "corrections_pooled": int(fit.pooled), "moved_std": [float(m) for m in fit.moved],
                    "multiple_scattering_fraction": float(fit.correction.share[c]),
@@ -480,4 +570,7 @@ def correction_summary(fit: MsFit, channels) -> dict:
                    "single_scattering": {"sigma_s": float(q0[c, 1]), "sigma_t": float(q0[c, 0] + q0[c, 1]),
                                          "g": float(np.tanh(q0[c, 2]))},
                    "seconds": float(fit.seconds)}
+        if fit.derivatives:  # excess-weighted means of the slopes of log(M/S) (fit.problem.ms_factor)
+            out[ch]["slopes"] = dict(zip(("events_minus_one", "extra_path_mm", "phase_score"),
+                                         (float(v) for v in slopes[c])))
     return out

@@ -43,9 +43,12 @@ from model.bundle import Bundle
 from model.render import RenderGeometry, channel_glow, pixel_corners_valid
 
 __all__ = ["FitProblem", "build_problem", "to_physical", "to_theta", "glow_shape", "predict_q", "predict_channel",
-           "BULB_FLUX_ACCURACY", "inside_tank"]
+           "ms_factor", "MS_TERMS", "BULB_FLUX_ACCURACY", "inside_tank"]
 
 BULB_FLUX_ACCURACY = 0.005  # relative; the model's sub-pixel bulb flux (tests/test_render.py)
+# Rows of a multiple-scattering correction (``ms_factor``): r₀, a_k, a_L, a_g per pixel and
+# log σs₀, σt₀, g₀ of the estimate it was rendered at.
+MS_TERMS = 7
 
 
 @dataclass(frozen=True)
@@ -68,9 +71,9 @@ class FitProblem:
     log_source_std: np.ndarray  # (C,)
     model_error: float
     kappa_std: float = 1.0  # prior std of κ, the glow's log extinction ratio (predict_q); ~0 fixes κ = 0
-    # (C, P) the glow's multiple-scattering excess per unit σs, e(x) (predict_q, fit.multiple);
+    # (C, MS_TERMS, P) the glow's multiple-scattering correction (``ms_factor``, fit.multiple);
     # None: single scattering
-    ms_excess: np.ndarray | None = None
+    ms_terms: np.ndarray | None = None
     # (C, P) variance of the model itself (the correction's Monte Carlo noise), added to the
     # pixels' variance in the weights; None: none
     var_model: np.ndarray | None = None
@@ -86,10 +89,11 @@ class FitProblem:
 
     @property
     def reference_terms(self) -> tuple[np.ndarray, np.ndarray]:
-        """(reference, ms_excess), each (C, P): the per-pixel inputs of ``predict_q``
-        besides the geometry (zeros for the excess of a single-scattering model)."""
-        excess = np.zeros_like(self.reference) if self.ms_excess is None else np.asarray(self.ms_excess, float)
-        return self.reference, excess
+        """(reference (C, P), ms_terms (C, MS_TERMS, P or 1)): the per-pixel inputs of
+        ``predict_q`` besides the geometry (zeros, no correction, for single scattering)."""
+        if self.ms_terms is None:
+            return self.reference, np.zeros((self.n_channels, MS_TERMS, 1))
+        return self.reference, np.asarray(self.ms_terms, float)
 
 
 def to_physical(theta):
@@ -259,7 +263,25 @@ def glow_shape(geom: RenderGeometry, sigma_t, g):
     return _glow_shape(geom, sigma_t, g)
 
 
-def predict_q(geom: RenderGeometry, q, reference, path, ms_excess=0.0):
+def ms_factor(q, ms_terms):
+    """The factor (P,) by which multiple scattering multiplies the single-scattered glow at
+    q = (σa, σs, atanh g, log L, κ), from a correction rendered at (σs₀, σt₀, g₀):
+
+        1 + r₀(x) · exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)),
+
+    r₀ = M/S there; a_k, a_L, a_g the derivatives of log(M/S): the mean number of scattering
+    events of the multiply scattered light less one, its mean water path less the single-
+    scattered light's (mm), the same for the phase function's score ∂ log p/∂g (a Monte
+    Carlo path's contribution goes as Π σs p(μ_i; g) · e^{−σt L}). a_k = 1, a_L = a_g = 0 is
+    the excess scaled with σs alone. ``ms_terms`` (MS_TERMS, P): r₀, a_k, a_L, a_g,
+    log σs₀, σt₀, g₀ (the last three constant)."""
+    r0, a_k, a_l, a_g, log_s0, t0, g0 = (ms_terms[i] for i in range(MS_TERMS))
+    sigma_t = jnp.maximum(q[0] + q[1], 1e-12)
+    expo = a_k * (jnp.log(jnp.maximum(q[1], 1e-12)) - log_s0) - a_l * (sigma_t - t0) + a_g * (jnp.tanh(q[2]) - g0)
+    return 1.0 + r0 * jnp.exp(jnp.clip(expo, -30.0, 30.0))
+
+
+def predict_q(geom: RenderGeometry, q, reference, path, ms_terms=None):
     """The model of one channel's measurement (P,) at q = (σa, σs, atanh g, log L, κ).
 
     The bulb's light is attenuated by σt = σa + σs; the glow's shape is rendered with the
@@ -269,11 +291,12 @@ def predict_q(geom: RenderGeometry, q, reference, path, ms_excess=0.0):
     no part in measuring σt, which then comes from the bulb's attenuation alone. The model
     depends on σt, σs, g, L and κ only, so it is defined for σa < 0 too.
 
-    ``ms_excess`` (P,): e(x), the glow multiplied by 1 + σs·e(x), the correction for
-    multiple scattering that fit.multiple renders (0: single scattering)."""
+    ``ms_terms`` (MS_TERMS, P): the correction for multiple scattering that fit.multiple
+    renders, the glow multiplied by ``ms_factor`` (None: single scattering)."""
     sigma_t = jnp.maximum(q[0] + q[1], 1e-12)
     glow = glow_shape(geom, sigma_t * jnp.exp(q[4]), jnp.tanh(q[2])).astype(jnp.float64)
-    return jnp.exp(-sigma_t * path) * reference + q[1] * jnp.exp(q[3]) * glow * (1.0 + q[1] * ms_excess)
+    factor = 1.0 if ms_terms is None else ms_factor(q, ms_terms)
+    return jnp.exp(-sigma_t * path) * reference + q[1] * jnp.exp(q[3]) * glow * factor
 
 
 def predict_channel(geom: RenderGeometry, theta, reference, path):

@@ -199,8 +199,10 @@ def test_single_scattering_length_tally_is_the_models_derivative():
 
     exact = (model_sum(sigma_a + 2e-4) - model_sum(sigma_a - 2e-4)) / 4e-4
     res = render_mc(scene, Medium.hg([sigma_a], [sigma_s], [g]),
-                    settings=MCSettings(spp=512, max_order=1, seed=20, progress=False))
+                    settings=MCSettings(spp=512, max_order=1, seed=20, progress=False, tallies=True))
     assert np.all(res.tallies[..., :3] == 0)  # no multiple scattering at max_order = 1
+    assert render_mc(scene, Medium.hg([sigma_a], [sigma_s], [g]),
+                     settings=MCSettings(spp=4, max_order=1, seed=20, progress=False)).tallies is None  # off by default
     assert abs(-res.tallies[..., 0, 3].sum() / exact - 1) < 0.02
 
 

@@ -17,6 +17,7 @@ import pytest
 
 from fit import build_problem, fit_least_squares
 from fit.multiple import (MsCorrection, MsSettings, _smoothed, anderson_step, corrected_problem, fit_with_ms_correction,
+                          render_correction,
                           mc_covariance, pool_corrections)
 from model import Medium, prepare_render, render_components
 from model.bundle import Bundle
@@ -137,11 +138,11 @@ def test_corrected_fit_recovers_the_truth_the_single_scattering_fit_misses(ms_ph
         assert fitted.moved[-1] < 0.1
     else:  # the last move is the newest correction's Monte Carlo noise, averaged into a pool
         assert fitted.stopped_by == "moves_within_monte_carlo_noise" and fitted.moved[-1] < 0.5
-        assert fitted.pooled >= 2 and len(fitted.correction.batch_excess) >= 8
+        assert fitted.pooled >= 2 and len(fitted.correction.batch_ratio) >= 8
     # The stand-in's 5 % noise per pixel reaches the estimates and is counted.
     assert np.all(fitted.mc_std[:, 1] > 0)
     # ... and only that: batches that agree carry no Monte Carlo variance.
-    agree = dataclasses.replace(fitted.correction, batch_excess=np.stack([fitted.correction.excess] * 4))
+    agree = dataclasses.replace(fitted.correction, batch_ratio=np.stack([fitted.correction.ratio] * 4))
     assert np.all(np.abs(mc_covariance(fitted.problem, fitted.lsq, agree)) < 1e-20)
     share = fitted.correction.share
     assert np.allclose(share, MS_AMPLITUDE * sigma_s, rtol=0.05)
@@ -231,28 +232,107 @@ def test_pooled_corrections_and_the_noise_they_weigh_with():
     c, p = 2, 50
     single = rng.uniform(1.0, 2.0, (c, p))
 
-    def correction(batches, noise):
-        e = 10.0 + noise * rng.standard_normal((batches, c, p))
-        return MsCorrection(sigma_s0=np.array([0.01, 0.02]), excess=e.mean(axis=0), batch_excess=e,
+    at = np.array([[0.01, 0.011, 0.9], [0.02, 0.022, 0.85]])
+
+    def correction(batches, noise, at=at, slopes=(1.0, 0.0, 0.0)):
+        r = 0.3 + noise * rng.standard_normal((batches, c, p))
+        return MsCorrection(at=at, ratio=r.mean(axis=0), batch_ratio=r,
+                            slopes=np.broadcast_to(np.asarray(slopes)[None, :, None], (c, 3, p)).copy(),
                             share=np.array([0.1, 0.2]), seconds=1.0, single_glow=single)
 
-    a, b = correction(2, 1.0), correction(8, 1.0)
+    a, b = correction(2, 0.03), correction(8, 0.03)
     pooled = pool_corrections([a, b])
-    assert pooled.batch_excess.shape == (10, c, p)
+    assert pooled.batch_ratio.shape == (10, c, p)
     # the mean of all batches: each batch the same paths per pixel
-    np.testing.assert_allclose(pooled.excess, (2 * a.excess + 8 * b.excess) / 10)
+    np.testing.assert_allclose(pooled.ratio, (2 * a.ratio + 8 * b.ratio) / 10)
     np.testing.assert_allclose(pooled.share, [0.1, 0.2])
-    # Var(model) = (S σs₀)² Var(ē), Var(ē) = per-batch variance / batches: 1/10 here
-    var = pooled.model_variance / (single * pooled.sigma_s0[:, None]) ** 2
+    # Var(model) = S² Var(r̄), Var(r̄) = per-batch variance / batches: 0.03²/10 here
+    var = pooled.model_variance / single**2 / 0.03**2
     assert 0.07 < var.mean() < 0.13
+    # A correction rendered elsewhere is carried to the latest estimate by its slopes:
+    # r ∝ σs^a_k e^{−a_L σt} e^{a_g g}, here σs 10 % lower, σt 10 % lower, g 0.01 lower.
+    slopes = (2.5, 40.0, -3.0)
+    old = correction(4, 0.0, at=at * [0.9, 0.9, 1.0] - [0, 0, 0.01], slopes=slopes)
+    new = correction(4, 0.0, slopes=slopes)
+    moved = pool_corrections([old, new])
+    grow = (1 / 0.9) ** 2.5 * np.exp(-40.0 * 0.1 * at[:, 1] - 3.0 * 0.01)
+    np.testing.assert_allclose(moved.batch_ratio[:4], old.batch_ratio * grow[None, :, None], rtol=1e-12)
+    np.testing.assert_allclose(moved.ratio, np.broadcast_to(0.3 * (1 + grow[:, None]) / 2, (c, p)), rtol=1e-12)
     agree = correction(8, 0.0)
     assert np.all(agree.model_variance == 0)
     problem, _ = _ms_photos(resolution=16)
     nc, npx = problem.reference.shape
-    e = 5.0 + rng.standard_normal((4, nc, npx))
-    corr = MsCorrection(sigma_s0=np.full(nc, 0.01), excess=e.mean(axis=0), batch_excess=e, share=np.zeros(nc),
-                        seconds=0.0, single_glow=np.ones((nc, npx)))
+    r = 0.05 + 0.01 * rng.standard_normal((4, nc, npx))
+    corr = MsCorrection(at=np.tile([0.01, 0.011, 0.9], (nc, 1)), ratio=r.mean(axis=0), batch_ratio=r,
+                        slopes=np.zeros((nc, 3, npx)), share=np.zeros(nc), seconds=0.0, single_glow=np.ones((nc, npx)))
     fixed = corrected_problem(problem, corr)
     np.testing.assert_allclose(fixed.var_model, corr.model_variance)
     assert np.all(fixed.var_model > 0) and fixed.kappa_std < 1e-3
     assert corrected_problem(problem, corr, weigh_noise=False).var_model is None
+
+
+def _flat_problem():
+    problem, medium = _ms_photos(resolution=24)
+    q = np.stack([np.asarray(medium.sigma_a), np.asarray(medium.sigma_s), np.arctanh(np.asarray(medium.g)),
+                  problem.log_source, np.zeros(problem.n_channels)], axis=-1)
+    return problem, q
+
+
+def test_rare_bright_paths_keep_the_ratio_unbiased():
+    # Far from the bulb the excess rides on rare paths of large contribution: here each pixel
+    # of each batch holds 200× its single glow with probability 2 %, else nothing (mean 4×).
+    # The ratio must keep that mean (a bound of 100× per pixel, as before, halves it).
+    problem, q = _flat_problem()
+
+    def spiky(scene, medium, radiance, spp, seed):
+        glow, _ = render_components(prepare_render(scene), medium, radiance)
+        single = np.asarray(glow, np.float64)
+        spikes = np.random.default_rng(seed).random(single.shape) < 0.02
+        return single * (1 + 200.0 * spikes), single
+
+    corr = render_correction(problem, q, spiky, MsSettings(batches=8, size=24, spp=64))
+    inside = corr.single_glow > 1e-3 * corr.single_glow.max(axis=1, keepdims=True)
+    mean = np.array([corr.ratio[c][inside[c]].mean() for c in range(len(corr.ratio))])
+    # ~350 pixels × 8 batches of a 2 % event: ±13 % (1 std)
+    assert np.all(np.abs(mean / 4.0 - 1) < 0.4), mean
+
+
+def test_slopes_from_derivative_tallies_and_the_factor_they_give():
+    # A stand-in whose tallies say: the multiply scattered light has k = 3.5 events on
+    # average, a path 20 mm longer and a phase score 2 higher than the single-scattered
+    # light's (⟨L⟩_S = 150 mm, ⟨G⟩_S = −0.5): the slopes a_k, a_L, a_g are 2.5, 20, 2.
+    problem, q = _flat_problem()
+
+    def with_tallies(scene, medium, radiance, spp, seed):
+        glow, _ = render_components(prepare_render(scene), medium, radiance)
+        single = np.asarray(glow, np.float64)
+        multiple = 0.3 * single
+        tallies = np.stack([3.5 * multiple, 170.0 * multiple, 1.5 * multiple, 150.0 * single, -0.5 * single], axis=-1)
+        return single + multiple, single, tallies
+
+    for local in (False, True):
+        corr = render_correction(problem, q, with_tallies,
+                                 MsSettings(batches=2, size=24, spp=16, derivatives=True, local_slopes=local))
+        inside = corr.single_glow > 1e-3 * corr.single_glow.max(axis=1, keepdims=True)
+        for i, want in enumerate((2.5, 20.0, 2.0)):
+            np.testing.assert_allclose(corr.slopes[:, i][inside], want, rtol=1e-6)
+    with pytest.raises(ValueError, match="tallies"):  # a renderer without them cannot give the slopes
+        render_correction(problem, q, _stand_in(0.0), MsSettings(batches=1, size=24, spp=8, derivatives=True))
+    plain = render_correction(problem, q, with_tallies, MsSettings(batches=2, size=24, spp=16))
+    assert np.all(plain.slopes[:, 0] == 1) and np.all(plain.slopes[:, 1:] == 0)  # derivatives off
+    # ms_factor (the model's, in JAX) is 1 + r₀·growth, growth = (σs/σs₀)^a_k e^{−a_L Δσt + a_g Δg}
+    import jax.numpy as jnp
+
+    from fit.problem import ms_factor
+
+    moved = q.copy()
+    moved[:, 1] *= 1.1
+    moved[:, 2] = np.arctanh(np.tanh(q[:, 2]) - 0.01)
+    growth = 1.1**2.5 * np.exp(-20.0 * 0.1 * q[:, 1] - 2.0 * 0.01)
+    np.testing.assert_allclose(corr.growth(moved)[inside[0][None].repeat(3, 0)].reshape(3, -1),
+                               np.broadcast_to(growth[:, None], (3, inside[0].sum())), rtol=1e-9)
+    factor = np.stack([np.asarray(ms_factor(jnp.asarray(moved[c]), jnp.asarray(corr.terms[c]))) for c in range(3)])
+    np.testing.assert_allclose(factor, 1 + corr.ratio * corr.growth(moved), rtol=1e-9)
+    # at the estimate it was rendered at, the factor is 1 + r₀ whatever the slopes
+    at = np.stack([np.asarray(ms_factor(jnp.asarray(q[c]), jnp.asarray(corr.terms[c]))) for c in range(3)])
+    np.testing.assert_allclose(at, 1 + corr.ratio, rtol=1e-12)
