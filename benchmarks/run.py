@@ -29,7 +29,6 @@ def _sections(text: str) -> dict[str, str]:
 
 def main(names: list[str]) -> int:
     names = names or ORDER
-    old = _sections(RESULTS.read_text()) if RESULTS.exists() else {}
     new = {}
     for name in names:
         module = importlib.import_module(f"bench_{name}")
@@ -38,6 +37,8 @@ def main(names: list[str]) -> int:
         body = module.run()
         stamp = f"_{time.strftime('%Y-%m-%d')}, {time.time() - start:.0f} s, {platform.processor() or platform.machine()}_"
         new[name] = f"<!-- bench:{name} -->\n{body.strip()}\n\n{stamp}\n<!-- /bench:{name} -->"
+    # read only now: another partial run may have written its sections meanwhile
+    old = _sections(RESULTS.read_text()) if RESULTS.exists() else {}
     merged = {**old, **new}
     order = ORDER + sorted(k for k in merged if k not in ORDER)
     head = ("# Benchmark results\n\nWritten by `make bench` (`benchmarks/run.py`); each section says what was "

@@ -60,12 +60,15 @@ stand-in: σs 1.2–1.5 % off with it, 0.4 % without; it downweighs the bright p
 bulb, where the ratio is not smoothed), hence ``MsSettings.weigh_noise``.
 
 Measured (benchmarks/RESULTS.md, "Beyond single scattering"; Monte Carlo photos, 64×64,
-8192 paths per pixel; 512 per correction): at 21–26 % multiple scattering σs from 14–20 %
-low to within 0.1–5.9 %, g from 0.015–0.022 low to within 0.001, σt within 0.2–10.9 %
-(std 3–7 %, mostly the correction's noise), stopped in 4–5 corrections, 1.5–4 minutes. At
-100–300 % (milk) it fails — σt 64–83 % low — even from the truth's own correction: the
-excess, most of the glow there, enters to first order in the parameters only, and the
-fit finds a far better χ² elsewhere (fit.result warns above 50 %).
+8192 paths per pixel; 512 per correction): at 22–26 % multiple scattering σs from 14–20 %
+low to within 1.3–4.3 %, g from 0.015–0.022 low to within 0.002, σt within 0.3–7.3 %
+(std 4–8 %, mostly the correction's noise), in 4–5 corrections, 1.3–3.5 minutes; at 1–2 %
+σs and σt within 2.5 %. At 99–185 % (lowfat milk) σs comes out 13–39 % and σt 17–62 % low
+(single scattering: σs 42–51 % low), at 197–304 % (regular milk) σt 73–79 % low, an
+iteration that settles far from the truth; fit.result warns above 50 %. The limit there is
+the correction's Monte Carlo noise: from the truth's own correction the fit lands within
+0.1–15 % (lowfat milk, 512 paths per pixel, two seeds) and 0–6 % (2048 paths), 13–19 %
+off for regular milk (512).
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first

@@ -128,10 +128,10 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                                 f"iterate's")
             if ms is not None and ms > MS_CORRECTABLE:
                 warnings.append(f"{ch}: multiple scattering adds {100 * ms:.0f}% to the single-scattered glow: "
-                                f"the correction, shown at 20-25%, fails beyond ~{100 * MS_CORRECTABLE:.0f}% (its "
-                                f"excess depends on the parameters to first order only: on Monte Carlo photos of "
-                                f"milk at 100-300% sigma_t came out 46-79% low, even from the truth's own "
-                                f"correction); dilute (dilumen plan)")
+                                f"the correction, shown at 20-25%, fails beyond ~{100 * MS_CORRECTABLE:.0f}% (on "
+                                f"Monte Carlo photos of milk at 100-300% sigma_t came out 17-79% low, the "
+                                f"correction's own Monte Carlo noise too large for so much of the glow); dilute "
+                                f"(dilumen plan)")
             # The correction's own noise: when it is most of the error, more paths pay.
             for name in ("sigma_s", "sigma_t"):
                 total, mc = est[name]["std"], corr["monte_carlo_std"][name]
