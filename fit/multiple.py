@@ -65,10 +65,12 @@ low to within 1.3–4.3 %, g from 0.015–0.022 low to within 0.002, σt within 
 (std 4–8 %, mostly the correction's noise), in 4–5 corrections, 1.3–3.5 minutes; at 1–2 %
 σs and σt within 2.5 %. At 99–185 % (lowfat milk) σs comes out 13–39 % and σt 17–62 % low
 (single scattering: σs 42–51 % low), at 197–304 % (regular milk) σt 73–79 % low, an
-iteration that settles far from the truth; fit.result warns above 50 %. The limit there is
-the correction's Monte Carlo noise: from the truth's own correction the fit lands within
-0.1–15 % (lowfat milk, 512 paths per pixel, two seeds) and 0–6 % (2048 paths), 13–19 %
-off for regular milk (512).
+iteration that settles far from the truth; fit.result warns above 50 %. From the truth's
+own correction the fit lands within 0.1–15 % (lowfat milk, 512 paths per pixel, two seeds)
+and 0–6 % (2048 paths), 13–19 % off for regular milk (512): near the truth the map is
+nearly a fixed point, but from the single-scattering start (σs 40–50 % low, g up to 0.14
+low) the channel with the most multiple scattering walks to another one (lowfat milk B:
+σt −88 % after 10 corrections; Anderson mixing made it jump by up to 128 std).
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
