@@ -35,6 +35,12 @@ growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (`
   with the medium's σt, is what shapes the far glow now; with κ free the two shape it
   twice (σs 21–39 % off on apple juice).
 
+The start: the single-scattering fit, except in channels where a quick look (16 paths
+per pixel) finds multiple scattering above ``similarity_above`` (50 %) of the glow: there
+that fit misplaces σs and g, and the iteration from it reached a second fixed point
+(lowfat milk B, σt −88 %); those start from σt and σs(1 − g) of the single fit with a high
+albedo (``similarity_start``).
+
 The iteration: fit; render the correction at the estimate; refit; until σs, σt and g
 move by less than ``tol`` of their standard deviations (the data's and the correction's
 Monte Carlo noise together), at most ``max_iterations`` corrections. Every correction
@@ -101,7 +107,8 @@ from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_s
 from .problem import FitProblem, to_theta
 
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
-           "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance", "KAPPA_FIXED"]
+           "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance", "KAPPA_FIXED",
+           "similarity_start"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths, and, for
@@ -131,6 +138,8 @@ class MsSettings:
     derivatives : let the excess depend on σs, σt and g as the renderer's derivative tallies
         say (``fit.problem.ms_factor``); False: scaled with σs alone
     local_slopes : the slopes per pixel (smoothed like the ratio) instead of the image's means
+    similarity_above : channels whose multiple-scattering share at the single-scattering
+        estimate (a quick render) exceeds this start from ``similarity_start`` (None: never)
     """
 
     spp: int = 256
@@ -145,6 +154,7 @@ class MsSettings:
     weigh_noise: bool = True
     derivatives: bool = False
     local_slopes: bool = False
+    similarity_above: float | None = 0.5
 
 
 @dataclass
@@ -202,6 +212,7 @@ class MsFit:
     stopped_by: str = "max_iterations"  # moved_below_tol | moves_within_monte_carlo_noise | max_iterations
     pooled: int = 1  # corrections pooled into the last map
     derivatives: bool = False  # whether the excess's slopes came from derivative tallies (MsSettings)
+    similarity: np.ndarray | None = None  # (C,) bool: channels started from ``similarity_start``
     seconds: float = 0.0
 
     @property
@@ -460,6 +471,28 @@ def anderson_step(xs: list, fs: list, depth: int = 3) -> np.ndarray:
     return out
 
 
+SIMILARITY_ALBEDO = 0.999  # the start's albedo where multiple scattering dominates (milk: > 0.9995)
+
+
+def similarity_start(q: np.ndarray, channels: np.ndarray) -> np.ndarray:
+    """The start of the iteration for channels where multiple scattering dominates (C, 5).
+
+    There the single-scattering fit misplaces σs and g (40-50 % and up to 0.14 low on
+    lowfat milk) but keeps what the photo shows robustly: σt, from the bulb's attenuation,
+    and the reduced scattering coefficient σs(1 − g), which sets the far glow once light
+    has scattered several times (the similarity relation; van de Hulst 1980, Wyman et al.
+    1989) — within 0.1-4.8 % on lowfat milk. The start keeps both, with a high albedo
+    (``SIMILARITY_ALBEDO``: what makes multiple scattering dominate at these amounts), and
+    lets the iteration move σa freely; other channels keep q."""
+    out = np.array(q, float, copy=True)
+    sigma_t = np.maximum(q[:, 0] + q[:, 1], 1e-12)
+    reduced = q[:, 1] * (1.0 - np.tanh(q[:, 2]))
+    sigma_s = SIMILARITY_ALBEDO * sigma_t
+    g = np.clip(1.0 - reduced / sigma_s, -0.9, 0.995)
+    new = np.stack([sigma_t - sigma_s, sigma_s, np.arctanh(g), q[:, 3], np.zeros(len(q))], axis=-1)
+    return np.where(np.asarray(channels, bool)[:, None], new, out)
+
+
 def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, settings: MsSettings = MsSettings(),
                            single: LsqResult | None = None,
                            progress: Callable[[str], None] | None = None) -> MsFit:
@@ -490,6 +523,18 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     single = fit_least_squares(problem) if single is None else single
     at = single.q  # where the next correction is rendered
     history, moved, xs, fs = [single.q], [], [], []
+    similarity = np.zeros(len(at), bool)
+    if settings.similarity_above is not None:
+        # A quick look (16 paths per pixel, 48 pixels across, like `dilumen fit`'s check):
+        # where multiple scattering dominates, start where the similarity relation says
+        # (from the single-scattering start lowfat milk's B channel walked to a second
+        # fixed point, σt −88 %; from this one it came within 6-8 %).
+        look = dataclasses.replace(settings, spp=16, batches=1, size=48, derivatives=False)
+        similarity = np.nan_to_num(render_correction(problem, at, render, look, seed=settings.seed + 999).share) \
+            > settings.similarity_above
+        if similarity.any():
+            at = similarity_start(at, similarity)
+            history.append(at)
     rendered = []  # (estimate it was rendered at, correction) of every iteration
     stopped_by = "max_iterations"
     correction = fixed = lsq = first = None
@@ -551,7 +596,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     return MsFit(lsq=lsq, problem=fixed, single=single, correction=correction, iterations=len(moved),
                  history=history, moved=moved, mc_cov=cov_mc, stopped_by=stopped_by,
                  pooled=len(pool), seconds=time.perf_counter() - start,
-                 derivatives=settings.derivatives)
+                 derivatives=settings.derivatives, similarity=similarity)
 
 
 def correction_summary(fit: MsFit, channels) -> dict:
@@ -569,6 +614,7 @@ def correction_summary(fit: MsFit, channels) -> dict:
                    else "monte carlo ratio, iterated", "iterations": fit.iterations,
                    "converged": bool(fit.converged), "stopped_by": fit.stopped_by,
                    "corrections_pooled": int(fit.pooled), "moved_std": [float(m) for m in fit.moved],
+                   "start": "similarity" if fit.similarity is not None and fit.similarity[c] else "single scattering",
                    "multiple_scattering_fraction": float(fit.correction.share[c]),
                    "monte_carlo_std": {"sigma_s": float(std_mc[c, 0]), "sigma_t": float(std_mc[c, 1]),
                                        "g": float(std_mc[c, 2])},

@@ -336,3 +336,26 @@ def test_slopes_from_derivative_tallies_and_the_factor_they_give():
     # at the estimate it was rendered at, the factor is 1 + r₀ whatever the slopes
     at = np.stack([np.asarray(ms_factor(jnp.asarray(q[c]), jnp.asarray(corr.terms[c]))) for c in range(3)])
     np.testing.assert_allclose(at, 1 + corr.ratio, rtol=1e-12)
+
+
+def test_similarity_start_keeps_extinction_and_reduced_scattering(ms_photos):
+    from fit.multiple import SIMILARITY_ALBEDO, similarity_start
+
+    q = np.array([[2e-3, 5e-3, np.arctanh(0.8), 1.0, 0.3], [1e-4, 2e-3, np.arctanh(0.9), 2.0, 0.0]])
+    out = similarity_start(q, np.array([True, False]))
+    np.testing.assert_allclose(out[0, 0] + out[0, 1], 7e-3)  # σt kept
+    np.testing.assert_allclose(out[0, 1] * (1 - np.tanh(out[0, 2])), 5e-3 * 0.2)  # σs(1 − g) kept
+    np.testing.assert_allclose(out[0, 1] / 7e-3, SIMILARITY_ALBEDO)
+    assert out[0, 3] == 1.0 and out[0, 4] == 0.0 and np.array_equal(out[1], q[1])  # L kept; other channels too
+    # Started there (the threshold lowered so that the stand-in's 25-35 % trigger it), the
+    # iteration still finds the truth.
+    problem, medium = ms_photos
+    single = fit_least_squares(problem)
+    fitted = fit_with_ms_correction(problem, _stand_in(noise=0.05),
+                                    MsSettings(batches=4, size=48, weigh_noise=False, similarity_above=0.1),
+                                    single=single)
+    assert fitted.similarity.all()
+    np.testing.assert_allclose(fitted.history[1], similarity_start(single.q, fitted.similarity))
+    sigma_s = np.asarray(medium.sigma_s)
+    assert np.all(np.abs(fitted.lsq.q[:, 1] / sigma_s - 1) < 0.01), fitted.lsq.q[:, 1] / sigma_s - 1
+    assert np.all(np.abs(np.tanh(fitted.lsq.q[:, 2]) - np.asarray(medium.g)) < 0.005)
