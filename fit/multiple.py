@@ -35,8 +35,8 @@ growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (`
   with the medium's σt, is what shapes the far glow now; with κ free the two shape it
   twice (σs 21–39 % off on apple juice).
 
-The start: the single-scattering fit, except in channels where a quick look (16 paths
-per pixel) finds multiple scattering above ``similarity_above`` (50 %) of the glow: there
+The start: the single-scattering fit, except when a quick look (16 paths per pixel)
+finds multiple scattering above ``similarity_above`` (50 %) of the glow in a channel: there
 that fit misplaces σs and g, and the iteration from it reached a second fixed point
 (lowfat milk B, σt −88 %); those start from σt and σs(1 − g) of the single fit with a high
 albedo (``similarity_start``).
@@ -69,9 +69,10 @@ Measured (benchmarks/RESULTS.md, "Beyond single scattering"; Monte Carlo photos,
 8192 paths per pixel; 512 per correction): at 22–26 % multiple scattering σs from 14–20 %
 low to within 1.3–4.3 %, g from 0.015–0.022 low to within 0.002, σt within 0.3–7.3 %
 (std 4–8 %, mostly the correction's noise), in 4–5 corrections, 1.3–3.5 minutes; at 1–2 %
-σs and σt within 2.5 %. At 99–185 % (lowfat milk) σs comes out 13–39 % and σt 17–62 % low
-(single scattering: σs 42–51 % low), at 197–304 % (regular milk) σt 73–79 % low, an
-iteration that settles far from the truth; fit.result warns above 50 %. From the truth's
+σs and σt within 2.5 %. At 99–185 % (lowfat milk) σs comes out −15…+23 % off and σt
+−18…+21 % (std 3–18 %; single scattering: σs 42–51 % low), at 197–304 % (regular milk) σs
+28–39 % and σt 40–57 % low (from the single-scattering start: 73–79 %); fit.result warns
+above 50 %. From the truth's
 own correction the fit lands within 0.1–15 % (lowfat milk, 512 paths per pixel, two seeds)
 and 0–6 % (2048 paths), 13–19 % off for regular milk (512): near the truth the map is
 nearly a fixed point, but from the single-scattering start (σs 40–50 % low, g up to 0.14
@@ -138,8 +139,8 @@ class MsSettings:
     derivatives : let the excess depend on σs, σt and g as the renderer's derivative tallies
         say (``fit.problem.ms_factor``); False: scaled with σs alone
     local_slopes : the slopes per pixel (smoothed like the ratio) instead of the image's means
-    similarity_above : channels whose multiple-scattering share at the single-scattering
-        estimate (a quick render) exceeds this start from ``similarity_start`` (None: never)
+    similarity_above : when a channel's multiple-scattering share at the single-scattering
+        estimate (a quick render) exceeds this, all start from ``similarity_start`` (None: never)
     """
 
     spp: int = 256
@@ -530,8 +531,11 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # (from the single-scattering start lowfat milk's B channel walked to a second
         # fixed point, σt −88 %; from this one it came within 6-8 %).
         look = dataclasses.replace(settings, spp=16, batches=1, size=48, derivatives=False)
-        similarity = np.nan_to_num(render_correction(problem, at, render, look, seed=settings.seed + 999).share) \
-            > settings.similarity_above
+        share = np.nan_to_num(render_correction(problem, at, render, look, seed=settings.seed + 999).share)
+        # every channel, once one is there: the channels are one material, and where the
+        # single fit underestimates σs the look underestimates the share (lowfat milk R: 99 %
+        # at the truth, below 50 % at the single fit's estimate; left there, σt came out 17 % low)
+        similarity = np.full(len(at), bool(np.any(share > settings.similarity_above)))
         if similarity.any():
             at = similarity_start(at, similarity)
             history.append(at)

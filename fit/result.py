@@ -129,7 +129,7 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
             if ms is not None and ms > MS_CORRECTABLE:
                 warnings.append(f"{ch}: multiple scattering adds {100 * ms:.0f}% to the single-scattered glow: "
                                 f"the correction, shown at 20-25%, fails beyond ~{100 * MS_CORRECTABLE:.0f}% (on "
-                                f"Monte Carlo photos of milk at 100-300% sigma_t came out 17-79% low, the "
+                                f"Monte Carlo photos of milk at 100-300% sigma_t came out 12-57% off, the "
                                 f"correction's own Monte Carlo noise too large for so much of the glow); dilute "
                                 f"(dilumen plan)")
             # The correction's own noise: when it is most of the error, more paths pay.
