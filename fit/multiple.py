@@ -499,6 +499,10 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
                            progress: Callable[[str], None] | None = None) -> MsFit:
     """Fit with the glow corrected for multiple scattering, iterated to a fixed point.
 
+    The first correction is rendered at the single-scattering estimate, or, where a quick
+    look finds multiple scattering above ``settings.similarity_above``, at
+    ``similarity_start`` of it (module docstring).
+
     The estimate q at which a correction is rendered and the corrected fit F(q) that it
     gives agree at the fixed point: the iteration stops when σs, σt and g of F(q) lie
     within ``settings.tol`` standard deviations of q's (the fit's and the correction's
