@@ -298,7 +298,7 @@ class _State(eqx.Module):
     next_path: Array  # scalar: index of the next path to start
     seed: int = eqx.field(static=True)
     # accumulators per (pixel, channel): sums of totals and their squares
-    acc: Array  # (n_pixels, C, 6 + 5): total, total², single, single², direct, (total − direct)², tallies
+    acc: Array  # (n_pixels, C, 6 [+ 5]): total, total², single, single², direct, (total − direct)² [, tallies]
 
 
 class _Params(eqx.Module):
@@ -619,8 +619,7 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     kind_prob = jnp.where(first, r_b, t_b * t_b * r_a)
 
     # --- derivative tallies of every contribution of this event (``_TALLIES``)
-    length_x = st.length + s
-    tally, score_new = st.tally, st.score_g
+    tally, score_new, length_x = st.tally, st.score_g, st.length + s
     if tallies:
         tally = _add_tally(tally, emission, st.order, st.length + t_surf, st.score_g)
         tally = _add_tally(tally, nee_eq, order_s, st.length + t_eq + ell_e,
@@ -651,8 +650,10 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
         pdf_mirror1=choose(pdf_c1, st.pdf_mirror1, st.pdf_mirror1),
         pdf_mirror2=choose(pdf_c2, st.pdf_mirror2, st.pdf_mirror2),
         total=total, single=single, direct=direct, alive=new_alive, event=st.event + 1,
-        length=choose(length_x, st.length + t_front, st.length), score_g=choose(score_new, st.score_g, st.score_g),
         tally=tally)
+    if tallies:  # the path's water length and phase score, which only the tallies read
+        updates.update(length=choose(length_x, st.length + t_front, st.length),
+                       score_g=choose(score_new, st.score_g, st.score_g))
     names = tuple(updates)
     return eqx.tree_at(lambda t: tuple(getattr(t, n) for n in names), st, tuple(updates[n] for n in names))
 

@@ -98,6 +98,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -105,7 +106,7 @@ from model import Medium, Scene
 from model.scene import with_resolution
 
 from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_squares, physical_std
-from .problem import FitProblem, to_theta
+from .problem import FitProblem, ms_growth, to_theta
 
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance", "KAPPA_FIXED",
@@ -190,12 +191,8 @@ class MsCorrection:
         return np.concatenate([self.ratio[:, None], self.slopes, np.broadcast_to(const[:, :, None], (c, 3, p))], axis=1)
 
     def growth(self, q: np.ndarray) -> np.ndarray:
-        """(C, P) r(q) / r₀ = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀))."""
-        d = _physical(q) - self.at  # (C, 3): Δσs, Δσt, Δg
-        a_k, a_l, a_g = (self.slopes[:, i] for i in range(3))
-        expo = (a_k * np.log(np.maximum(q[:, 1], 1e-12) / self.at[:, 0])[:, None] - a_l * d[:, 1:2]
-                + a_g * d[:, 2:3])
-        return np.exp(np.clip(expo, -30.0, 30.0))
+        """(C, P) r(q) / r₀ at q (C, 5): the model's own ``fit.problem.ms_growth``."""
+        return np.asarray(jax.vmap(ms_growth)(jnp.asarray(q, float), jnp.asarray(self.terms)))
 
 
 @dataclass
@@ -324,16 +321,16 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
         m_sum, s_sum = np.sum(multiple, axis=(0, 1)), np.sum(single, axis=(0, 1))
         mean = [np.sum(a, axis=(0, 1)) / np.maximum(b, 1e-300) for a, b in
                 ((sm[0], m_sum), (sm[1], m_sum), (sm[2], m_sum), (sm[3], s_sum), (sm[4], s_sum))]
-        faint = multiple <= 1e-3 * np.max(multiple, axis=(0, 1), keepdims=True)
-        dim = single <= 1e-6 * np.max(single, axis=(0, 1), keepdims=True)
-
-        def local(i, den, low):
-            return np.where(low, mean[i], sm[i] / np.where(low, 1.0, den))
-
-        a_k = local(0, multiple, faint) - 1.0
-        a_l = local(1, multiple, faint) - local(3, single, dim | faint)
-        a_g = local(2, multiple, faint) - local(4, single, dim | faint)
         if settings.local_slopes:
+            faint = multiple <= 1e-3 * np.max(multiple, axis=(0, 1), keepdims=True)
+            dim = single <= 1e-6 * np.max(single, axis=(0, 1), keepdims=True)
+
+            def local(i, den, low):
+                return np.where(low, mean[i], sm[i] / np.where(low, 1.0, den))
+
+            a_k = local(0, multiple, faint) - 1.0
+            a_l = local(1, multiple, faint) - local(3, single, dim | faint)
+            a_g = local(2, multiple, faint) - local(4, single, dim | faint)
             slopes = np.stack([_to_image(a, problem.shape) for a in (a_k, a_l, a_g)], axis=1)
         else:  # the image's own: Σ c·k / Σ c etc. over all pixels
             const = np.stack([mean[0] - 1.0, mean[1] - mean[3], mean[2] - mean[4]], axis=-1)  # (C, 3)
@@ -485,13 +482,12 @@ def similarity_start(q: np.ndarray, channels: np.ndarray) -> np.ndarray:
     1989) — within 0.1-4.8 % on lowfat milk. The start keeps both, with a high albedo
     (``SIMILARITY_ALBEDO``: what makes multiple scattering dominate at these amounts), and
     lets the iteration move σa freely; other channels keep q."""
-    out = np.array(q, float, copy=True)
     sigma_t = np.maximum(q[:, 0] + q[:, 1], 1e-12)
     reduced = q[:, 1] * (1.0 - np.tanh(q[:, 2]))
     sigma_s = SIMILARITY_ALBEDO * sigma_t
     g = np.clip(1.0 - reduced / sigma_s, -0.9, 0.995)
     new = np.stack([sigma_t - sigma_s, sigma_s, np.arctanh(g), q[:, 3], np.zeros(len(q))], axis=-1)
-    return np.where(np.asarray(channels, bool)[:, None], new, out)
+    return np.where(np.asarray(channels, bool)[:, None], new, np.asarray(q, float))
 
 
 def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, settings: MsSettings = MsSettings(),
@@ -612,9 +608,10 @@ def correction_summary(fit: MsFit, channels) -> dict:
     it converged, the Monte Carlo part of the standard deviations, the share multiple
     scattering adds at the estimate, and the single-scattering estimate beside it."""
     out = {}
-    corr = fit.correction
-    w = corr.single_glow * corr.ratio  # the excess, M
-    slopes = np.sum(corr.slopes * w[:, None], axis=-1) / np.maximum(np.sum(w, axis=-1), 1e-300)[:, None]
+    if fit.derivatives:  # excess-weighted means of the slopes of log(M/S) (fit.problem.ms_factor)
+        corr = fit.correction
+        w = corr.single_glow * corr.ratio  # the excess, M
+        slopes = np.sum(corr.slopes * w[:, None], axis=-1) / np.maximum(np.sum(w, axis=-1), 1e-300)[:, None]
     std_mc = physical_std(fit.mc_cov, fit.lsq.q)  # σs, σt (with σa and σs's covariance), g
     q0 = fit.single.q
     for c, ch in enumerate(channels):
@@ -629,7 +626,7 @@ def correction_summary(fit: MsFit, channels) -> dict:
                    "single_scattering": {"sigma_s": float(q0[c, 1]), "sigma_t": float(q0[c, 0] + q0[c, 1]),
                                          "g": float(np.tanh(q0[c, 2]))},
                    "seconds": float(fit.seconds)}
-        if fit.derivatives:  # excess-weighted means of the slopes of log(M/S) (fit.problem.ms_factor)
+        if fit.derivatives:
             out[ch]["slopes"] = dict(zip(("events_minus_one", "extra_path_mm", "phase_score"),
                                          (float(v) for v in slopes[c])))
     return out

@@ -43,7 +43,7 @@ from model.bundle import Bundle
 from model.render import RenderGeometry, channel_glow, pixel_corners_valid
 
 __all__ = ["FitProblem", "build_problem", "to_physical", "to_theta", "glow_shape", "predict_q", "predict_channel",
-           "ms_factor", "MS_TERMS", "BULB_FLUX_ACCURACY", "inside_tank"]
+           "ms_factor", "ms_growth", "MS_TERMS", "BULB_FLUX_ACCURACY", "inside_tank"]
 
 BULB_FLUX_ACCURACY = 0.005  # relative; the model's sub-pixel bulb flux (tests/test_render.py)
 # Rows of a multiple-scattering correction (``ms_factor``): r₀, a_k, a_L, a_g per pixel and
@@ -275,10 +275,15 @@ def ms_factor(q, ms_terms):
     Carlo path's contribution goes as Π σs p(μ_i; g) · e^{−σt L}). a_k = 1, a_L = a_g = 0 is
     the excess scaled with σs alone. ``ms_terms`` (MS_TERMS, P): r₀, a_k, a_L, a_g,
     log σs₀, σt₀, g₀ (the last three constant)."""
-    r0, a_k, a_l, a_g, log_s0, t0, g0 = (ms_terms[i] for i in range(MS_TERMS))
+    return 1.0 + ms_terms[0] * ms_growth(q, ms_terms)
+
+
+def ms_growth(q, ms_terms):
+    """r(q) / r₀ (P,): exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (``ms_factor``)."""
+    _, a_k, a_l, a_g, log_s0, t0, g0 = (ms_terms[i] for i in range(MS_TERMS))
     sigma_t = jnp.maximum(q[0] + q[1], 1e-12)
     expo = a_k * (jnp.log(jnp.maximum(q[1], 1e-12)) - log_s0) - a_l * (sigma_t - t0) + a_g * (jnp.tanh(q[2]) - g0)
-    return 1.0 + r0 * jnp.exp(jnp.clip(expo, -30.0, 30.0))
+    return jnp.exp(jnp.clip(expo, -30.0, 30.0))
 
 
 def predict_q(geom: RenderGeometry, q, reference, path, ms_terms=None):
