@@ -125,8 +125,8 @@ def _text(cases: list[dict]) -> str:
 `dilumen synth` (all orders, {spp_text} paths per pixel, 16-bit TIFF stacks from the camera
 simulator) → `dilumen measure` → `dilumen fit --multiple-scattering check` (the
 single-scattering fit) and `--multiple-scattering correct` ({MS_SPP} Monte Carlo paths per
-pixel per correction in 8 seeds; the corrections within 4 std of the latest
-estimate pooled). Default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, the published
+pixel per correction in 8 seeds, averaged over the tank's 8 mirror symmetries; the
+corrections within 4 std of the latest estimate pooled). Default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, the published
 dilutions. Errors of σs / σt (relative) / g (absolute), ± the reported std (data and the
 correction's Monte Carlo noise); MS the share multiple scattering adds to the
 single-scattered glow in the truth's render. Targets of the corrected fit: σs and σt

@@ -15,7 +15,12 @@ growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (`
 
 - The ratio M/S is what is smoothed (``render_correction``, ``_smoothed``: a window that
   grows with the distance from the bulb), on an image of at most ``size`` pixels across,
-  interpolated to the photo's pixels. It is not bounded: far from the bulb the excess rides
+  interpolated to the photo's pixels — after its radial profile (ring means about the
+  bulb's image, ``_radial_profile``) is divided out: M/S grows steeply and convexly
+  outward, and a window smoothing it directly raised it by ½σ²∇²r, 6-12 % 5-16 pixels
+  out on regular milk at the truth, enough to move the fixed point of the iteration by
+  12-19 % in σs and σt; with the profile out, the correction at the truth agrees with the
+  photograph's own excess within its noise, ring by ring. It is not bounded: far from the bulb the excess rides
   on rare paths of large contribution, and a bound of 100× the single glow per pixel and
   batch had dropped 30–65 % of it 16–40 pixels from the bulb on lowfat milk.
 - By default the excess is scaled with σs to first order (a_k = 1, a_L = a_g = 0: double
@@ -51,6 +56,13 @@ std of the latest estimate are pooled into its map, so that the map's noise fall
 estimate). A move then holds the noise the newest correction adds; once a move lies within
 twice that noise for every parameter, the iteration has nothing left to do but average
 noise, and it stops (``stopped_by``: "moves_within_monte_carlo_noise").
+
+Where the setup is mirror-symmetric (``model.scene.image_symmetries``: the DESIGN.md
+setup has the 8 symmetries of the square, a bulb off the axis leaves one mirror or none),
+every Monte Carlo image is averaged over its mirror images before the ratio is taken
+(``MsSettings.symmetry``): unbiased, and up to 8 times the paths for the same time (3.6×
+in variance where the smoothing window already spans the mirror images:
+tests/test_multiple.py). The maps are checked on the model's own noiseless image.
 
 The pixels are weighted by the correction's noise too: Var(model) = S² Var(r̄)
 from the spread of the batches, added to each pixel's variance (``corrected_problem``).
@@ -103,7 +115,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from model import Medium, Scene
-from model.scene import with_resolution
+from model.scene import image_symmetries, with_resolution
 
 from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_squares, physical_std
 from .problem import FitProblem, ms_growth, to_theta
@@ -142,6 +154,8 @@ class MsSettings:
     local_slopes : the slopes per pixel (smoothed like the ratio) instead of the image's means
     similarity_above : when a channel's multiple-scattering share at the single-scattering
         estimate (a quick render) exceeds this, all start from ``similarity_start`` (None: never)
+    symmetry : average the Monte Carlo images over the setup's mirror symmetries
+        (``model.scene.image_symmetries``: unbiased, the variance of that many times the paths)
     """
 
     spp: int = 256
@@ -157,6 +171,7 @@ class MsSettings:
     derivatives: bool = False
     local_slopes: bool = False
     similarity_above: float | None = 0.5
+    symmetry: bool = True
 
 
 @dataclass
@@ -170,6 +185,7 @@ class MsCorrection:
     share: np.ndarray  # (C,) the share multiple scattering adds to the glow, image sums
     seconds: float
     single_glow: np.ndarray  # (C, P) the model's single-scattered glow S at that estimate
+    symmetries: int = 1  # mirror images of the setup its Monte Carlo images were averaged over
 
     @property
     def sigma_s0(self) -> np.ndarray:
@@ -254,9 +270,10 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     """r₀(x) and the slopes of log r at the estimate q (C, 5), from ``settings.batches``
     Monte Carlo runs.
 
-    r₀ = smooth(M / S): M, the glow that orders above one add (Monte Carlo, all orders
-    minus the single-scattering part of the same paths); S the model's own single-scattered
-    glow at q, noiseless. The ratio is what is smoothed (``_smoothed``) and interpolated to
+    r₀ = P · smooth(M / (S P)): M, the glow that orders above one add (Monte Carlo, all
+    orders minus the single-scattering part of the same paths); S the model's own
+    single-scattered glow at q, noiseless; P the radial profile of M / S (``_radial_profile``,
+    from all batches). The ratio is what is smoothed (``_smoothed``) and interpolated to
     the photo's pixels: it varies slowly over the image (from a few per cent at the bulb to
     a multiple far from it), while M and S are both sharp near the bulb, where smoothing
     either of them, or a ratio of their local sums, biases c (by 2–5 % at 20–100 %
@@ -285,6 +302,9 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     model, t = _model_at(dataclasses.replace(problem, ms_terms=None), q_single)
     ss = model - t * problem.reference  # (C, P) the model's single-scattered glow
     ss_small = _to_grid(ss, problem.shape, runs[0][0].shape[:2])  # the same on the correction's pixels
+    maps = _symmetries(small, ss_small) if settings.symmetry else [None]
+    if len(maps) > 1:
+        runs = [tuple(_symmetrised(a, maps) for a in r) for r in runs]
     top = np.max(ss_small, axis=(0, 1), keepdims=True)
     ok = ss_small > 1e-6 * top
     cov = np.asarray(problem.geom.bulb_coverage, float).reshape(problem.shape)
@@ -297,15 +317,26 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
         # normalised by the smoothed mask: no pull toward 0 at the tank's outline
         return np.where(ok, _smoothed(np.where(ok, img, 0.0), settings.window, centre) / np.maximum(weight, 1e-3), 0.0)
 
-    def ratio_of(multiple):
-        # Unbounded: the excess far from the bulb is carried by rare paths with a large
-        # contribution (near misses of the bulb), so one batch's pixel may hold 1000× its
-        # single glow; a bound of 100× there dropped 30-65 % of the excess 16-40 pixels from
-        # the bulb on lowfat milk (64 paths per pixel and batch) and pulled σt 50-80 % low.
-        # The mean over batches and the smoothing, both linear, keep the ratio unbiased.
-        return _to_image(smooth(np.where(ok, multiple / np.where(ok, ss_small, 1.0), 0.0)), problem.shape)
+    # Unbounded: the excess far from the bulb is carried by rare paths with a large
+    # contribution (near misses of the bulb), so one batch's pixel may hold 1000× its
+    # single glow; a bound of 100× there dropped 30-65 % of the excess 16-40 pixels from
+    # the bulb on lowfat milk (64 paths per pixel and batch) and pulled σt 50-80 % low.
+    raw = [np.where(ok, (r[0] - r[1]) / np.where(ok, ss_small, 1.0), 0.0) for r in runs]
+    # The ratio grows steeply and convexly with the distance from the bulb (regular milk:
+    # from 0.3 to 16 over 20 pixels), and a Gaussian window raises a convex profile by
+    # about ½σ²r'': it put the correction 6-12 % above the photograph's own excess 5-16
+    # pixels out (and 6-12 % below it beyond 22) at the truth. So the radial profile is
+    # taken out first — ring means, 1 pixel wide, from all batches — and only the rest, which
+    # varies slowly, is smoothed; with the profile the same for every batch, the ratio stays
+    # linear in each batch's image (the mean over batches and the smoothing keep it unbiased).
+    profile = _radial_profile(np.mean(raw, axis=0), ok, centre)
+    flat = profile > 0
 
-    batch_ratio = np.stack([ratio_of(r[0] - r[1]) for r in runs])
+    def ratio_of(ratio):
+        rest = np.where(flat, ratio / np.where(flat, profile, 1.0), 0.0)
+        return _to_image(profile * smooth(rest), problem.shape)
+
+    batch_ratio = np.stack([ratio_of(r) for r in raw])
     n_ch = len(q)
     slopes = np.zeros((n_ch, 3, ss.shape[1]))
     slopes[:, 0] = 1.0
@@ -339,7 +370,45 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     single_sum = np.sum([r[1] for r in runs], axis=0).sum(axis=(0, 1))
     share = np.where(single_sum > 0, glow / np.where(single_sum > 0, single_sum, 1.0) - 1.0, np.nan)
     return MsCorrection(at=_physical(q), ratio=np.mean(batch_ratio, axis=0), batch_ratio=batch_ratio, slopes=slopes,
-                        share=share, seconds=time.perf_counter() - start, single_glow=ss)
+                        share=share, seconds=time.perf_counter() - start, single_glow=ss, symmetries=len(maps))
+
+
+def _radial_profile(ratio: np.ndarray, ok: np.ndarray, centre: tuple[float, float]) -> np.ndarray:
+    """(h, w, C) the ratio's mean over rings 1 pixel wide about the bulb's image ``centre``
+    (only the ``ok`` pixels), interpolated linearly in the distance between the rings' mean
+    distances (the ends held); 0 in a channel where the ratio is 0 throughout."""
+    h, w = ratio.shape[:2]
+    rows, cols = np.mgrid[0:h, 0:w]
+    dist = np.hypot(rows + 0.5 - centre[0], cols + 0.5 - centre[1])
+    ring = np.floor(dist).astype(int)
+    out = np.zeros_like(ratio)
+    for c in range(ratio.shape[-1]):
+        m = ok[..., c]
+        n = np.bincount(ring[m], minlength=ring.max() + 1)
+        seen = n > 0
+        if not seen.any():
+            continue
+        at = np.bincount(ring[m], weights=dist[m], minlength=len(n))[seen] / n[seen]
+        mean = np.bincount(ring[m], weights=ratio[..., c][m], minlength=len(n))[seen] / n[seen]
+        out[..., c] = np.interp(dist, at, mean)
+    return out
+
+
+def _symmetries(scene: Scene, single: np.ndarray) -> list:
+    """The pixel maps of the setup's mirror symmetries (``model.scene.image_symmetries``)
+    under which the model's own single-scattered glow (h, w, C) is invariant too (within
+    1e-4 of its peak: a check of the maps on an image that has no noise)."""
+    h, w = single.shape[:2]
+    flat = single.reshape(h * w, -1)
+    top = max(float(np.max(np.abs(flat))), 1e-300)
+    return [m for m in image_symmetries(scene) if np.max(np.abs(flat[m] - flat)) <= 1e-4 * top]
+
+
+def _symmetrised(image: np.ndarray, maps: list) -> np.ndarray:
+    """(h, w, ...) averaged over its images under the pixel maps."""
+    h, w = image.shape[:2]
+    flat = image.reshape((h * w,) + image.shape[2:])
+    return np.mean([flat[m] for m in maps], axis=0).reshape(image.shape)
 
 
 def pool_corrections(corrections: list) -> MsCorrection:
@@ -357,7 +426,8 @@ def pool_corrections(corrections: list) -> MsCorrection:
     slopes = np.sum([k * c.slopes for k, c in zip(n, corrections)], axis=0) / n.sum()
     return MsCorrection(at=latest.at, ratio=np.mean(batch_ratio, axis=0), batch_ratio=batch_ratio, slopes=slopes,
                         share=np.sum([k * c.share for k, c in zip(n, corrections)], axis=0) / n.sum(),
-                        seconds=sum(c.seconds for c in corrections), single_glow=latest.single_glow)
+                        seconds=sum(c.seconds for c in corrections), single_glow=latest.single_glow,
+                        symmetries=min(c.symmetries for c in corrections))
 
 
 def _q_of(at: np.ndarray) -> np.ndarray:
@@ -618,7 +688,8 @@ def correction_summary(fit: MsFit, channels) -> dict:
         out[ch] = {"method": "monte carlo ratio with derivative tallies, iterated" if fit.derivatives
                    else "monte carlo ratio, iterated", "iterations": fit.iterations,
                    "converged": bool(fit.converged), "stopped_by": fit.stopped_by,
-                   "corrections_pooled": int(fit.pooled), "moved_std": [float(m) for m in fit.moved],
+                   "corrections_pooled": int(fit.pooled), "symmetries": int(fit.correction.symmetries),
+                   "moved_std": [float(m) for m in fit.moved],
                    "start": "similarity" if fit.similarity is not None and fit.similarity[c] else "single scattering",
                    "multiple_scattering_fraction": float(fit.correction.share[c]),
                    "monte_carlo_std": {"sigma_s": float(std_mc[c, 0]), "sigma_t": float(std_mc[c, 1]),

@@ -35,6 +35,7 @@ __all__ = [
     "default_scene",
     "with_resolution",
     "scene_to_toml",
+    "image_symmetries",
 ]
 
 
@@ -333,6 +334,60 @@ def with_resolution(scene: Scene, resolution: tuple[int, int]) -> Scene:
     import dataclasses
 
     return dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, resolution=tuple(resolution)))
+
+
+def image_symmetries(scene: Scene, tol: float = 1e-9) -> list[np.ndarray]:
+    """The pixel maps of the setup's mirror symmetries, identity first.
+
+    The tank is a box centred on the z axis, so the mirrors x → −x, y → −y and, for a
+    square tank, the swap x ↔ y (and their products: the dihedral group of the square)
+    map its walls onto themselves. Such a mirror M is a symmetry of the whole scene when
+    it also fixes the bulb's centre, the camera's position and viewing direction, and maps
+    the camera's right and up vectors onto ± each other (onto the sensor's own axes) —
+    then every radiance in the image obeys I(M x) = I(x), and a Monte Carlo estimate may
+    be averaged over the group's images: unbiased, with the variance of |group| times the
+    paths where the estimates are independent (the default setup: a group of 8).
+
+    Returns
+    -------
+    list of (H·W,) int arrays: map[p] is the flat (row-major) pixel that symmetry sends
+    pixel p to (the identity first); [identity] when the setup has no symmetry.
+    """
+    nx, ny = scene.camera.resolution
+    identity = np.arange(nx * ny)
+    pos = np.asarray(scene.camera.position, float)
+    f = np.asarray(scene.camera.look_at, float) - pos
+    f = f / np.linalg.norm(f)
+    right = np.cross(f, np.asarray(scene.camera.up, float))
+    right = right / np.linalg.norm(right)
+    up = np.cross(right, f)
+    centre = np.asarray(scene.source.position, float)
+    scale = max(float(np.max(np.abs(pos))), float(scene.tank.width), 1.0)
+    mirrors = [np.diag([sx, sy, 1.0]) for sx in (1.0, -1.0) for sy in (1.0, -1.0)]
+    if abs(scene.tank.width - scene.tank.height) <= tol * scale:
+        swap = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        mirrors += [m @ swap for m in mirrors]
+    rows, cols = np.divmod(identity, nx)
+    # sensor coordinates of the pixel centres, in pixels, from the image's centre
+    xs, ys = cols + 0.5 - 0.5 * nx, 0.5 * ny - (rows + 0.5)
+    maps = [identity]
+    for m in mirrors[1:]:
+        fixed = (np.allclose(m @ centre, centre, atol=tol * scale) and np.allclose(m @ pos, pos, atol=tol * scale)
+                 and np.allclose(m @ f, f, atol=tol))
+        if not fixed:
+            continue
+        # M's action on the sensor plane in the (right, up) basis: a signed permutation
+        a = np.array([[right @ (m @ right), right @ (m @ up)], [up @ (m @ right), up @ (m @ up)]])
+        if not np.allclose(np.abs(a), np.round(np.abs(a)), atol=1e-9) or abs(abs(np.linalg.det(a)) - 1) > 1e-9:
+            continue
+        a = np.round(a)
+        if a[0, 1] != 0 and nx != ny:  # a swap needs a square image
+            continue
+        x2, y2 = a[0, 0] * xs + a[0, 1] * ys, a[1, 0] * xs + a[1, 1] * ys
+        col2 = np.round(x2 + 0.5 * nx - 0.5).astype(int)
+        row2 = np.round(0.5 * ny - y2 - 0.5).astype(int)
+        maps.append(row2 * nx + col2)
+    return maps
 
 
 def default_scene(resolution: tuple[int, int] | None = None) -> Scene:

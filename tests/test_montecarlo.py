@@ -156,6 +156,24 @@ def test_orders_and_roulette_are_consistent(centred_96):
     assert np.all(full.image >= full.single - 1e-12)
 
 
+def test_directions_guided_toward_the_bulb_do_not_bias():
+    # Drawing a share of the new directions toward the bulb (MCSettings.guide; 0.25 by
+    # default) changes the estimator's variance, not its mean: the glow with all orders, in
+    # the whole image and in rings about the bulb's image, agrees with phase sampling alone.
+    scene = make_scene(**{"camera.resolution": [48, 48]})
+    medium = Medium.hg([1e-4], [0.008], [0.85])
+    runs = [render_mc(scene, medium, settings=MCSettings(spp=256, seed=11 + k, guide=guide, progress=False))
+            for k, guide in enumerate((0.0, 0.75))]
+    rows, cols = np.mgrid[0:48, 0:48]
+    d = np.hypot(rows - 23.5, cols - 23.5)
+    for lo, hi in ((0, 4), (4, 10), (10, 40)):
+        ring = (d >= lo) & (d < hi)
+        a, b = (r.glow[ring].sum() for r in runs)
+        se = np.sqrt(sum(r.glow_variance[ring].sum() for r in runs))
+        assert abs(a - b) < 3.5 * se, f"ring {lo}-{hi}: {a:.4g} vs {b:.4g} ± {se:.2g}"
+        assert abs(a / b - 1) < 0.1
+
+
 def test_derivative_tallies_match_the_infinite_medium_solution():
     # The tallies Σ c·k and Σ c·L of the light scattered at least once are the derivatives
     # of its fluence: ∂φ/∂σa = −Σ c L, ∂φ/∂σs = Σ c (k/σs − L) (a path's contribution goes

@@ -359,3 +359,57 @@ def test_similarity_start_keeps_extinction_and_reduced_scattering(ms_photos):
     sigma_s = np.asarray(medium.sigma_s)
     assert np.all(np.abs(fitted.lsq.q[:, 1] / sigma_s - 1) < 0.01), fitted.lsq.q[:, 1] / sigma_s - 1
     assert np.all(np.abs(np.tanh(fitted.lsq.q[:, 2]) - np.asarray(medium.g)) < 0.005)
+
+
+def test_symmetric_setup_averages_the_correction_over_its_mirrors():
+    # The stand-in's excess has independent noise per pixel and seed; the DESIGN.md setup has
+    # 8 mirror symmetries, so its correction's noise must fall up to 8× in variance — less
+    # where a pixel's mirror images lie within the smoothing window of one another (near the
+    # bulb and the mirror lines): 3.6× here — its mean unchanged, and the batch spread must say so.
+    problem, q = _flat_problem()
+    truth = render_correction(problem, q, _stand_in(0.0), MsSettings(batches=2, size=24, spp=16, symmetry=False))
+    settings = MsSettings(batches=8, size=24, spp=64)
+    plain = render_correction(problem, q, _stand_in(0.5), dataclasses.replace(settings, symmetry=False), seed=40)
+    mirrored = render_correction(problem, q, _stand_in(0.5), settings, seed=40)
+    assert plain.symmetries == 1 and mirrored.symmetries == 8 and truth.symmetries == 1
+    inside = truth.ratio > 1e-3 * truth.ratio.max(axis=1, keepdims=True)
+    err_plain = (plain.ratio - truth.ratio)[inside] / truth.ratio[inside]
+    err_mirrored = (mirrored.ratio - truth.ratio)[inside] / truth.ratio[inside]
+    assert np.var(err_mirrored) < 0.4 * np.var(err_plain), (np.var(err_mirrored), np.var(err_plain))
+    assert abs(np.mean(err_mirrored)) < 0.02
+    var_plain, var_mirrored = (np.mean(c.model_variance[inside]) for c in (plain, mirrored))
+    assert var_mirrored < 0.4 * var_plain, (var_mirrored, var_plain)
+    # an off-axis bulb keeps only the mirror y → −y
+    moved = dataclasses.replace(problem, scene=dataclasses.replace(
+        problem.scene, source=dataclasses.replace(problem.scene.source, position=np.array([15.0, 0.0, -125.0]))))
+    assert render_correction(moved, q, _stand_in(0.5), settings).symmetries == 2
+
+
+def test_a_steep_convex_excess_is_not_raised_by_the_smoothing():
+    # Far from the bulb the excess grows steeply and convexly (regular milk: M/S from 0.3 to 16
+    # over 20 pixels). A Gaussian window raises such a profile by ½σ²∇²r — here 0.1σ²: +12 % at
+    # 8 pixels — so the ring profile is taken out before smoothing: the noiseless ratio
+    # M/S = 0.05 d² must come back within 1 % in every ring.
+    problem, q = _flat_problem()
+
+    def convex(scene, medium, radiance, spp, seed):
+        glow, _ = render_components(prepare_render(scene), medium, radiance)
+        single = np.asarray(glow, np.float64)
+        nx, ny = scene.camera.resolution
+        rows, cols = np.mgrid[0:ny, 0:nx]
+        d2 = (rows + 0.5 - ny / 2) ** 2 + (cols + 0.5 - nx / 2) ** 2
+        return single * (1 + 0.05 * d2)[..., None], single
+
+    corr = render_correction(problem, q, convex, MsSettings(batches=2, size=24, spp=16, window=3.0))
+    h, w = problem.shape
+    rows, cols = np.divmod(np.arange(h * w), w)
+    dist = np.hypot(rows + 0.5 - h / 2, cols + 0.5 - w / 2)
+    inside = corr.single_glow > 1e-3 * corr.single_glow.max(axis=1, keepdims=True)
+    for lo, hi in ((1.5, 3), (3, 5), (5, 6.5), (6.5, 8)):
+        ring = (dist >= lo) & (dist < hi)
+        for c in range(problem.n_channels):
+            m = ring & inside[c]
+            assert m.sum() >= 4
+            got = np.mean(corr.ratio[c][m])
+            want = np.mean(0.05 * dist[m] ** 2)
+            assert abs(got / want - 1) < 0.01, f"ring {lo}-{hi}, channel {c}: {got:.4f} against {want:.4f}"

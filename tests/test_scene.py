@@ -109,3 +109,34 @@ def test_file_errors_name_the_file(tmp_path):
     wrong.write_text(DEFAULT_SETUP_TOML.replace("radius = 5.0", "radius = -5.0"))
     with pytest.raises(SetupError, match=r"wrong.toml: \[source\] radius must be positive"):
         load_setup(wrong)
+
+
+@pytest.mark.parametrize("overrides, expected", [
+    ({}, 8),  # the DESIGN.md setup: the dihedral group of the square tank
+    ({"tank.width": 320.0}, 4),  # a rectangular tank: the two mirrors and their product
+    ({"source.position": [12.0, 0.0, -125.0]}, 2),  # the bulb off the axis: only y → −y
+    ({"camera.position": [0.0, 40.0, 1500.0]}, 2),  # the camera above the axis: only x → −x
+    ({"camera.resolution": [40, 32]}, 4),  # a wide image: no swap of rows and columns
+])
+def test_image_symmetries_map_the_model_image_onto_itself(overrides, expected):
+    import jax.numpy as jnp
+
+    from model import Medium, prepare_render, render_components
+    from model.scene import image_symmetries
+
+    scene = make_scene(**({"camera.resolution": [24, 24]} | overrides))
+    maps = image_symmetries(scene)
+    assert len(maps) == expected
+    nx, ny = scene.camera.resolution
+    assert np.array_equal(maps[0], np.arange(nx * ny))
+    for m in maps:  # each a permutation of the pixels
+        assert np.array_equal(np.sort(m), np.arange(nx * ny))
+    # the single-scattering image (an independent computation) is invariant under each map
+    glow, bulb = render_components(prepare_render(scene, dtype=jnp.float64), Medium.hg([1e-4], [3e-3], [0.8]))
+    img = np.asarray(glow + bulb).reshape(nx * ny, -1)
+    for m in maps:
+        assert np.max(np.abs(img[m] - img)) <= 1e-4 * img.max()
+    # and a map that is not a symmetry is not: the x mirror of the off-axis bulb
+    if "source.position" in overrides:
+        flip = (np.arange(nx * ny) // nx) * nx + (nx - 1 - np.arange(nx * ny) % nx)
+        assert np.max(np.abs(img[flip] - img)) > 0.1 * img.max()
