@@ -78,18 +78,15 @@ stand-in: σs 1.2–1.5 % off with it, 0.4 % without; it downweighs the bright p
 bulb, where the ratio is not smoothed), hence ``MsSettings.weigh_noise``.
 
 Measured (benchmarks/RESULTS.md, "Beyond single scattering"; Monte Carlo photos, 64×64,
-8192 paths per pixel; 512 per correction): at 22–26 % multiple scattering σs from 14–20 %
-low to within 1.3–4.3 %, g from 0.015–0.022 low to within 0.002, σt within 0.3–7.3 %
-(std 4–8 %, mostly the correction's noise), in 4–5 corrections, 1.3–3.5 minutes; at 1–2 %
-σs and σt within 2.5 %. At 99–185 % (lowfat milk) σs comes out −15…+23 % off and σt
-−18…+21 % (std 3–18 %; single scattering: σs 42–51 % low), at 197–304 % (regular milk) σs
-28–39 % and σt 40–57 % low (from the single-scattering start: 73–79 %); fit.result warns
-above 50 %. From the truth's
-own correction the fit lands within 0.1–15 % (lowfat milk, 512 paths per pixel, two seeds)
-and 0–6 % (2048 paths), 13–19 % off for regular milk (512): near the truth the map is
-nearly a fixed point, but from the single-scattering start (σs 40–50 % low, g up to 0.14
-low) the channel with the most multiple scattering walks to another one (lowfat milk B:
-σt −88 % after 10 corrections; Anderson mixing made it jump by up to 128 std).
+8192 paths per pixel; 512 per correction, averaged over the tank's 8 mirror symmetries):
+at 22–25 % multiple scattering σs from 17–21 % low to within 0.3–1.6 % in R and B (G +3.1,
++6.5 %), σt within 0.2–2.8 % in R and B (G +10.5, +12.8 %, 2.5–3.5 std), g within 0.003;
+at 1–2 % (apple juice) σs within 3.2 %, σt within 4.5 %; at 198–304 % (regular milk) σs
++1.0/−5.5/+0.3 %, σt −0.1/−8.1/−1.5 % (stop 16, before the ring profile: σt −40…−57 %);
+lowfat milk G and B σt −6.8/−5.2 %, its R channel lost with the single-scattering fit's
+unphysical minimum (σa < 0, g −0.88), which the start inherits. From the truth's own
+correction regular milk fits to σs +1.7/−5.1/+1.6 %, σt +0.9/−4.8/+1.4 % (512 paths per
+pixel; with the plain window −12…−19 %). fit.result warns above 50 %.
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
