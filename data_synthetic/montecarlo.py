@@ -610,7 +610,7 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     nee_k = [jnp.where(scatters, beta_s * radiance * light, 0.0) for light in (light0, light1, light2)]
     nee = nee_k[0] + nee_k[1] + nee_k[2]
     # New direction: from the HG mixture (pick a lobe, then its cos θ) or, with probability
-    # ``guide``, toward the bulb (``_toward_bulb``); the pdfs of all strategies for it are
+    # ``guide``, toward the bulb (``_direction_pdf``); the pdfs of all strategies for it are
     # kept for the MIS weight of a later hit.
     cum = jnp.cumsum(lobe_w, axis=-1)
     lobe = jnp.sum(u[:, 3:4] * cum[:, -1:] > cum, axis=-1)

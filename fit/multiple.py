@@ -20,8 +20,8 @@ growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (`
   outward, and a window smoothing it directly raised it by ½σ²∇²r, 6-12 % 5-16 pixels
   out on regular milk at the truth, enough to move the fixed point of the iteration by
   12-19 % in σs and σt; with the profile out, the correction at the truth agrees with the
-  photograph's own excess within its noise, ring by ring. It is not bounded: far from the bulb the excess rides
-  on rare paths of large contribution, and a bound of 100× the single glow per pixel and
+  photograph's own excess within its noise, ring by ring. It is not bounded: far from the
+  bulb the excess rides on rare paths of large contribution, and a bound of 100× the single glow per pixel and
   batch had dropped 30–65 % of it 16–40 pixels from the bulb on lowfat milk.
 - By default the excess is scaled with σs to first order (a_k = 1, a_L = a_g = 0: double
   scattering, the bulk of it, grows as σs² against single scattering's σs): the fit then
@@ -242,6 +242,12 @@ def medium_at(q: np.ndarray) -> Medium:
     return Medium.hg(np.maximum(q[:, 0], 0.0), q[:, 1], np.tanh(q[:, 2]))
 
 
+def _distance(shape: tuple[int, int], centre: tuple[float, float]) -> np.ndarray:
+    """(h, w) distance of every pixel's centre from ``centre`` (row, column), in pixels."""
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]]
+    return np.hypot(rows + 0.5 - centre[0], cols + 0.5 - centre[1])
+
+
 def _smoothed(img: np.ndarray, window: float, centre: tuple[float, float]) -> np.ndarray:
     """(H, W, C) smoothed by a Gaussian whose std grows with the distance d from the bulb's
     image ``centre`` (row, column): d / 4 pixels, at most ``window``. Multiple scattering is
@@ -253,7 +259,7 @@ def _smoothed(img: np.ndarray, window: float, centre: tuple[float, float]) -> np
 
     h, w = img.shape[:2]
     rows, cols = np.mgrid[0:h, 0:w]
-    want = np.clip(np.hypot(rows + 0.5 - centre[0], cols + 0.5 - centre[1]) / 4.0, 0.0, window)
+    want = np.clip(_distance((h, w), centre) / 4.0, 0.0, window)
     levels = np.unique(np.concatenate([[0.0], np.linspace(0.5, window, max(int(2 * window), 1))]))
     blurred = np.stack([img if s == 0 else gaussian_filter(img, sigma=(s, s, 0), mode="nearest") for s in levels])
     # Per pixel, linear between the two levels that bracket the std it wants.
@@ -374,9 +380,7 @@ def _radial_profile(ratio: np.ndarray, ok: np.ndarray, centre: tuple[float, floa
     """(h, w, C) the ratio's mean over rings 1 pixel wide about the bulb's image ``centre``
     (only the ``ok`` pixels), interpolated linearly in the distance between the rings' mean
     distances (the ends held); 0 in a channel where the ratio is 0 throughout."""
-    h, w = ratio.shape[:2]
-    rows, cols = np.mgrid[0:h, 0:w]
-    dist = np.hypot(rows + 0.5 - centre[0], cols + 0.5 - centre[1])
+    dist = _distance(ratio.shape[:2], centre)
     ring = np.floor(dist).astype(int)
     out = np.zeros_like(ratio)
     for c in range(ratio.shape[-1]):

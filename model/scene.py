@@ -353,14 +353,12 @@ def image_symmetries(scene: Scene, tol: float = 1e-9) -> list[np.ndarray]:
     list of (H·W,) int arrays: map[p] is the flat (row-major) pixel that symmetry sends
     pixel p to (the identity first); [identity] when the setup has no symmetry.
     """
+    from .optics import camera_basis  # optics imports this module
+
     nx, ny = scene.camera.resolution
     identity = np.arange(nx * ny)
     pos = np.asarray(scene.camera.position, float)
-    f = np.asarray(scene.camera.look_at, float) - pos
-    f = f / np.linalg.norm(f)
-    right = np.cross(f, np.asarray(scene.camera.up, float))
-    right = right / np.linalg.norm(right)
-    up = np.cross(right, f)
+    f, right, up = (np.asarray(v, float) for v in camera_basis(scene.camera))
     centre = np.asarray(scene.source.position, float)
     scale = max(float(np.max(np.abs(pos))), float(scene.tank.width), 1.0)
     mirrors = [np.diag([sx, sy, 1.0]) for sx in (1.0, -1.0) for sy in (1.0, -1.0)]

@@ -158,8 +158,9 @@ def test_orders_and_roulette_are_consistent(centred_96):
 
 def test_directions_guided_toward_the_bulb_do_not_bias():
     # Drawing a share of the new directions toward the bulb (MCSettings.guide; 0.25 by
-    # default, the compiled loop the other tests share) changes the estimator's variance, not its mean: the glow with all orders, in
-    # the whole image and in rings about the bulb's image, agrees with phase sampling alone.
+    # default, the compiled loop the other tests share) changes the estimator's variance,
+    # not its mean: the glow with all orders, in the whole image and in rings about the
+    # bulb's image, agrees with phase sampling alone.
     scene = make_scene(**{"camera.resolution": [48, 48]})
     medium = Medium.hg([1e-4], [0.008], [0.85])
     runs = [render_mc(scene, medium, settings=MCSettings(spp=256, seed=11 + k, guide=guide, progress=False))
