@@ -85,7 +85,9 @@ def uniforms(seed: int, path, event, n: int, dtype=jnp.float32):
     seed is reproducible bit for bit on the same machine. (JAX's threefry costs 22 ns per
     number on this CPU, this 2 ns.)
     """
-    key = _lowbias32(jnp.asarray(path).astype(jnp.uint32) ^ jnp.uint32(seed * 0x9E3779B1 & 0xFFFFFFFF))
+    # uint32 arithmetic wraps modulo 2³²: the same key as (seed·0x9E3779B1) & 0xFFFFFFFF on the host
+    seed = jnp.asarray(seed % 2**32 if isinstance(seed, int) else seed).astype(jnp.uint32)
+    key = _lowbias32(jnp.asarray(path).astype(jnp.uint32) ^ (seed * jnp.uint32(0x9E3779B1)))
     key = _lowbias32(key + jnp.asarray(event).astype(jnp.uint32) * jnp.uint32(0x9E3779B9))
     dims = jnp.arange(n, dtype=jnp.uint32) * jnp.uint32(0x85EBCA6B) + jnp.uint32(0x27D4EB2F)
     h = _lowbias32(key[..., None] ^ dims)
@@ -304,7 +306,7 @@ class _State(eqx.Module):
     path_id: Array  # global index of the path in the slot (its random stream)
     event: Array  # events so far on this path
     next_path: Array  # scalar: index of the next path to start
-    seed: int = eqx.field(static=True)
+    seed: Array  # uint32 scalar, traced: a new seed reuses the compiled loop
     # accumulators per (pixel, channel): sums of totals and their squares
     acc: Array  # (n_pixels, C, 6 [+ 5]): total, total², single, single², direct, (total − direct)² [, tallies]
 
@@ -735,7 +737,8 @@ def _trace(scene: Scene, medium: Medium, radiance, rays, n_sources: int, n_pixel
     dtype = jnp.float32
     c = medium.n_channels
     n_paths = n_sources * settings.spp * c
-    slots = int(min(settings.slots, max(1024, n_paths)))
+    # A power of two: runs of other sizes and paths per pixel share the compiled loop.
+    slots = int(min(settings.slots, max(1024, 1 << (n_paths - 1).bit_length())))
     geo = _geometry(scene)
     par = _params(medium, radiance, dtype)
     zeros = jnp.zeros(slots, dtype)
@@ -745,14 +748,17 @@ def _trace(scene: Scene, medium: Medium, radiance, rays, n_sources: int, n_pixel
                 total=zeros, single=zeros, direct=zeros, length=zeros, score_g=zeros,
                 tally=jnp.zeros((slots, len(_TALLIES)), dtype), channel=jnp.zeros(slots, jnp.int32),
                 pixel=jnp.zeros(slots, jnp.int32), alive=jnp.zeros(slots, bool), path_id=jnp.zeros(slots, jnp.int64),
-                event=jnp.zeros(slots, jnp.int32), next_path=jnp.array(0, jnp.int64), seed=int(settings.seed),
+                event=jnp.zeros(slots, jnp.int32), next_path=jnp.array(0, jnp.int64),
+                seed=jnp.asarray(int(settings.seed) % 2**32, jnp.uint32),
                 acc=jnp.zeros((n_pixels, c, 6 + (len(_TALLIES) if settings.tallies else 0)), jnp.float64))
     geo = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if isinstance(a, jax.Array) else a, geo)
     start = time.perf_counter()
     progress = _Progress(description, n_paths, settings.progress)
     while True:
-        st = _run_chunk(st, geo, par, rays, n_paths, c, n_sources, settings.iterations_per_call, settings.max_order,
-                        settings.roulette_floor, bool(settings.tallies), float(settings.guide))
+        # The counts and the roulette floor as arrays (traced), the structure as Python values (static).
+        st = _run_chunk(st, geo, par, rays, jnp.asarray(n_paths, jnp.int64), c, jnp.asarray(n_sources, jnp.int64),
+                        jnp.asarray(settings.iterations_per_call, jnp.int32), settings.max_order,
+                        jnp.asarray(settings.roulette_floor, dtype), bool(settings.tallies), float(settings.guide))
         started = int(st.next_path)
         live = int(jnp.sum(st.alive))
         progress.update(started - live)

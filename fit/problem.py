@@ -89,10 +89,11 @@ class FitProblem:
 
     @property
     def reference_terms(self) -> tuple[np.ndarray, np.ndarray]:
-        """(reference (C, P), ms_terms (C, MS_TERMS, P or 1)): the per-pixel inputs of
-        ``predict_q`` besides the geometry (zeros, no correction, for single scattering)."""
+        """(reference (C, P), ms_terms (C, MS_TERMS, P)): the per-pixel inputs of
+        ``predict_q`` besides the geometry (zeros, no correction, for single scattering:
+        of the same shape as a correction's, so that both fits run one compiled program)."""
         if self.ms_terms is None:
-            return self.reference, np.zeros((self.n_channels, MS_TERMS, 1))
+            return self.reference, np.zeros((self.n_channels, MS_TERMS, self.reference.shape[-1]))
         return self.reference, np.asarray(self.ms_terms, float)
 
 

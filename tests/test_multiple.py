@@ -149,7 +149,7 @@ def test_corrected_fit_recovers_the_truth_the_single_scattering_fit_misses(ms_ph
 
 
 def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
-    scene = make_scene(**{"camera.resolution": [40, 40]})
+    scene = make_scene(**{"camera.resolution": [48, 48]})
     setup = write_setup(tmp_path / "setup.toml", scene)
     rc, err = run_cli(capsys, "synth", "--setup", str(setup), "--material", "Lowfat Milk", "--volume-ml", "1",
                       "--spp", "32", "--stack", "none", "--seed", "2", "--out", str(tmp_path / "s"))
