@@ -1,6 +1,7 @@
 """The Monte Carlo renderer: against the model in single scattering, HG sampling,
 an analytic infinite-medium solution with all orders, reproducibility, roulette."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -256,3 +257,17 @@ def test_phase_score_tally_is_the_derivative_in_g():
     mean, se = np.mean(runs), np.std(runs, ddof=1) / np.sqrt(len(runs))
     print("PG", mean / exact - 1, se / exact)
     assert abs(mean - exact) < 4 * se and abs(mean / exact - 1) < 0.1, (mean, se, exact)
+
+
+def test_a_new_seed_or_path_count_reuses_the_compiled_loop(caplog):
+    """The seed and the path counts are traced: the correction's 8 seeds per correction,
+    each compiled anew while the seed was static, cost 9-10 s apiece."""
+    import logging
+
+    scene = make_scene(**{"camera.resolution": [16, 16]})
+    first = render_mc(scene, MEDIUM, settings=MCSettings(spp=4, seed=5, progress=False))
+    with jax.log_compiles(), caplog.at_level(logging.WARNING):
+        again = render_mc(scene, MEDIUM, settings=MCSettings(spp=3, seed=6, progress=False))
+    compiled = [r.getMessage() for r in caplog.records if "_run_chunk" in r.getMessage()]
+    assert not compiled, compiled
+    assert not np.allclose(first.image, again.image)
