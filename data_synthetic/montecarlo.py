@@ -77,7 +77,7 @@ def _lowbias32(x):
     return x ^ (x >> 16)
 
 
-def uniforms(seed: int, path, event, n: int, dtype=jnp.float32):
+def uniforms(seed: int | Array, path, event, n: int, dtype=jnp.float32):
     """n uniforms in [0, 1) for each (path, event): a counter-based generator.
 
     Every number is a hash of (seed, global path index, event number, dimension), so a
