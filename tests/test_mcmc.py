@@ -100,7 +100,7 @@ def test_laplace_intervals_are_calibrated_over_noise_draws(small):
         result, _ = fit_summary(problem, fit_least_squares(problem, theta0=start))
         for c, ch in enumerate(scene.channels):
             truth = {"sigma_a": TRUTH["sigma_a"][c], "sigma_s": TRUTH["sigma_s"][c],
-                     "sigma_t": TRUTH["sigma_s"][c] + TRUTH["sigma_a"][c], "g": TRUTH["g"][c]}
+                     "sigma_t": sigma_t[c], "g": TRUTH["g"][c]}
             for key in hits:
                 est = result["estimates"][ch][key]
                 hits[key] += est["ci90"][0] <= truth[key] <= est["ci90"][1]
