@@ -483,6 +483,7 @@ def _add_tally(tally, c, order, length, score_g):
                               single * length, single * score_g], axis=-1)
 
 
+ALL_ORDERS = 2**30  # the order limit that keeps all orders (``MCSettings.max_order`` None)
 GUIDE_ANGLE = 0.5 * np.pi  # the widest angle from the bulb of a guided direction
 
 
@@ -496,8 +497,6 @@ def _direction_pdf(direction, phase_pdf, axis, guide: float):
     makes h small only rarely (density ∝ h): the excess of multiple scattering then rides
     on rare near misses with an estimate whose variance grows as log(1/radius). A density
     ∝ 1 / ψ ∝ 1 / h cancels that 1 / h."""
-    if guide <= 0:
-        return phase_pdf
     cos_psi = jnp.sum(direction * axis, axis=-1)
     sin_psi = jnp.maximum(jnp.linalg.norm(jnp.cross(direction, axis), axis=-1), 1e-7)  # exact near ψ = 0
     toward = jnp.where(cos_psi >= np.cos(GUIDE_ANGLE) - 1e-7, 1.0 / (2.0 * np.pi * GUIDE_ANGLE * sin_psi), 0.0)
@@ -525,7 +524,7 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     t_surf = jnp.minimum(jnp.minimum(t_box, t_bulb), t_front)
     at_front = to_front & (t_front <= jnp.minimum(t_box, t_bulb))
     at_bulb = (t_bulb <= jnp.minimum(t_box, t_front)) & ~at_front
-    can_scatter = (st.order < max_order) if max_order is not None else jnp.ones_like(alive)
+    can_scatter = st.order < max_order  # traced: ALL_ORDERS for no limit
     transmit = jnp.exp(-sigma_t * t_surf)
 
     # The bulb reached along a sampled direction: MIS weight against the light-sampling
@@ -618,18 +617,15 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     lobe = jnp.sum(u[:, 3:4] * cum[:, -1:] > cum, axis=-1)
     g_pick = jnp.take_along_axis(lobe_g, jnp.minimum(lobe, lobe_g.shape[-1] - 1)[:, None], axis=-1)[:, 0]
     mu_hg = sample_hg(u[:, 4], g_pick)
-    if guide > 0:
-        guided = u[:, 16] < guide
-        w_new = jnp.where(guided[:, None], _around(axis0, cos_bounded(u[:, 4] * GUIDE_ANGLE), u[:, 5]),
-                          _around(w, mu_hg, u[:, 5]))
-        mu_new = jnp.clip(jnp.sum(w_new * w, axis=-1), -1.0, 1.0)
-        phase_new = _phase(mu_new, lobe_w, lobe_g)
-        pdf_new = _direction_pdf(w_new, phase_new / cum[:, -1], axis0, guide)
-        beta_s = beta_s * phase_new / jnp.maximum(pdf_new, 1e-30)
-    else:
-        mu_new = mu_hg
-        w_new = _around(w, mu_new, u[:, 5])
-        pdf_new = _phase(mu_new, lobe_w, lobe_g) / cum[:, -1]
+    # (``guide`` is traced, so runs with and without guiding share the compiled loop; at 0 the
+    # mixture is the phase function's own sampling.)
+    guided = u[:, 16] < guide
+    w_new = jnp.where(guided[:, None], _around(axis0, cos_bounded(u[:, 4] * GUIDE_ANGLE), u[:, 5]),
+                      _around(w, mu_hg, u[:, 5]))
+    mu_new = jnp.clip(jnp.sum(w_new * w, axis=-1), -1.0, 1.0)
+    phase_new = _phase(mu_new, lobe_w, lobe_g)
+    pdf_new = _direction_pdf(w_new, phase_new / cum[:, -1], axis0, guide)
+    beta_s = beta_s * phase_new / jnp.maximum(pdf_new, 1e-30)
     pdf_c0 = _cone_pdf(w_new, axis0, omc0, cone0) * (1.0 + rho_eq)
     pdf_c1 = _cone_pdf(w_new, axis1, omc1, cone1)
     pdf_c2 = _cone_pdf(w_new, axis2, omc2, cone2)
@@ -754,11 +750,14 @@ def _trace(scene: Scene, medium: Medium, radiance, rays, n_sources: int, n_pixel
     geo = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if isinstance(a, jax.Array) else a, geo)
     start = time.perf_counter()
     progress = _Progress(description, n_paths, settings.progress)
+    max_order = jnp.asarray(ALL_ORDERS if settings.max_order is None else settings.max_order, jnp.int32)
     while True:
-        # The counts and the roulette floor as arrays (traced), the structure as Python values (static).
+        # The counts, the order limit, the roulette floor and the guided share as arrays
+        # (traced: one compiled loop for all of them), the structure as Python values (static).
         st = _run_chunk(st, geo, par, rays, jnp.asarray(n_paths, jnp.int64), c, jnp.asarray(n_sources, jnp.int64),
-                        jnp.asarray(settings.iterations_per_call, jnp.int32), settings.max_order,
-                        jnp.asarray(settings.roulette_floor, dtype), bool(settings.tallies), float(settings.guide))
+                        jnp.asarray(settings.iterations_per_call, jnp.int32), max_order,
+                        jnp.asarray(settings.roulette_floor, dtype), bool(settings.tallies),
+                        jnp.asarray(settings.guide, dtype))
         started = int(st.next_path)
         live = int(jnp.sum(st.alive))
         progress.update(started - live)
@@ -865,10 +864,15 @@ def fluence_mc(scene: Scene, medium: Medium, points, source_radiance=1.0, settin
     settings = settings or MCSettings()
     if with_tallies:
         settings = dataclasses.replace(settings, tallies=True)
-    pts = jnp.asarray(np.atleast_2d(points), float)
-    rays = ProbeRays(points=pts)
-    mean, var, single, _, direct, glow_var, tallies, *_ = _trace(scene, medium, source_radiance, rays, pts.shape[0],
-                                                                 pts.shape[0], settings, "fluence")
+    pts = np.atleast_2d(np.asarray(points, float))
+    n = pts.shape[0]
+    # Padded to a power of two (copies of the first point, which no path starts from): runs
+    # with a few points more or less share the compiled loop.
+    padded = np.concatenate([pts, np.repeat(pts[:1], max(8, 1 << (n - 1).bit_length()) - n, axis=0)])
+    rays = ProbeRays(points=jnp.asarray(padded))
+    mean, var, single, _, direct, glow_var, tallies, *_ = (
+        a[:n] if isinstance(a, np.ndarray) else a
+        for a in _trace(scene, medium, source_radiance, rays, n, len(padded), settings, "fluence"))
     if with_tallies:
         return mean, var, mean - direct, glow_var, single, tallies
     return mean, var, mean - direct, glow_var

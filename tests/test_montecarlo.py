@@ -260,14 +260,23 @@ def test_phase_score_tally_is_the_derivative_in_g():
 
 
 def test_a_new_seed_or_path_count_reuses_the_compiled_loop(caplog):
-    """The seed and the path counts are traced: the correction's 8 seeds per correction,
-    each compiled anew while the seed was static, cost 9-10 s apiece."""
+    """The seed, the path counts, the order limit and the guided share are traced: the
+    correction's 8 seeds per correction, each compiled anew while the seed was static,
+    cost 9-10 s apiece; so does every other program of the loop. Probe points are padded
+    to a power of two."""
     import logging
 
     scene = make_scene(**{"camera.resolution": [16, 16]})
     first = render_mc(scene, MEDIUM, settings=MCSettings(spp=4, seed=5, progress=False))
+    points = np.array([[0.0, 0.0, -100.0], [10.0, 0.0, -100.0], [0.0, 10.0, -120.0]])
+    probe = fluence_mc(scene, MEDIUM, points, settings=MCSettings(spp=64, seed=1, progress=False))
+    assert probe[0].shape[0] == 3
     with jax.log_compiles(), caplog.at_level(logging.WARNING):
-        again = render_mc(scene, MEDIUM, settings=MCSettings(spp=3, seed=6, progress=False))
+        again = render_mc(scene, MEDIUM, settings=MCSettings(spp=3, seed=6, max_order=1, guide=0.0, progress=False))
+        more = fluence_mc(scene, MEDIUM, np.vstack([points, points[:2] + 5.0]),
+                          settings=MCSettings(spp=64, seed=1, max_order=2, progress=False))
     compiled = [r.getMessage() for r in caplog.records if "_run_chunk" in r.getMessage()]
     assert not compiled, compiled
     assert not np.allclose(first.image, again.image)
+    assert np.all(again.image - again.direct == pytest.approx(again.single))  # only once-scattered light kept
+    assert more[0].shape == (5,) + probe[0].shape[1:] and np.all(more[2] > 0)
