@@ -24,12 +24,15 @@ compared with the surrogate's, and a difference above 0.5 is a warning.
 Burn-in and thinning come from the integrated autocorrelation time τ (emcee's
 estimator): the first 2 max τ steps are dropped, the rest thinned by max(1, min τ / 2);
 fewer than 50 τ steps, or an acceptance fraction outside [0.15, 0.75], is a warning.
-Chains are written to an HDF5 file (emcee.backends.HDFBackend), one group per channel,
-so a run that was interrupted continues where it stopped.
+Chains are written to an HDF5 file (emcee.backends.HDFBackend's layout), one group per
+channel, so a run that was interrupted continues where it stopped; steps are written in
+blocks of up to ``FLUSH_SECONDS`` (``_BlockHDFBackend``), which is what an interrupted run
+can lose.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -99,7 +102,7 @@ def _surrogate_loglike(x, taylor, centre, m, w, r, path, scale):
     return -0.5 * jnp.sum(((m - model) * w) ** 2) / scale
 
 
-@eqx.filter_jit
+@jax.jit  # (arrays only: jax.jit's dispatch, 2 ms a call less than eqx.filter_jit's, twice a step)
 def _log_prob(xs, taylor, centre, m, w, r, path, scale, log_l, prior_std):
     """Log-posterior of every walker (K, 5) -> (K,); -inf outside the priors' support."""
     like = jax.vmap(_surrogate_loglike, in_axes=(0, None, None, None, None, None, None, None))(
@@ -120,11 +123,54 @@ def log_likelihood_exact(problem: FitProblem, c: int, xs: np.ndarray, w: np.ndar
     return -0.5 * np.sum(((problem.measurement[c] - model) * w) ** 2, axis=-1) / scale
 
 
+FLUSH_SECONDS = 5.0  # longest stretch of sampling an interrupted run loses
+
+
+class _BlockHDFBackend(emcee.backends.HDFBackend):
+    """emcee's HDFBackend with its steps written in blocks.
+
+    emcee's opens the file for every step: 13 ms a step, 3× the cost of sampling 300 steps
+    of 24 walkers on a 48×48 image (measured: 6.3 s in memory, 18.6 s with the file, 3
+    channels). This one keeps the steps of up to ``FLUSH_SECONDS`` in memory and writes
+    them with one opening of the file, in emcee's layout (a file either writes can resume).
+    ``flush`` must follow a run (``run_mcmc`` does, also when it is interrupted)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._pending = []
+        self._since = time.monotonic()
+
+    def save_step(self, state, accepted):
+        if not self._pending:  # emcee's check reads the file three times: once per block
+            self._check(state, accepted)
+        blobs = None if state.blobs is None else np.array(state.blobs)
+        self._pending.append((np.array(state.coords), np.array(state.log_prob), blobs, np.array(accepted),
+                              state.random_state))
+        if time.monotonic() - self._since > FLUSH_SECONDS:
+            self.flush()
+
+    def flush(self):
+        if self._pending:
+            with self.open("a") as f:
+                g = f[self.name]
+                start, n = int(g.attrs["iteration"]), len(self._pending)
+                g["chain"][start:start + n] = np.stack([p[0] for p in self._pending])
+                g["log_prob"][start:start + n] = np.stack([p[1] for p in self._pending])
+                if self._pending[0][2] is not None:
+                    g["blobs"][start:start + n] = np.stack([p[2] for p in self._pending])
+                g["accepted"][:] += np.sum([p[3] for p in self._pending], axis=0)
+                for i, v in enumerate(self._pending[-1][4]):
+                    g.attrs[f"random_state_{i}"] = v
+                g.attrs["iteration"] = start + n
+            self._pending = []
+        self._since = time.monotonic()
+
+
 def _backend(settings: McmcSettings, name: str, walkers: int):
     """An HDF5 backend that resumes a run of the same shape, or None (in memory)."""
     if settings.chains is None:
         return None, 0
-    backend = emcee.backends.HDFBackend(str(settings.chains), name=name)
+    backend = _BlockHDFBackend(str(settings.chains), name=name)
     try:
         done = backend.iteration
         shape = backend.shape
@@ -175,8 +221,12 @@ def run_mcmc(problem: FitProblem, lsq: LsqResult, settings: McmcSettings | None 
         sampler.random_state = np.random.RandomState(settings.seed + c).get_state()
         remaining = max(settings.steps - done, 0)
         if remaining:
-            sampler.run_mcmc(start, remaining, progress=settings.progress,
-                             progress_kwargs={"desc": f"MCMC {ch}"} if settings.progress else None)
+            try:
+                sampler.run_mcmc(start, remaining, progress=settings.progress,
+                                 progress_kwargs={"desc": f"MCMC {ch}"} if settings.progress else None)
+            finally:
+                if backend is not None:
+                    backend.flush()
         n_steps = sampler.iteration
         tau = np.asarray(sampler.get_autocorr_time(tol=0), float)
         tau = np.where(np.isfinite(tau) & (tau > 0), tau, n_steps)

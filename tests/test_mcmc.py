@@ -115,3 +115,46 @@ def test_laplace_intervals_are_calibrated_over_noise_draws(small):
     # σt unbiased: the mean error within 3 standard errors (a bounded albedo left it at +0.5 std)
     z_t = np.array(values["sigma_t"]) / np.array(stds["sigma_t"])
     assert abs(z_t.mean()) < 3 * z_t.std() / np.sqrt(len(z_t)), z_t.mean()
+
+
+def test_chains_written_in_blocks_are_emcees_and_resume_either_way(tmp_path, monkeypatch):
+    """The block-writing backend leaves the file emcee's own HDFBackend writes (chain,
+    log-probability, acceptance, random state), and a run resumed from it, by either
+    backend, continues the uninterrupted run exactly."""
+    import emcee
+
+    import fit.mcmc as mcmc
+
+    def log_prob(xs):
+        return -0.5 * np.sum(xs**2 / np.array([1.0, 4.0]), axis=1)
+
+    def run(backend_cls, path, steps, start=None):
+        backend = backend_cls(str(path), name="R")
+        if start is not None:
+            backend.reset(8, 2)
+        sampler = emcee.EnsembleSampler(8, 2, log_prob, vectorize=True, backend=backend)
+        sampler.random_state = np.random.RandomState(7).get_state()
+        sampler.run_mcmc(start, steps - (0 if start is not None else backend.iteration), progress=False)
+        if hasattr(backend, "flush"):
+            backend.flush()
+        return emcee.backends.HDFBackend(str(path), name="R", read_only=True)
+
+    start = np.random.default_rng(0).normal(size=(8, 2))
+    plain = run(emcee.backends.HDFBackend, tmp_path / "plain.h5", 120, start)
+    monkeypatch.setattr(mcmc, "FLUSH_SECONDS", 1e-9)  # a block at every step, as if interrupted anywhere
+    every = run(mcmc._BlockHDFBackend, tmp_path / "every.h5", 120, start)
+    monkeypatch.setattr(mcmc, "FLUSH_SECONDS", 1e9)  # one block at the end
+    blocks = run(mcmc._BlockHDFBackend, tmp_path / "blocks.h5", 50, start)
+    for other in (every, blocks):
+        n = other.iteration
+        np.testing.assert_array_equal(other.get_chain(), plain.get_chain()[:n])
+        np.testing.assert_array_equal(other.get_log_prob(), plain.get_log_prob()[:n])
+    np.testing.assert_array_equal(every.accepted, plain.accepted)
+    # resumed: by emcee's backend from the block-written file, and the other way round
+    resumed = run(emcee.backends.HDFBackend, tmp_path / "blocks.h5", 120)
+    np.testing.assert_array_equal(resumed.get_chain(), plain.get_chain())
+    assert run(emcee.backends.HDFBackend, tmp_path / "half.h5", 50, start).iteration == 50
+    resumed = run(mcmc._BlockHDFBackend, tmp_path / "half.h5", 120)
+    assert resumed.iteration == 120
+    np.testing.assert_array_equal(resumed.get_chain(), plain.get_chain())
+    np.testing.assert_array_equal(resumed.accepted, plain.accepted)
