@@ -38,10 +38,11 @@ def test_model_gradient_matches_finite_differences():
     path = jnp.full(n, 120.0)
     theta = jnp.asarray(to_theta(2e-3, 0.9, 0.85, 1e6))
 
+    @jax.jit  # one program (run eagerly, each of the model's operations compiled on its own: 45 s)
     def f(t):
         return jnp.sum(predict_channel(geom, t, reference, path) * jnp.linspace(0.5, 1.5, n))
 
-    grad = np.asarray(jax.grad(f)(theta))
+    grad = np.asarray(jax.jit(jax.grad(f))(theta))
     for i in range(4):
         h = 1e-3
         e = np.zeros(4)
