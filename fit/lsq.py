@@ -418,13 +418,18 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
         if k == 1:
             # The floored pass can leave u hundreds of standard deviations from this pass's
             # optimum: Gauss–Newton on the sample first, at a fraction of the cost.
-            u_s, ok_s, _ = (np.asarray(a) for a in _solve(geom_sample, jnp.asarray(u), *sample_args, *polish,
-                                                          polish=True))
-            u_s = np.where((ok_s & np.all(np.isfinite(u_s), axis=1))[:, None], u_s, u)
+            u_s, ok_s, steps_s = (np.asarray(a) for a in _solve(geom_sample, jnp.asarray(u), *sample_args, *polish,
+                                                                polish=True))
+            ok_s = ok_s & np.all(np.isfinite(u_s), axis=1)
+            u_s = np.where(ok_s[:, None], u_s, u)
         else:
             u_s = u
-        u_gn, ok_gn, steps_gn = (np.asarray(a) for a in _solve(geom, jnp.asarray(u_s), *solve_args, *polish,
-                                                               polish=True))
+        if k == 1 and keep.all():
+            # The sample was the whole image (at most SAMPLE_PIXELS): its polish was this one.
+            u_gn, ok_gn, steps_gn = u_s, ok_s, steps_s
+        else:
+            u_gn, ok_gn, steps_gn = (np.asarray(a) for a in _solve(geom, jnp.asarray(u_s), *solve_args, *polish,
+                                                                   polish=True))
         ok_gn = ok_gn & np.all(np.isfinite(u_gn), axis=1)
         q_gn = u_to_q(np.where(ok_gn[:, None], u_gn, u))
         model_gn, t_gn = _model_at(problem, q_gn)
@@ -432,7 +437,12 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
         # renderer's rounding moves the loss by ~10⁻⁸ of itself).
         ok_gn = ok_gn & (_loss_of(problem, model_gn, w, q_gn) <= loss_start * (1 + 1e-7) + 1e-3)
         if not ok_gn.all():
-            u_lm, ok_lm, steps_lm = (np.asarray(a) for a in _solve(geom, jnp.asarray(u), *solve_args, *tols,
+            # Levenberg–Marquardt for the channels Gauss–Newton failed (e.g. singular where the
+            # first pass left σt near 0, its log's column of the Jacobian vanishing); the others
+            # start at their optimum, where it stops in a few steps (the channels run one after
+            # another), and keep Gauss–Newton's.
+            start = np.where(ok_gn[:, None], u_gn, u)
+            u_lm, ok_lm, steps_lm = (np.asarray(a) for a in _solve(geom, jnp.asarray(start), *solve_args, *tols,
                                                                    jnp.ones_like(u), max_steps))
             u_gn = np.where(ok_gn[:, None], u_gn, u_lm)
             steps_gn = np.where(ok_gn, steps_gn, steps_gn + steps_lm)
