@@ -67,13 +67,21 @@ def milk_mc(tmp_path_factory):
     return scene, folder, truth
 
 
-def test_fit_recovers_monte_carlo_truth(milk_mc, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def milk_fit(milk_mc, tmp_path_factory):
+    """`dilumen fit` of milk_mc: its output folder (the recovery and the report's tests)."""
+    from dilumen.cli import main
+
+    _, folder, _ = milk_mc
+    out = tmp_path_factory.mktemp("milk_fit") / "fit"
+    assert main(["fit", str(folder / "measurement"), "--reference", str(folder / "reference"), "--setup",
+                 str(folder / "setup.toml"), "--out", str(out), "--volume-ml", "0.3", "--no-ms-check"]) == 0
+    return out
+
+
+def test_fit_recovers_monte_carlo_truth(milk_mc, milk_fit, tmp_path, capsys):
     scene, folder, truth = milk_mc
-    setup = folder / "setup.toml"
-    out = tmp_path / "fit"
-    rc, err = run_cli(capsys, "fit", str(folder / "measurement"), "--reference", str(folder / "reference"), "--setup",
-                   str(setup), "--out", str(out), "--volume-ml", "0.3", "--no-ms-check")
-    assert rc == 0, err
+    out = milk_fit
     result = json.loads((out / "fit.json").read_text())
     for c, ch in enumerate(scene.channels):
         est = result["estimates"][ch]
@@ -147,15 +155,12 @@ def _browse_with_qt(report, shot):
     return out["errors"], out["images"]
 
 
-def test_report_opens_in_a_headless_browser(milk_mc, tmp_path, capsys):
+def test_report_opens_in_a_headless_browser(milk_mc, milk_fit, tmp_path, capsys):
     """The report in a headless Chromium (playwright's, or Qt WebEngine's from PyPI): no
     console errors, every image decoded, a screenshot. Skipped only where neither is
     installed."""
-    scene, folder, _ = milk_mc
-    out = tmp_path / "fit"
-    rc, err = run_cli(capsys, "fit", str(folder / "measurement"), "--reference", str(folder / "reference"),
-                      "--setup", str(folder / "setup.toml"), "--out", str(out), "--no-ms-check")
-    assert rc == 0, err
+    scene, _, _ = milk_mc
+    out = milk_fit
     report = tmp_path / "report.html"
     rc, err = run_cli(capsys, "report", str(out), "--out", str(report))
     assert rc == 0, err
