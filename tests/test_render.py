@@ -294,10 +294,11 @@ def _image_of(geom, params):
     return render(geom, Medium.hg(sigma_a, sigma_s, g), radiance)
 
 
-# Compiled once per test process, shared by the parametrised cases.
+# Compiled once per test process, shared by the parametrised cases. Forward mode, as the
+# fit and the sampler differentiate the renderer (reverse mode through the model is
+# checked against finite differences in tests/test_fit.py; its program here cost 42 s).
 _jacobian = jax.jit(jax.jacfwd(_image_of, argnums=1))
 _image = jax.jit(_image_of)
-_gradient_of_sum = jax.jit(jax.grad(lambda geom, p: jnp.sum(_image_of(geom, p)), argnums=1))
 
 
 def test_gradients_match_finite_differences(tiny_geometry):
@@ -317,5 +318,5 @@ def test_gradients_match_finite_differences(tiny_geometry):
 @pytest.mark.parametrize("sigma_a,sigma_s", [(0.0, 1e-7), (1e-3, 0.05)])
 def test_gradients_are_finite_across_the_valid_range(tiny_geometry, g, sigma_a, sigma_s):
     params = jnp.array([sigma_a] * 3 + [sigma_s] * 3 + [g] * 3 + [1.0])
-    grad = _gradient_of_sum(tiny_geometry, params)
-    assert bool(jnp.all(jnp.isfinite(grad)))
+    jac = _jacobian(tiny_geometry, params)
+    assert bool(jnp.all(jnp.isfinite(jac)))
