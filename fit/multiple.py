@@ -87,6 +87,11 @@ lowfat milk G and B σt −6.8/−5.2 %, its R channel lost with the single-scat
 unphysical minimum (σa < 0, g −0.88), which the start inherits. From the truth's own
 correction regular milk fits to σs +1.7/−5.1/+1.6 %, σt +0.9/−4.8/+1.4 % (512 paths per
 pixel; with the plain window −12…−19 %). fit.result warns above 50 %.
+The G channels' σt is not a channel's bias but noise that σt takes from the glow's shape
+(κ fixed): espresso's photographs refitted at correction seeds 2, 1000, 2000 gave σt
+R −2.4/−8.4/−3.5 %, G +0.7/+4.9/+4.0 %, B −0.3/+2.1/+3.2 % (σt jumping by up to 10 %
+between corrections), and with the photos' R and G swapped the errors followed neither;
+with κ free σt came within 1 % at seeds 2 and 1000, σs then −4.4/+5.3/+0.4 % at 1000.
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
