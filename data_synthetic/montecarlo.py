@@ -728,13 +728,19 @@ def _params(medium: Medium, radiance, dtype) -> _Params:
                    radiance=jnp.broadcast_to(jnp.asarray(radiance, dtype), (c,)))
 
 
+def _power_of_two(n: int, least: int) -> int:
+    """The smallest power of two ≥ n, at least ``least``: sizes rounded so that runs of other
+    sizes share the compiled loop."""
+    return max(least, 1 << (n - 1).bit_length())
+
+
 def _trace(scene: Scene, medium: Medium, radiance, rays, n_sources: int, n_pixels: int, settings: MCSettings,
            description: str):
     dtype = jnp.float32
     c = medium.n_channels
     n_paths = n_sources * settings.spp * c
     # A power of two: runs of other sizes and paths per pixel share the compiled loop.
-    slots = int(min(settings.slots, max(1024, 1 << (n_paths - 1).bit_length())))
+    slots = int(min(settings.slots, _power_of_two(n_paths, 1024)))
     geo = _geometry(scene)
     par = _params(medium, radiance, dtype)
     zeros = jnp.zeros(slots, dtype)
@@ -868,7 +874,7 @@ def fluence_mc(scene: Scene, medium: Medium, points, source_radiance=1.0, settin
     n = pts.shape[0]
     # Padded to a power of two (copies of the first point, which no path starts from): runs
     # with a few points more or less share the compiled loop.
-    padded = np.concatenate([pts, np.repeat(pts[:1], max(8, 1 << (n - 1).bit_length()) - n, axis=0)])
+    padded = np.concatenate([pts, np.repeat(pts[:1], _power_of_two(n, 8) - n, axis=0)])
     rays = ProbeRays(points=jnp.asarray(padded))
     mean, var, single, _, direct, glow_var, tallies, *_ = (
         a[:n] if isinstance(a, np.ndarray) else a
