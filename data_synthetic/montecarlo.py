@@ -197,22 +197,27 @@ class MCResult(eqx.Module):
 
 
 class _Geometry(eqx.Module):
+    """The tank's numbers as arrays (traced: every setup shares the compiled loop), its
+    discrete features static."""
+
     half: Array  # (2,) half width and height
-    depth: float
-    wall: float
-    n_water: float
-    n_glass: float
-    ar_coated: bool = eqx.field(static=True)
+    depth: Array
+    wall: Array
+    n_water: Array
+    n_glass: Array
     center: Array  # (3,)
-    radius: float
+    radius: Array
+    has_wall: bool = eqx.field(static=True)
+    ar_coated: bool = eqx.field(static=True)
 
 
 def _geometry(scene: Scene) -> _Geometry:
     t = scene.tank
-    return _Geometry(half=jnp.array([t.width / 2, t.height / 2]), depth=float(t.depth), wall=float(t.wall),
-                     n_water=float(scene.medium_ior), n_glass=float(t.glass_ior) if t.wall > 0 else 1.0,
-                     ar_coated=bool(t.ar_coated), center=jnp.asarray(scene.source.position, float),
-                     radius=float(scene.source.radius))
+    return _Geometry(half=jnp.array([t.width / 2, t.height / 2]), depth=jnp.asarray(float(t.depth)),
+                     wall=jnp.asarray(float(t.wall)), n_water=jnp.asarray(float(scene.medium_ior)),
+                     n_glass=jnp.asarray(float(t.glass_ior) if t.wall > 0 else 1.0),
+                     center=jnp.asarray(scene.source.position, float), radius=jnp.asarray(float(scene.source.radius)),
+                     has_wall=bool(t.wall > 0), ar_coated=bool(t.ar_coated))
 
 
 def _box_exit(p, w, geo: _Geometry):
@@ -239,7 +244,7 @@ def _wall_reflection(cos_w, geo: _Geometry):
     sin_w2 = 1.0 - cos_w * cos_w
     cos_g = jnp.sqrt(jnp.clip(1.0 - (geo.n_water / geo.n_glass) ** 2 * sin_w2, 0.0, 1.0))
     r_b = fresnel_reflectance(cos_w, geo.n_water, geo.n_glass)
-    r_a = fresnel_reflectance(cos_g, geo.n_glass, 1.0) if geo.wall > 0 else jnp.zeros_like(cos_w)
+    r_a = fresnel_reflectance(cos_g, geo.n_glass, 1.0) if geo.has_wall else jnp.zeros_like(cos_w)
     if geo.ar_coated:
         r_b = jnp.where(r_b >= 1.0, 1.0, 0.0)
         r_a = jnp.where(r_a >= 1.0, 1.0, 0.0)
@@ -251,17 +256,22 @@ def _wall_reflection(cos_w, geo: _Geometry):
 
 class CameraRays(eqx.Module):
     """Camera paths: pixel (flat index into the valid-pixel list), start points spread over the
-    pixel by a randomly rotated low-discrepancy sequence (``_stratified_start``)."""
+    pixel by a randomly rotated low-discrepancy sequence (``_stratified_start``).
+
+    ``scene`` is ``model.render``'s traceable form of the setup (numbers as arrays, a one-pixel
+    camera of the same pitch), ``offset`` what shifts pixel coordinates to it: one compiled
+    loop for every setup and image size."""
 
     scene: Scene
     pixels: Array  # (N,) flat pixel indices (row-major) that see the tank
+    width: Array  # pixels per image row
+    offset: Array  # (2,) added to (row, col)
     stratified: bool = eqx.field(static=True, default=True)  # low-discrepancy points in each pixel
 
     def __call__(self, pixel_slot, u1, u2):
         pix = self.pixels[pixel_slot]
-        w = self.scene.camera.resolution[0]
-        row = (pix // w).astype(float) + u1
-        col = (pix % w).astype(float) + u2
+        row = (pix // self.width).astype(float) + u1 + self.offset[0]
+        col = (pix % self.width).astype(float) + u2 + self.offset[1]
         d = pixel_directions(self.scene.camera, row, col)
         wr = enter_water(self.scene.camera.position, d, self.scene.tank, self.scene.medium_ior)
         return wr.origin, wr.direction, wr.radiance_factor, pix
@@ -739,8 +749,9 @@ def _trace(scene: Scene, medium: Medium, radiance, rays, n_sources: int, n_pixel
     dtype = jnp.float32
     c = medium.n_channels
     n_paths = n_sources * settings.spp * c
-    # A power of two: runs of other sizes and paths per pixel share the compiled loop.
-    slots = int(min(settings.slots, _power_of_two(n_paths, 1024)))
+    # Always the full pool, even for runs of fewer paths (their idle slots cost less than a
+    # compilation, ~10 s): runs of every size and paths per pixel share the compiled loop.
+    slots = int(settings.slots)
     geo = _geometry(scene)
     par = _params(medium, radiance, dtype)
     zeros = jnp.zeros(slots, dtype)
@@ -826,16 +837,24 @@ def render_mc(scene: Scene, medium: Medium, source_radiance=1.0, settings: MCSet
     settings = settings or MCSettings()
     nx, ny = scene.camera.resolution
     # Only pixels whose footprint can see the tank get paths.
-    from model.render import pixel_corners_valid, trace_points
+    from model.render import pixel_corners_valid, trace_points, traceable_scene
 
     corners = pixel_corners_valid(scene)
     centres = trace_points(scene, (np.arange(ny)[:, None] + 0.5 + 0 * np.arange(nx)).ravel(),
                            (np.arange(nx)[None, :] + 0.5 + 0 * np.arange(ny)[:, None]).ravel())["valid"]
     seen = centres.reshape(ny, nx) | corners[:-1, :-1] | corners[1:, :-1] | corners[:-1, 1:] | corners[1:, 1:]
     pixels = np.flatnonzero(seen.ravel())
-    rays = CameraRays(scene=scene, pixels=jnp.asarray(pixels, jnp.int32))
-    mean, var, single, single_var, direct, glow_var, tallies, n_paths, secs = _trace(
-        scene, medium, source_radiance, rays, len(pixels), nx * ny, settings, "Monte Carlo")
+    # The pixel list and the image padded to powers of two (the padding never started, or
+    # sliced off): other image sizes share the compiled loop.
+    listed = np.concatenate([pixels, np.full(_power_of_two(len(pixels), 1 << 14) - len(pixels),
+                                             pixels[0] if len(pixels) else 0)])
+    arrays, row_shift, col_shift = traceable_scene(scene)
+    rays = CameraRays(scene=arrays, pixels=jnp.asarray(listed, jnp.int32), width=jnp.asarray(nx, jnp.int32),
+                      offset=jnp.asarray([row_shift, col_shift]))
+    mean, var, single, single_var, direct, glow_var, tallies, n_paths, secs = (
+        a[: nx * ny] if isinstance(a, np.ndarray) else a
+        for a in _trace(scene, medium, source_radiance, rays, len(pixels), _power_of_two(nx * ny, 1 << 14), settings,
+                        "Monte Carlo"))
     shape = (ny, nx, medium.n_channels)
     return MCResult(image=mean.reshape(shape), variance=var.reshape(shape), single=single.reshape(shape),
                     single_variance=single_var.reshape(shape), direct=direct.reshape(shape),

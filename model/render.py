@@ -78,6 +78,7 @@ __all__ = [
     "prepare_points",
     "restrict_to_pixels",
     "trace_points",
+    "traceable_scene",
     "pixel_corners_valid",
     "render",
     "render_components",
@@ -254,7 +255,7 @@ class RenderGeometry(eqx.Module):
     """Everything about the setup that the parameters do not change."""
 
     shape: tuple[int, int] = eqx.field(static=True)  # (height, width)
-    radius: float = eqx.field(static=True)
+    radius: Array  # of the bulb, mm (an array: setups that differ in it share compiled programs)
     settings: RenderSettings = eqx.field(static=True)
     near: _NearRays
     far: _FarRays
@@ -268,6 +269,24 @@ class RenderGeometry(eqx.Module):
 
 def _np(x) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
+
+
+def traceable_scene(scene: Scene) -> tuple[Scene, float, float]:
+    """The same setup with its numbers as float64 arrays (traced, not static) and a camera
+    of one pixel of the same pitch, and the shifts (rows, cols) that move image points to
+    it (x_s = (col − W/2) · pitch either way): jitted tracers of every setup and image
+    size then share one compiled program."""
+    import dataclasses
+
+    nx, ny = scene.camera.resolution
+    cam = scene.camera
+    one_pixel = dataclasses.replace(cam, resolution=(1, 1), sensor_width=float(cam.sensor_width) / nx)
+    canonical = dataclasses.replace(scene, camera=one_pixel, channels=("",))
+    arrays = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), canonical)
+    return arrays, 0.5 - 0.5 * ny, 0.5 - 0.5 * nx
+
+
+_TRACE_CHUNK = 1 << 13  # points per call of the tracer
 
 
 @eqx.filter_jit
@@ -297,9 +316,20 @@ def trace_points(scene: Scene, rows: ArrayLike, cols: ArrayLike) -> dict[str, np
     approach to the bulb's centre), ``hit``, ``t_hit`` and ``t_end`` (where the ray's
     glow ends: the bulb or the wall).
     """
-    rows = jnp.asarray(rows, jnp.float64)
-    cols = jnp.asarray(cols, jnp.float64)
-    out = {k: np.asarray(v) for k, v in _trace_jit(scene, rows, cols).items()}
+    rows, cols = np.broadcast_arrays(np.asarray(rows, np.float64), np.asarray(cols, np.float64))
+    shape = rows.shape
+    arrays, row_shift, col_shift = traceable_scene(scene)
+    rows, cols = rows.ravel() + row_shift, cols.ravel() + col_shift
+    # In chunks of one size, the last padded (copies of the first point): every count of
+    # points, like every setup, runs the one compiled program.
+    n = rows.size
+    padded = max(_TRACE_CHUNK, -(-n // _TRACE_CHUNK) * _TRACE_CHUNK)
+    rows = np.concatenate([rows, np.full(padded - n, rows[0] if n else 0.0)])
+    cols = np.concatenate([cols, np.full(padded - n, cols[0] if n else 0.0)])
+    chunks = [_trace_jit(arrays, jnp.asarray(rows[i : i + _TRACE_CHUNK]), jnp.asarray(cols[i : i + _TRACE_CHUNK]))
+              for i in range(0, padded, _TRACE_CHUNK)]
+    out = {k: np.concatenate([np.asarray(c[k]) for c in chunks])[:n] for k in chunks[0]}
+    out = {k: v.reshape(shape + v.shape[1:]) for k, v in out.items()}
     out["t_end"] = np.where(out["hit"], out["t_hit"], out["t_exit"])
     return out
 
@@ -600,7 +630,7 @@ def prepare_points(
     n = len(rows)
     bulb = _Bulb(index=np.flatnonzero(hit), weight=rays["factor"][hit], path=rays["t_hit"][hit])
     return RenderGeometry(
-        shape=(1, n), radius=float(scene.source.radius), settings=st,
+        shape=(1, n), radius=jnp.asarray(float(scene.source.radius), dtype), settings=st,
         near=_cast(near, dtype), far=_cast(far, dtype), table=_cast(table, dtype),
         mirror=_cast(mirror, dtype) if mirror is not None else None, bulb=_cast(bulb, dtype),
         bulb_coverage=jnp.asarray(hit[None, :], dtype),
@@ -707,7 +737,7 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
 
     return RenderGeometry(
         shape=(ny, nx),
-        radius=r,
+        radius=jnp.asarray(r, dtype),
         settings=st,
         near=cast(near),
         far=cast(far),
@@ -812,7 +842,6 @@ def _channel_images(geom: RenderGeometry, sigma_a, sigma_s, lobe_w, lobe_g, radi
     return glow, radiance * bulb
 
 
-@eqx.filter_jit
 def render_components(
     geom: RenderGeometry, medium: Medium, source_radiance: ArrayLike = 1.0
 ) -> tuple[Float[Array, "H W C"], Float[Array, "H W C"]]:
@@ -831,6 +860,13 @@ def render_components(
     -------
     glow, bulb : (H, W, C) arrays, radiance at the camera.
     """
+    # The radiance as an array: a Python number would be a static argument of the jitted
+    # render, compiled anew for every value.
+    return _render_components(geom, medium, jnp.asarray(source_radiance, geom.radiance_factor.dtype))
+
+
+@eqx.filter_jit
+def _render_components(geom: RenderGeometry, medium: Medium, source_radiance: Array):
     dtype = geom.radiance_factor.dtype
     c = medium.sigma_s.shape[0]
     radiance = jnp.broadcast_to(jnp.asarray(source_radiance, dtype), (c,))
