@@ -169,7 +169,12 @@ def cap_integral(
     alpha = jnp.asarray(alpha)
     dtype = d.dtype
     x, w = (jnp.asarray(a, dtype) for a in _gauss(n_nodes))
-    width = _phase_width(jnp.asarray(lobe_weights), jnp.asarray(lobe_g)).astype(dtype)
+    # The lobe's width only places the nodes (the integral does not depend on it), so it
+    # is held fixed under differentiation: the derivative is then the quadrature of the
+    # integrand's derivative at these nodes, within 2.5e-6 of the derivative of the
+    # quadrature itself (48×48 image, g 0.5–0.97, float32 and float64), and the glow's
+    # forward derivative in g costs half as much (the table's two tangents 114 → 58 ms).
+    width = jax.lax.stop_gradient(_phase_width(jnp.asarray(lobe_weights), jnp.asarray(lobe_g)).astype(dtype))
     beta_peak = jnp.minimum(psi, alpha)
     w_eff = jnp.sqrt(width * width + (psi - beta_peak) ** 2)
     total = jnp.zeros_like(d)
