@@ -145,12 +145,13 @@ def run(work: Path | None = None, names: list[str] | None = None, seed: int = 21
     reuse = bool(os.environ.get("DILUMEN_BENCH_REUSE"))  # with a WORKDIR: report the fits already there
     if work is None and os.environ.get("DILUMEN_BENCH_WORK"):
         work = Path(os.environ["DILUMEN_BENCH_WORK"])  # keep the photographs for a rerun
+    # Each case its own seeds, whichever subset runs, 100 apart: the correction's 8 batches
+    # take seed + 0…7, and cases one apart shared 7 of them (correlated errors).
     if work is None:
         with tempfile.TemporaryDirectory(prefix="dilumen-multiple-") as tmp:
-            return _text([_case(Path(tmp), *c, seed=seed + CASES.index(c)) for c in cases])
+            return _text([_case(Path(tmp), *c, seed=seed + 100 * CASES.index(c)) for c in cases])
     work.mkdir(parents=True, exist_ok=True)
-    # each case its own seed, whichever subset runs
-    return _text([_case(work, *c, seed=seed + CASES.index(c), reuse_fits=reuse) for c in cases])
+    return _text([_case(work, *c, seed=seed + 100 * CASES.index(c), reuse_fits=reuse) for c in cases])
 
 
 if __name__ == "__main__":
