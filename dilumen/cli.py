@@ -347,6 +347,8 @@ def cmd_fit(args) -> int:
         raise UsageError(f"--model-error: must be at least 0, got {args.model_error}")
     if args.ms_spp < 8:
         raise UsageError(f"--ms-spp: must be at least 8, got {args.ms_spp}")
+    if args.mcmc and (args.walkers < 8 or args.steps < 1):  # before the fit, not after it
+        raise UsageError(f"--walkers must be at least 8 and --steps at least 1 (got {args.walkers}, {args.steps})")
     concentration = None
     if args.volume_ml is not None:
         if args.volume_ml <= 0 or args.total_ml <= 0:
@@ -387,8 +389,6 @@ def cmd_fit(args) -> int:
     if args.mcmc:
         from fit.mcmc import McmcSettings, run_mcmc
 
-        if args.walkers < 8 or args.steps < 1:
-            raise UsageError(f"--walkers must be at least 8 and --steps at least 1 (got {args.walkers}, {args.steps})")
         mcmc = run_mcmc(problem, lsq, McmcSettings(walkers=args.walkers, steps=args.steps, seed=args.seed,
                                                    chains=chains))
     result, warnings = fit_summary(problem, lsq, mcmc=mcmc, ms_fraction=ms, concentration=concentration,

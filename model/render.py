@@ -762,6 +762,8 @@ def restrict_to_pixels(geom: RenderGeometry, keep: ArrayLike) -> RenderGeometry:
     proportion to the pixels kept (plus the table's fixed share): for fits that need only
     a sample of the image, e.g. a first estimate."""
     keep = np.asarray(keep, bool).ravel()
+    if keep.all():
+        return geom  # (the gathers below cost ~1 s at 96×96 and change nothing)
 
     def rows(part):
         if part is None:
