@@ -263,7 +263,9 @@ def test_a_new_seed_or_path_count_reuses_the_compiled_loop(caplog):
     """The seed, the path counts, the order limit and the guided share are traced: the
     correction's 8 seeds per correction, each compiled anew while the seed was static,
     cost 9-10 s apiece; so does every other program of the loop. Probe points are padded
-    to a power of two."""
+    to a power of two. The setup's numbers and the image's size are traced too (the
+    tracer's scene, the pixel list and the image padded): another resolution, bulb, wall
+    or camera compiles neither the loop nor the camera tracer."""
     import logging
 
     scene = make_scene(**{"camera.resolution": [16, 16]})
@@ -275,8 +277,12 @@ def test_a_new_seed_or_path_count_reuses_the_compiled_loop(caplog):
         again = render_mc(scene, MEDIUM, settings=MCSettings(spp=3, seed=6, max_order=1, guide=0.0, progress=False))
         more = fluence_mc(scene, MEDIUM, np.vstack([points, points[:2] + 5.0]),
                           settings=MCSettings(spp=64, seed=1, max_order=2, progress=False))
-    compiled = [r.getMessage() for r in caplog.records if "_run_chunk" in r.getMessage()]
+        other = make_scene(**{"camera.resolution": [24, 20], "source.position": [20.0, -10.0, -140.0],
+                              "source.radius": 6.0, "tank.wall": 8.0, "camera.position": [40.0, 30.0, 1100.0]})
+        moved = render_mc(other, MEDIUM, settings=MCSettings(spp=2, seed=7, progress=False))
+    compiled = [r.getMessage() for r in caplog.records if "_run_chunk" in r.getMessage() or "_trace_jit" in r.getMessage()]
     assert not compiled, compiled
+    assert moved.image.shape == (20, 24, 1) and np.all(np.isfinite(moved.image)) and moved.image.max() > 0
     assert not np.allclose(first.image, again.image)
     assert np.all(again.image - again.direct == pytest.approx(again.single))  # only once-scattered light kept
     assert more[0].shape == (5,) + probe[0].shape[1:] and np.all(more[2] > 0)
