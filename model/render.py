@@ -152,8 +152,8 @@ def cap_integral(
     sigma_t : scalar
         Extinction, 1/mm; only the attenuation relative to the nearest point of the
         sphere is included (multiply by e^{−σt (d − r)} for the absolute value).
-    radius : float
-        Sphere radius r, mm.
+    radius : scalar
+        Sphere radius r, mm (a number or a 0-d array).
     lobe_weights, lobe_g : (K,) arrays
         The HG mixture.
     n_nodes : int
