@@ -78,11 +78,14 @@ stand-in: σs 1.2–1.5 % off with it, 0.4 % without; it downweighs the bright p
 bulb, where the ratio is not smoothed), hence ``MsSettings.weigh_noise``.
 
 Measured (benchmarks/RESULTS.md, "Beyond single scattering"; Monte Carlo photos, 64×64,
-8192 paths per pixel; 512 per correction, averaged over the tank's 8 mirror symmetries):
-at 22–25 % multiple scattering σs from 17–21 % low to within 0.3–1.6 % in R and B (G +3.1,
-+6.5 %), σt within 0.2–2.8 % in R and B (G +10.5, +12.8 %, 2.5–3.5 std), g within 0.003;
-at 1–2 % (apple juice) σs within 3.2 %, σt within 4.5 %; at 198–304 % (regular milk) σs
-+1.0/−5.5/+0.3 %, σt −0.1/−8.1/−1.5 % (stop 16, before the ring profile: σt −40…−57 %);
+8192 paths per pixel; 512 per correction, averaged over the tank's 8 mirror symmetries;
+two sets of correction seeds, stop 18's then stop 20's): at 22–26 % multiple scattering σs
+from 17–21 % low to within 0.1–6.5 %, σt within 0.2–12.8 % (1–3.5 std; 2–5 % std, mostly
+the correction's Monte Carlo noise: the worst channel moved from espresso G to R with the
+seeds), g within 0.003; at 1–2 % (apple juice) σs within 3.2 %, σt within 4.5 %; at
+198–304 % (regular milk) σs +1.0/−5.5/+0.3 % then −3.4/−3.6/−5.8 %, σt −0.1/−8.1/−1.5 %
+then −6.2/−5.2/−7.1 % (stop 16, before the ring profile: σt −40…−57 %); 7 then 4 of 15
+channels within the targets;
 lowfat milk G and B σt −6.8/−5.2 %, its R channel lost with the single-scattering fit's
 unphysical minimum (σa < 0, g −0.88), which the start inherits. From the truth's own
 correction regular milk fits to σs +1.7/−5.1/+1.6 %, σt +0.9/−4.8/+1.4 % (512 paths per
