@@ -95,10 +95,12 @@ The G channels' σt is not a channel's bias but noise that σt takes from the gl
 R −2.4/−8.4/−3.5 %, G +0.7/+4.9/+4.0 %, B −0.3/+2.1/+3.2 % (σt jumping by up to 10 %
 between corrections), and with the photos' R and G swapped the errors followed neither;
 with κ free σt came within 1 % at seeds 2 and 1000, σs then −4.4/+5.3/+0.4 % at 1000.
-The whole benchmark with κ free (prior std 1, the same photographs, seeds 100 apart): σt
-within 3 % in 14 of 15 channels (κ fixed: 8), but σs noisier at 22–26 % (espresso
-+6.7/+2.3/−4.1 %) and 10–12 % low in every channel of regular milk (κ fixed: +1.0/−5.5/
-+0.3 %): 6 of 15 channels meet the targets against 7; κ stays fixed.
+The whole benchmark with κ free (prior std 1, the same photographs and seeds as the
+κ-fixed run in RESULTS): σt within 3 % in 14 of 15 channels (κ fixed: 5), but σs noisier
+at 22–26 % (espresso +6.7/+2.3/−4.1 %) and 10–12 % low in every channel of regular milk
+(κ fixed: −3.4/−3.6/−5.8 %); 6 of 15 channels meet the targets against 4. κ stays fixed
+until that bias at high concentrations is understood (with 2048 paths per correction
+espresso's σt came within 1.1 % with κ free, σs within 4.4 %, in 497 s).
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
