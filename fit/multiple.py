@@ -100,7 +100,8 @@ The whole benchmark with κ free (prior std 1, the same photographs and seeds as
 at 22–26 % (espresso +6.7/+2.3/−4.1 %) and 10–12 % low in every channel of regular milk
 (κ fixed: −3.4/−3.6/−5.8 %); 6 of 15 channels meet the targets against 4. κ stays fixed
 until that bias at high concentrations is understood (with 2048 paths per correction
-espresso's σt came within 1.1 % with κ free, σs within 4.4 %, in 497 s).
+espresso's σt came within 1.1 % with κ free, σs within 4.4 %, in 497 s; regular milk's σs
+−3.7/−8.1/−9.2 % at 3–8 std, σt within 0.7 %: the bias is systematic, not the map's noise).
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
