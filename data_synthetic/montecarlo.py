@@ -744,6 +744,13 @@ def _power_of_two(n: int, least: int) -> int:
     return max(least, 1 << (n - 1).bit_length())
 
 
+def _padded(a: np.ndarray, least: int) -> np.ndarray:
+    """``a`` padded along its first axis to ``_power_of_two(len(a), least)`` rows with copies
+    of its first row (zeros if it has none): rows the loop never starts a path from."""
+    first = a[:1] if len(a) else np.zeros((1,) + a.shape[1:], a.dtype)
+    return np.concatenate([a, np.repeat(first, _power_of_two(len(a), least) - len(a), axis=0)])
+
+
 def _trace(scene: Scene, medium: Medium, radiance, rays, n_sources: int, n_pixels: int, settings: MCSettings,
            description: str):
     dtype = jnp.float32
@@ -846,8 +853,7 @@ def render_mc(scene: Scene, medium: Medium, source_radiance=1.0, settings: MCSet
     pixels = np.flatnonzero(seen.ravel())
     # The pixel list and the image padded to powers of two (the padding never started, or
     # sliced off): other image sizes share the compiled loop.
-    listed = np.concatenate([pixels, np.full(_power_of_two(len(pixels), 1 << 14) - len(pixels),
-                                             pixels[0] if len(pixels) else 0)])
+    listed = _padded(pixels, 1 << 14)
     arrays, row_shift, col_shift = traceable_scene(scene)
     rays = CameraRays(scene=arrays, pixels=jnp.asarray(listed, jnp.int32), width=jnp.asarray(nx, jnp.int32),
                       offset=jnp.asarray([row_shift, col_shift]))
@@ -893,7 +899,7 @@ def fluence_mc(scene: Scene, medium: Medium, points, source_radiance=1.0, settin
     n = pts.shape[0]
     # Padded to a power of two (copies of the first point, which no path starts from): runs
     # with a few points more or less share the compiled loop.
-    padded = np.concatenate([pts, np.repeat(pts[:1], _power_of_two(n, 8) - n, axis=0)])
+    padded = _padded(pts, 8)
     rays = ProbeRays(points=jnp.asarray(padded))
     mean, var, single, _, direct, glow_var, tallies, *_ = (
         a[:n] if isinstance(a, np.ndarray) else a
