@@ -36,9 +36,22 @@ growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (`
   shampoo with the tallies' slopes (image means or per pixel) against 0.1–15 % and ≤ 5 %
   with the σs scaling; the slopes, though unbiased (tests/test_montecarlo.py), let the
   fit trade the map's Monte Carlo noise for σs, σt and g (g moved up to 0.09 on milk).
-- κ, the glow's own extinction (fit.problem), is fixed at 0: the correction, rendered
-  with the medium's σt, is what shapes the far glow now; with κ free the two shape it
-  twice (σs 21–39 % off on apple juice).
+- κ, the glow's own extinction (fit.problem), stays free as in the single-scattering fit
+  (``MsSettings.kappa_std``), so that σt is measured by the bulb's attenuation and not by
+  the glow's fall-off, which the correction's Monte Carlo noise shapes too. Fits from
+  correction maps rendered at the truth (512 paths per pixel, two seeds; espresso, 22 %
+  multiple scattering): σt within 1.0 % with κ free, −9.1…+4.8 % with κ fixed at 0; σs the
+  same either way (−5…+5 %, the map's noise). (An early version, before the ring profile and
+  the noise weights, had found σs 21–39 % off on apple juice with κ free.)
+- Where multiple scattering dominates the iteration is neutral in σs: on regular milk
+  (200–300 %) the fit from a map rendered at 0.9 σs (σt kept) returns σs 6–16 % low, with
+  κ free or fixed — the fit follows the map rather than the photograph, and from there
+  the iterates wander by the map's noise (σs of the G channel 0 → −9…−19 % over 8–10
+  corrections from the truth's neighbourhood). The slope a_k = ⟨k⟩_M − 1 of the excess is
+  not 1 there but 1.4 by the bulb to 4 far from it (the derivative tallies in rings,
+  ``MsSettings.slopes``: within 1 % of renders at σs and 0.9 σs); given those slopes, the fit
+  from the truth's own map lands 11–27 % low in σs (lower χ² to first order, not at the
+  truth): not a remedy yet, hence ``derivatives`` off.
 
 The start: the single-scattering fit, except when a quick look (16 paths per pixel)
 finds multiple scattering above ``similarity_above`` (50 %) of the glow in a channel: there
@@ -79,29 +92,20 @@ bulb, where the ratio is not smoothed), hence ``MsSettings.weigh_noise``.
 
 Measured (benchmarks/RESULTS.md, "Beyond single scattering"; Monte Carlo photos, 64×64,
 8192 paths per pixel; 512 per correction, averaged over the tank's 8 mirror symmetries;
-two sets of correction seeds, stop 18's then stop 20's): at 22–26 % multiple scattering σs
-from 17–21 % low to within 0.1–6.5 %, σt within 0.2–12.8 % (1–3.5 std; 2–5 % std, mostly
-the correction's Monte Carlo noise: the worst channel moved from espresso G to R with the
-seeds), g within 0.003; at 1–2 % (apple juice) σs within 3.2 %, σt within 4.5 %; at
-198–304 % (regular milk) σs +1.0/−5.5/+0.3 % then −3.4/−3.6/−5.8 %, σt −0.1/−8.1/−1.5 %
-then −6.2/−5.2/−7.1 % (stop 16, before the ring profile: σt −40…−57 %); 7 then 4 of 15
-channels within the targets;
-lowfat milk G and B σt −6.8/−5.2 %, its R channel lost with the single-scattering fit's
-unphysical minimum (σa < 0, g −0.88), which the start inherits. From the truth's own
-correction regular milk fits to σs +1.7/−5.1/+1.6 %, σt +0.9/−4.8/+1.4 % (512 paths per
-pixel; with the plain window −12…−19 %). fit.result warns above 50 %.
-The G channels' σt is not a channel's bias but noise that σt takes from the glow's shape
-(κ fixed): espresso's photographs refitted at correction seeds 2, 1000, 2000 gave σt
-R −2.4/−8.4/−3.5 %, G +0.7/+4.9/+4.0 %, B −0.3/+2.1/+3.2 % (σt jumping by up to 10 %
-between corrections), and with the photos' R and G swapped the errors followed neither;
-with κ free σt came within 1 % at seeds 2 and 1000, σs then −4.4/+5.3/+0.4 % at 1000.
-The whole benchmark with κ free (prior std 1, the same photographs and seeds as the
-κ-fixed run in RESULTS): σt within 3 % in 14 of 15 channels (κ fixed: 5), but σs noisier
-at 22–26 % (espresso +6.7/+2.3/−4.1 %) and 10–12 % low in every channel of regular milk
-(κ fixed: −3.4/−3.6/−5.8 %); 6 of 15 channels meet the targets against 4. κ stays fixed
-until that bias at high concentrations is understood (with 2048 paths per correction
-espresso's σt came within 1.1 % with κ free, σs within 4.4 %, in 497 s; regular milk's σs
-−3.7/−8.1/−9.2 % at 3–8 std, σt within 0.7 %: the bias is systematic, not the map's noise).
+κ free, the default since stop 21): σt within 3 % in 14 of 15 channels (κ fixed at the same
+seeds: 5); at 22–26 % multiple scattering σs from 17–21 % low to within 1.2–6.7 % (espresso
+R +6.7 %, B −4.1 %: 2.6 std each, the correction's Monte Carlo noise 80–85 % of it), g
+within 0.002; at 1–2 % (apple juice) σs within 3.7 %; at 198–304 % (regular milk) σs
+−9.8/−11.9/−11.1 %, g −0.009…−0.019, not converged in 5 corrections — the neutral
+direction above, where the iterates wander (κ fixed at the same seeds: σs −3.4/−3.6/−5.8 %
+but σt −6.2/−5.2/−7.1 %); lowfat milk G and B σs +6.3/+6.8 %, σt within 2.4 %, its R channel
+lost with the single-scattering fit's unphysical minimum (σa < 0, g −0.88), which the
+start inherits; 6 of 15 channels within the targets (κ fixed: 4 at the same seeds, 7 at
+stop 18's overlapping seeds); corrected fits 44–131 s. From the truth's own correction
+(512 paths per pixel) regular milk fits to σs −6.1…+3.6 % over 4 seeds (κ free); with the
+plain window, before the ring profile, −12…−19 %. With 2048 paths per correction espresso's
+σs came within 4.4 % and σt within 1.1 % (κ free, 497 s); regular milk's σs −3.7/−8.1/−9.2 %
+(σt within 0.7 %), still the wandering. fit.result warns above 50 %.
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
@@ -133,7 +137,7 @@ from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_s
 from .problem import FitProblem, ms_growth, to_theta
 
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
-           "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance", "KAPPA_FIXED",
+           "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance",
            "similarity_start"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
@@ -142,8 +146,6 @@ __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_cor
 # over the contributions c of two or more scattering events, Σ c·L, Σ c·G over those of one
 # (k events, water path L in mm, G = Σ ∂ log p(μ_i)/∂g; data_synthetic.montecarlo._TALLIES).
 RenderAllOrders = Callable[[Scene, Medium, np.ndarray, int, int], tuple]
-
-KAPPA_FIXED = 1e-6  # prior std of κ in the corrected fit: κ = 0 (the module docstring)
 
 
 @dataclass(frozen=True)
@@ -163,11 +165,15 @@ class MsSettings:
     weigh_noise : weigh the pixels by the correction's Monte Carlo noise too (``corrected_problem``)
     derivatives : let the excess depend on σs, σt and g as the renderer's derivative tallies
         say (``fit.problem.ms_factor``); False: scaled with σs alone
-    local_slopes : the slopes per pixel (smoothed like the ratio) instead of the image's means
+    slopes : where the slopes of ``derivatives`` are taken: "rings" (ratios of sums over rings
+        about the bulb's image, like the ratio's radial profile), "pixels" (per pixel, smoothed
+        like the ratio) or "image" (the image's means)
     similarity_above : when a channel's multiple-scattering share at the single-scattering
         estimate (a quick render) exceeds this, all start from ``similarity_start`` (None: never)
     symmetry : average the Monte Carlo images over the setup's mirror symmetries
         (``model.scene.image_symmetries``: unbiased, the variance of that many times the paths)
+    kappa_std : prior std of κ, the glow's own extinction (``fit.problem.predict_q``), in the
+        corrected fit; None keeps the problem's own (κ free), ~0 fixes κ = 0
     """
 
     spp: int = 256
@@ -181,9 +187,10 @@ class MsSettings:
     pool_within: float = 4.0
     weigh_noise: bool = True
     derivatives: bool = False
-    local_slopes: bool = False
+    slopes: str = "rings"
     similarity_above: float | None = 0.5
     symmetry: bool = True
+    kappa_std: float | None = None
 
 
 @dataclass
@@ -301,7 +308,7 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     all batches, each a ratio of smoothed sums: a_k = ⟨k⟩_M − 1, a_L = ⟨L⟩_M − ⟨L⟩_S,
     a_g = ⟨G⟩_M − ⟨G⟩_S, the means over the multiply (M) and singly (S) scattered light
     of its number of events, water path and phase score; where M is too faint to say, the
-    image's own means (per pixel with ``settings.local_slopes``). With ``settings.derivatives``
+    image's own means (``settings.slopes``: per ring, per pixel or the image's). With ``settings.derivatives``
     False: 1, 0, 0.
 
     Each run has ``settings.spp / settings.batches`` paths per pixel, the seeds ``seed``,
@@ -370,7 +377,22 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
         m_sum, s_sum = np.sum(multiple, axis=(0, 1)), np.sum(single, axis=(0, 1))
         mean = [np.sum(a, axis=(0, 1)) / np.maximum(b, 1e-300) for a, b in
                 ((sm[0], m_sum), (sm[1], m_sum), (sm[2], m_sum), (sm[3], s_sum), (sm[4], s_sum))]
-        if settings.local_slopes:
+        if settings.slopes == "rings":
+            # Ratios of ring sums about the bulb's image: a_k grows outward (regular milk:
+            # 1.4 by the bulb to 3.4 far from it, from renders at σs and 0.9 σs), which the
+            # image's mean misses, and a ring sums hundreds of pixels' tallies.
+            m_raw = np.mean([r[0] - r[1] for r in runs], axis=0)
+            s_raw = np.mean([r[1] for r in runs], axis=0)
+
+            def ring(i, den, fallback):
+                where = ok & (den > 0)
+                return np.where(where.any(axis=(0, 1)), _ring_quotient(tallies[..., i], den, where, centre), fallback)
+
+            a_k = ring(0, m_raw, mean[0]) - 1.0
+            a_l = ring(1, m_raw, mean[1]) - ring(3, s_raw, mean[3])
+            a_g = ring(2, m_raw, mean[2]) - ring(4, s_raw, mean[4])
+            slopes = np.stack([_to_image(a, problem.shape) for a in (a_k, a_l, a_g)], axis=1)
+        elif settings.slopes == "pixels":
             faint = multiple <= 1e-3 * np.max(multiple, axis=(0, 1), keepdims=True)
             dim = single <= 1e-6 * np.max(single, axis=(0, 1), keepdims=True)
 
@@ -381,9 +403,11 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
             a_l = local(1, multiple, faint) - local(3, single, dim | faint)
             a_g = local(2, multiple, faint) - local(4, single, dim | faint)
             slopes = np.stack([_to_image(a, problem.shape) for a in (a_k, a_l, a_g)], axis=1)
-        else:  # the image's own: Σ c·k / Σ c etc. over all pixels
+        elif settings.slopes == "image":  # the image's own: Σ c·k / Σ c etc. over all pixels
             const = np.stack([mean[0] - 1.0, mean[1] - mean[3], mean[2] - mean[4]], axis=-1)  # (C, 3)
             slopes = np.broadcast_to(const[:, :, None], (n_ch, 3, ss.shape[1])).copy()
+        else:
+            raise ValueError(f"MsSettings.slopes: rings, pixels or image, got {settings.slopes!r}")
     glow = np.sum([r[0] for r in runs], axis=0).sum(axis=(0, 1))
     single_sum = np.sum([r[1] for r in runs], axis=0).sum(axis=(0, 1))
     share = np.where(single_sum > 0, glow / np.where(single_sum > 0, single_sum, 1.0) - 1.0, np.nan)
@@ -395,18 +419,26 @@ def _radial_profile(ratio: np.ndarray, ok: np.ndarray, centre: tuple[float, floa
     """(h, w, C) the ratio's mean over rings 1 pixel wide about the bulb's image ``centre``
     (only the ``ok`` pixels), interpolated linearly in the distance between the rings' mean
     distances (the ends held); 0 in a channel where the ratio is 0 throughout."""
-    dist = _distance(ratio.shape[:2], centre)
+    return _ring_quotient(ratio, np.ones_like(ratio), ok, centre)
+
+
+def _ring_quotient(num: np.ndarray, den: np.ndarray, ok: np.ndarray, centre: tuple[float, float]) -> np.ndarray:
+    """(h, w, C) Σ num / Σ den over rings 1 pixel wide about ``centre`` (the ``ok`` pixels),
+    interpolated linearly in the distance between the rings' mean distances (the ends held;
+    rings whose Σ den is 0 skipped); 0 in a channel without such a ring."""
+    dist = _distance(num.shape[:2], centre)
     ring = np.floor(dist).astype(int)
-    out = np.zeros_like(ratio)
-    for c in range(ratio.shape[-1]):
+    out = np.zeros(num.shape)
+    for c in range(num.shape[-1]):
         m = ok[..., c]
         n = np.bincount(ring[m], minlength=ring.max() + 1)
-        seen = n > 0
+        d_sum = np.bincount(ring[m], weights=den[..., c][m], minlength=len(n))
+        seen = (n > 0) & (d_sum > 0)
         if not seen.any():
             continue
         at = np.bincount(ring[m], weights=dist[m], minlength=len(n))[seen] / n[seen]
-        mean = np.bincount(ring[m], weights=ratio[..., c][m], minlength=len(n))[seen] / n[seen]
-        out[..., c] = np.interp(dist, at, mean)
+        quotient = np.bincount(ring[m], weights=num[..., c][m], minlength=len(n))[seen] / d_sum[seen]
+        out[..., c] = np.interp(dist, at, quotient)
     return out
 
 
@@ -472,12 +504,14 @@ def _to_image(c_small: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return np.moveaxis(up, -1, 0).reshape(c_small.shape[-1], -1)
 
 
-def corrected_problem(problem: FitProblem, correction: MsCorrection, weigh_noise: bool = True) -> FitProblem:
-    """The problem whose glow carries the correction's excess, κ fixed at 0; with
-    ``weigh_noise``, the pixels weighted by the correction's Monte Carlo noise too
-    (``MsCorrection.model_variance``)."""
+def corrected_problem(problem: FitProblem, correction: MsCorrection, weigh_noise: bool = True,
+                      kappa_std: float | None = None) -> FitProblem:
+    """The problem whose glow carries the correction's excess; with ``weigh_noise``, the
+    pixels weighted by the correction's Monte Carlo noise too (``MsCorrection.model_variance``);
+    ``kappa_std`` the prior std of κ (None: the problem's own, κ free)."""
     var_model = correction.model_variance if weigh_noise else None
-    return dataclasses.replace(problem, ms_terms=correction.terms, kappa_std=KAPPA_FIXED, var_model=var_model)
+    kappa = problem.kappa_std if kappa_std is None else kappa_std
+    return dataclasses.replace(problem, ms_terms=correction.terms, kappa_std=kappa, var_model=var_model)
 
 
 def _physical(q: np.ndarray) -> np.ndarray:
@@ -645,7 +679,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
                 and moved_by(q_c, at, cov_total) <= settings.pool_within]
         pool = near + [len(rendered) - 1]
         correction = pool_corrections([rendered[i][1] for i in pool])
-        fixed = corrected_problem(problem, correction, settings.weigh_noise)
+        fixed = corrected_problem(problem, correction, settings.weigh_noise, settings.kappa_std)
         # The first corrected fit weighs the pixels by its own residuals; the later ones keep
         # those weights, so that the iteration's map moves with the correction only (with
         # weights re-estimated from every fit's residuals it jittered by ~0.5 std).

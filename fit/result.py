@@ -109,9 +109,11 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
             warnings.append(f"{ch}: sigma_a cannot be told apart from 0 (90% interval {sa['ci90'][0]:.3g} to "
                             f"{sa['ci90'][1]:.3g} 1/mm): read it as an upper limit")
         if abs(kappa) > 3 * kappa_std and abs(kappa) > 0.1:
+            cause = ("the correction for multiple scattering does not account for all of its shape" if correction
+                     is not None else "light the single-scattering model does not hold (multiple scattering) shapes it")
             warnings.append(f"{ch}: the glow falls off as if the extinction were {np.exp(kappa):.2f}x the bulb's "
-                            f"(+/- {np.exp(kappa) * kappa_std:.2f}): light the single-scattering model does not "
-                            f"hold (multiple scattering) shapes it; sigma_t is measured from the bulb's attenuation")
+                            f"(+/- {np.exp(kappa) * kappa_std:.2f}): {cause}; sigma_t is measured from the bulb's "
+                            f"attenuation")
         ms = diag["multiple_scattering_fraction"]
         if correction is not None:
             corr = correction[ch]

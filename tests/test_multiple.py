@@ -137,7 +137,8 @@ def test_corrected_fit_recovers_the_truth_the_single_scattering_fit_misses(ms_ph
     if fitted.stopped_by == "moved_below_tol":
         assert fitted.moved[-1] < 0.1
     else:  # the last move is the newest correction's Monte Carlo noise, averaged into a pool
-        assert fitted.stopped_by == "moves_within_monte_carlo_noise" and fitted.moved[-1] < 0.5
+        # (a move counts so only below 1 std; measured 0.66 with κ free, 0.3-0.5 with κ fixed)
+        assert fitted.stopped_by == "moves_within_monte_carlo_noise" and fitted.moved[-1] < 1.0
         assert fitted.pooled >= 2 and len(fitted.correction.batch_ratio) >= 8
     # The stand-in's 5 % noise per pixel reaches the estimates and is counted.
     assert np.all(fitted.mc_std[:, 1] > 0)
@@ -267,7 +268,8 @@ def test_pooled_corrections_and_the_noise_they_weigh_with():
                         slopes=np.zeros((nc, 3, npx)), share=np.zeros(nc), seconds=0.0, single_glow=np.ones((nc, npx)))
     fixed = corrected_problem(problem, corr)
     np.testing.assert_allclose(fixed.var_model, corr.model_variance)
-    assert np.all(fixed.var_model > 0) and fixed.kappa_std < 1e-3
+    assert np.all(fixed.var_model > 0) and fixed.kappa_std == problem.kappa_std  # κ free by default
+    assert corrected_problem(problem, corr, kappa_std=1e-6).kappa_std == 1e-6
     assert corrected_problem(problem, corr, weigh_noise=False).var_model is None
 
 
@@ -310,9 +312,9 @@ def test_slopes_from_derivative_tallies_and_the_factor_they_give():
         tallies = np.stack([3.5 * multiple, 170.0 * multiple, 1.5 * multiple, 150.0 * single, -0.5 * single], axis=-1)
         return single + multiple, single, tallies
 
-    for local in (False, True):
+    for where in ("image", "pixels", "rings"):
         corr = render_correction(problem, q, with_tallies,
-                                 MsSettings(batches=2, size=24, spp=16, derivatives=True, local_slopes=local))
+                                 MsSettings(batches=2, size=24, spp=16, derivatives=True, slopes=where))
         inside = corr.single_glow > 1e-3 * corr.single_glow.max(axis=1, keepdims=True)
         for i, want in enumerate((2.5, 20.0, 2.0)):
             np.testing.assert_allclose(corr.slopes[:, i][inside], want, rtol=1e-6)
