@@ -103,9 +103,14 @@ lost with the single-scattering fit's unphysical minimum (σa < 0, g −0.88), w
 start inherits; 6 of 15 channels within the targets (κ fixed: 4 at the same seeds, 7 at
 stop 18's overlapping seeds); corrected fits 44–131 s. From the truth's own correction
 (512 paths per pixel) regular milk fits to σs −6.1…+3.6 % over 4 seeds (κ free); with the
-plain window, before the ring profile, −12…−19 %. With 2048 paths per correction espresso's
-σs came within 4.4 % and σt within 1.1 % (κ free, 497 s); regular milk's σs −3.7/−8.1/−9.2 %
-(σt within 0.7 %), still the wandering. fit.result warns above 50 %.
+plain window, before the ring profile, −12…−19 %. With more paths per correction espresso's
+σs stays 2–4 % high in R and G: +4.0/+3.9/−2.1 % at 1024 (141 s), +4.4/+3.2/+1.1 % at 2048
+(497 s), σt within 1.1 % — a bias of a few per cent rather than the map's noise; regular
+milk's σs −3.7/−8.1/−9.2 % at 2048 (σt within 0.7 %), still the wandering. On Mitsuba 3's
+photographs of espresso (RESULTS, "Fits of Mitsuba 3 photographs") σs comes out 13–23 % high
+with κ free (σt within 3.0 %), 0.7–7.0 % high with κ fixed (σt 5–11 % high): with σt pinned
+by the bulb, σs takes whatever our renderer's correction and Mitsuba's glow disagree on.
+fit.result warns above 50 %.
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
