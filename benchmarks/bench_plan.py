@@ -56,10 +56,18 @@ def run(work: Path | None = None) -> str:
     w_plan, w_pub, w_cor = _worst(planned["check"]), _worst(published["check"]), _worst(published["correct"])
     exp = best["channels"]
 
-    def fmt(w):
+    def fmt(w, key=None):
+        if key is not None:
+            return f"{w[key]:.3f}" if key == "g" else f"{w[key]:.1%}"
         return f"{w['sigma_s']:.1%} / {w['sigma_t']:.1%} / {w['g']:.3f}"
 
-    better = all(w_plan[k] <= min(w_pub[k], w_cor[k]) for k in ("sigma_s", "g"))
+    names = {"sigma_s": "σs", "sigma_t": "σt", "g": "g"}
+    better = [names[k] for k in names if w_plan[k] <= min(w_pub[k], w_cor[k])]
+    w_best = {k: min(w_pub[k], w_cor[k]) for k in names}  # the published dilution's better fit
+    worse = [f"{names[k]} ({fmt(w_plan, k)} against {fmt(w_best, k)} at {PUBLISHED_ML:g} ml)"
+             for k in names if names[k] not in better]
+    verdict = (f"at least as accurate as the published dilution in {' and '.join(better) or 'nothing'}"
+               + (f"; **not** in {', '.join(worse)}" if worse else ""))
     return f"""## `dilumen plan` against the published dilution (issue 7)
 
 `dilumen plan --material "{MATERIAL}"` on the default tank at {bench_multiple.RESOLUTION[0]}×{bench_multiple.RESOLUTION[1]}
@@ -77,8 +85,7 @@ scattering stays below 5 % up to {plan['ms_limit_ml']:.3g} ml. Both amounts rend
 | {PUBLISHED_ML:g} ml (published) | single scattering | {fmt(w_pub)} |
 | {PUBLISHED_ML:g} ml (published) | corrected | {fmt(w_cor)} |
 
-The recommendation is {'at least as accurate as' if better else '**not** more accurate than'} the published
-dilution in σs and g.
+The recommendation is {verdict}.
 """
 
 
