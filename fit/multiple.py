@@ -49,7 +49,7 @@ growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (`
   the iterates wander by the map's noise (σs of the G channel 0 → −9…−19 % over 8–10
   corrections from the truth's neighbourhood). The slope a_k = ⟨k⟩_M − 1 of the excess is
   not 1 there but 1.4 by the bulb to 4 far from it (the derivative tallies in rings,
-  ``MsSettings.slopes``: within 1 % of renders at σs and 0.9 σs); given those slopes, the fit
+  ``MsSettings.slopes``: within 2 % of renders at σs and 0.9 σs); given those slopes, the fit
   from the truth's own map lands 11–27 % low in σs (lower χ² to first order, not at the
   truth): not a remedy yet, hence ``derivatives`` off.
 
