@@ -108,6 +108,13 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
         if sa["ci90"][0] <= 0.05 * max(sa["ci90"][1], 1e-300) or sa["value"] < 1.645 * sa["std"]:
             warnings.append(f"{ch}: sigma_a cannot be told apart from 0 (90% interval {sa['ci90'][0]:.3g} to "
                             f"{sa['ci90'][1]:.3g} 1/mm): read it as an upper limit")
+        st = est["sigma_t"]
+        if q[0] + q[1] < 1.645 * st["std"]:  # the unconstrained σt, not the clipped one
+            warnings.append(f"{ch}: sigma_t cannot be told apart from 0 (unconstrained optimum {q[0] + q[1]:.3g} "
+                            f"+/- {st['std']:.2g} 1/mm): the bulb's attenuation and the glow on its image trade "
+                            f"off, so sigma_t and sigma_a are not measured and their intervals do not hold (on a "
+                            f"Monte Carlo photo of lowfat milk at 0.86 ml in 23 l, 64x64, sigma_t came out 0 "
+                            f"against 4.9e-4); add material or put more pixels on the bulb")
         if abs(kappa) > 3 * kappa_std and abs(kappa) > 0.1:
             cause = ("the correction for multiple scattering does not account for all of its shape" if correction
                      is not None else "light the single-scattering model does not hold (multiple scattering) shapes it")
@@ -122,8 +129,8 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
             if ms is not None and ms < MS_WARN:
                 warnings.append(f"{ch}: multiple scattering adds only {100 * ms:.1f}% to the glow: the correction "
                                 f"(and its Monte Carlo noise) may cost more than it removes; the single-scattering "
-                                f"estimate is in the diagnostics (on Monte Carlo photos at 1-2 %, sigma_s and "
-                                f"sigma_t came out 3-5 % worse corrected)")
+                                f"estimate is in the diagnostics (on Monte Carlo photos at 1-2 %, sigma_s came "
+                                f"out up to 2.3 % worse corrected, sigma_t the same)")
             if not corr["converged"]:
                 warnings.append(f"{ch}: the multiple-scattering correction did not converge in {corr['iterations']} "
                                 f"iterations (last move {corr['moved_std'][-1]:.2f} std): the estimates are the last "
@@ -131,9 +138,9 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
             if ms is not None and ms > MS_CORRECTABLE:
                 warnings.append(f"{ch}: multiple scattering adds {100 * ms:.0f}% to the single-scattered glow: "
                                 f"the correction, shown at 20-25%, fails beyond ~{100 * MS_CORRECTABLE:.0f}% (on "
-                                f"Monte Carlo photos of milk at 100-300% sigma_t came out 12-57% off, the "
-                                f"correction's own Monte Carlo noise too large for so much of the glow); dilute "
-                                f"(dilumen plan)")
+                                f"Monte Carlo photos of milk at 100-300% sigma_s came out 6-12% off and the "
+                                f"iteration did not settle: there the fit follows the correction's map rather "
+                                f"than the photograph); dilute (dilumen plan)")
             # The correction's own noise: when it is most of the error, more paths pay.
             for name in ("sigma_s", "sigma_t"):
                 total, mc = est[name]["std"], corr["monte_carlo_std"][name]

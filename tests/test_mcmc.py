@@ -158,3 +158,22 @@ def test_chains_written_in_blocks_are_emcees_and_resume_either_way(tmp_path, mon
     assert resumed.iteration == 120
     np.testing.assert_array_equal(resumed.get_chain(), plain.get_chain())
     np.testing.assert_array_equal(resumed.accepted, plain.accepted)
+
+
+def test_a_sigma_t_at_zero_is_said_not_measured(small):
+    # Where the bulb's attenuation and the glow on its image cancel, the optimum can sit at
+    # σa ≈ −σs (lowfat milk at 0.86 ml, 64×64: σt 0 against 4.9e-4); its Laplace interval
+    # then holds nothing. The fit's own estimate moved there must say so; the real one not.
+    import dataclasses
+
+    scene, geom = small
+    ref, meas = _pair(scene, geom, np.random.default_rng(7))
+    problem = build_problem(scene, meas, ref, model_error=0.0, geom=geom)
+    lsq = fit_least_squares(problem)
+    _, warnings = fit_summary(problem, lsq)
+    assert not [w for w in warnings if "sigma_t cannot be told apart from 0" in w]
+    q = lsq.q.copy()
+    q[:, 0] = -q[:, 1]  # σt = 0
+    _, warnings = fit_summary(problem, dataclasses.replace(lsq, q=q))
+    said = [w for w in warnings if "sigma_t cannot be told apart from 0" in w]
+    assert [w.split(":")[0] for w in said] == list(scene.channels), warnings
