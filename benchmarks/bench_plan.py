@@ -62,8 +62,8 @@ def run(work: Path | None = None) -> str:
         return f"{w['sigma_s']:.1%} / {w['sigma_t']:.1%} / {w['g']:.3f}"
 
     names = {"sigma_s": "σs", "sigma_t": "σt", "g": "g"}
-    better = [names[k] for k in names if w_plan[k] <= min(w_pub[k], w_cor[k])]
     w_best = {k: min(w_pub[k], w_cor[k]) for k in names}  # the published dilution's better fit
+    better = [names[k] for k in names if w_plan[k] <= w_best[k]]
     worse = [f"{names[k]} ({fmt(w_plan, k)} against {fmt(w_best, k)} at {PUBLISHED_ML:g} ml)"
              for k in names if names[k] not in better]
     verdict = (f"at least as accurate as the published dilution in {' and '.join(better) or 'nothing'}"

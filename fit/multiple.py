@@ -374,8 +374,9 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
         raise ValueError("MsSettings.derivatives needs a renderer that returns the derivative tallies "
                          "(data_synthetic.montecarlo.render_glow_orders with tallies=True)")
     if settings.derivatives:
-        multiple = smooth(np.mean([r[0] - r[1] for r in runs], axis=0))
-        single = smooth(np.mean([r[1] for r in runs], axis=0))
+        m_raw = np.mean([r[0] - r[1] for r in runs], axis=0)  # M and the Monte Carlo S, all batches
+        s_raw = np.mean([r[1] for r in runs], axis=0)
+        multiple, single = smooth(m_raw), smooth(s_raw)
         tallies = np.mean([r[2] for r in runs], axis=0)  # (h, w, C, 5)
         sm = [smooth(tallies[..., i]) for i in range(tallies.shape[-1])]
         # image means, for where M is too faint to give its own
@@ -386,9 +387,6 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
             # Ratios of ring sums about the bulb's image: a_k grows outward (regular milk:
             # 1.4 by the bulb to 3.4 far from it, from renders at σs and 0.9 σs), which the
             # image's mean misses, and a ring sums hundreds of pixels' tallies.
-            m_raw = np.mean([r[0] - r[1] for r in runs], axis=0)
-            s_raw = np.mean([r[1] for r in runs], axis=0)
-
             def ring(i, den, fallback):
                 where = ok & (den > 0)
                 return np.where(where.any(axis=(0, 1)), _ring_quotient(tallies[..., i], den, where, centre), fallback)
