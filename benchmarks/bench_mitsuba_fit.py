@@ -4,9 +4,21 @@ The project's Monte Carlo renderer computes both the synthetic photographs of
 bench_multiple.py and the fit's multiple-scattering correction: an error shared by the
 two would cancel there. Here the photographs come from Mitsuba 3 (scalar_rgb, volpath,
 ``benchmarks/mitsuba_tank.py``: the same tank, bulb and camera), the reference with clear
-water, the measurement with a published dilution; their variances from the spread of
-independent seeds. Both go to ``dilumen fit`` as EXRs (``--variance``), once with the
+water, the measurement with a published dilution, each the mean of SEEDS independent
+seeds (the same seeds for both, as one camera's pixels see both); their variances from
+the seeds' spread. Both go to ``dilumen fit`` as EXRs (``--variance``), once with the
 single-scattering model and once with ``--multiple-scattering correct``.
+
+Mitsuba's pixels are heavy-tailed here: the median skewness of a pixel's 512-path seeds
+is 0.7 next to the bulb's image and 2.4–3.5 from 5 pixels out (per-path relative std
+7–22; volpath has no equiangular sampling, which is the likely cause: the light of a
+vertex close to the bulb is found rarely and with a large weight). A mean of few seeds is
+then usually below the true mean where the glow is faint, and the fit is a nonlinear
+function of the photo: with 8 seeds of 512 paths (stop 21) the single-scattering fit's σs was −5.6 / −8.2 /
+−12.9 %, with 32 seeds −13.6 / −14.5 / −19.2 %, against −16.5 / −17.0 / −19.5 % on our
+renderer's photograph of the same scene, and the corrected fit +22.7 / +20.4 / +13.1 %
+against +2.4 / +11.2 / +3.0 %. So the photographs need 128 seeds, and the single fit of
+the first quarter of them is reported beside the whole as the measure of what is left.
 
 Run: ``python benchmarks/bench_mitsuba_fit.py [WORKDIR]`` (needs ``pip install mitsuba``).
 """
@@ -32,28 +44,75 @@ from model.scene import default_scene  # noqa: E402
 
 CASES = [("espresso", "Espresso", 8.0)]
 RESOLUTION = (64, 64)
-SPP, SEEDS = 512, 8  # Mitsuba paths per pixel per seed, and seeds
+SPP, SEEDS = 512, 128  # Mitsuba paths per pixel per seed, and seeds (module docstring)
+SEED0 = 5000
 RADIANCE = 1.0e6
 MS_SPP = 512
 
 
-def _mitsuba_pair(scene, medium, folder: Path) -> float:
+def _seed_stack(scene, medium, folder: Path, name: str) -> np.ndarray:
+    """(SEEDS, H, W, C) Mitsuba images, one per seed, kept in ``folder`` for a rerun."""
     import mitsuba_tank
 
+    path = folder / f"{name}_seeds.npy"
+    if path.exists():
+        stack = np.load(path)
+        if len(stack) == SEEDS:
+            return stack
+    imgs = [mitsuba_tank.render(scene, *medium, RADIANCE, spp=SPP, seed=SEED0 + 17 * s)[0] for s in range(SEEDS)]
+    stack = np.stack(imgs)
+    np.save(folder / f"{name}_seeds.tmp.npy", stack)
+    (folder / f"{name}_seeds.tmp.npy").replace(path)
+    return stack
+
+
+def _write_photo(folder: Path, name: str, stack: np.ndarray, channels) -> None:
+    mean = stack.mean(axis=0)
+    var = stack.var(axis=0, ddof=1) / len(stack)
+    top = mean.max(axis=(0, 1), keepdims=True)
+    var = np.maximum(var, (1e-6 * top) ** 2)  # pixels no path reached
+    write_exr(folder / f"{name}.exr", mean.astype(np.float32), channels, {})
+    write_exr(folder / f"{name}_var.exr", var.astype(np.float32), channels, {})
+
+
+def _mitsuba_pair(scene, medium, folder: Path) -> float:
+    """Render (or reuse) the seeds; write the photographs of all of them and of the first
+    quarter (``*_q``)."""
     c = medium.n_channels
     start = time.perf_counter()
-    for name, (sa, ss, g) in {"reference": (np.zeros(c), np.zeros(c), np.zeros(c)),
-                              "measurement": (np.asarray(medium.sigma_a), np.asarray(medium.sigma_s),
-                                              np.asarray(medium.g))}.items():
-        imgs = np.stack([mitsuba_tank.render(scene, sa, ss, g, RADIANCE, spp=SPP, seed=1000 + 17 * s)[0]
-                         for s in range(SEEDS)])
-        mean = imgs.mean(axis=0)
-        var = imgs.var(axis=0, ddof=1) / SEEDS
-        top = mean.max(axis=(0, 1), keepdims=True)
-        var = np.maximum(var, (1e-6 * top) ** 2)  # pixels no path reached
-        write_exr(folder / f"{name}.exr", mean.astype(np.float32), scene.channels, {})
-        write_exr(folder / f"{name}_var.exr", var.astype(np.float32), scene.channels, {})
+    for name, coeffs in {"reference": (np.zeros(c), np.zeros(c), np.zeros(c)),
+                         "measurement": (np.asarray(medium.sigma_a), np.asarray(medium.sigma_s),
+                                         np.asarray(medium.g))}.items():
+        stack = _seed_stack(scene, coeffs, folder, name)
+        _write_photo(folder, name, stack, scene.channels)
+        _write_photo(folder, name + "_q", stack[: SEEDS // 4], scene.channels)
     return time.perf_counter() - start
+
+
+def _errors(result: dict, truth: dict) -> list[dict]:
+    rows = []
+    for ch in result["channels"]:
+        e, t = result["estimates"][ch], truth[ch]
+        corr = result["diagnostics"][ch].get("multiple_scattering_correction") or {}
+        rows.append({"channel": ch, "sigma_s": e["sigma_s"]["value"] / t["sigma_s"] - 1,
+                     "sigma_s_std": e["sigma_s"]["std"] / t["sigma_s"],
+                     "sigma_t": e["sigma_t"]["value"] / t["sigma_t"] - 1,
+                     "sigma_t_std": e["sigma_t"]["std"] / t["sigma_t"],
+                     "g": e["g"]["value"] - t["g"], "g_std": e["g"]["std"],
+                     "ms": result["diagnostics"][ch].get("multiple_scattering_fraction"),
+                     "iterations": corr.get("iterations"), "converged": corr.get("converged")})
+    return rows
+
+
+def _fit(folder: Path, setup: Path, mode: str, photos: str, out: str) -> tuple[dict, float]:
+    t0 = time.perf_counter()
+    rc = dilumen(["fit", str(folder / f"measurement{photos}.exr"), "--variance",
+                  str(folder / f"measurement{photos}_var.exr"), "--reference", str(folder / f"reference{photos}.exr"),
+                  "--reference-variance", str(folder / f"reference{photos}_var.exr"), "--setup", str(setup),
+                  "--multiple-scattering", mode, "--ms-spp", str(MS_SPP), "--out", str(folder / out)])
+    if rc != 0:
+        raise RuntimeError(f"dilumen fit exited {rc}")
+    return json.loads((folder / out / "fit.json").read_text()), time.perf_counter() - t0
 
 
 def _case(work: Path, label: str, material: str, volume: float) -> dict:
@@ -63,34 +122,14 @@ def _case(work: Path, label: str, material: str, volume: float) -> dict:
     setup = folder / "setup.toml"
     setup.write_text(scene_to_toml(scene))
     medium = find_material(material).medium(volume, 23000.0)
-    t_render = 0.0
-    if not (folder / "measurement.exr").exists():
-        t_render = _mitsuba_pair(scene, medium, folder)
+    t_render = _mitsuba_pair(scene, medium, folder)
     out = {"label": label, "volume": volume, "t_render": t_render}
     truth = {ch: {"sigma_s": float(medium.sigma_s[i]), "sigma_t": float(medium.sigma_t[i]), "g": float(medium.g[i])}
              for i, ch in enumerate(scene.channels)}
     for mode in ("check", "correct"):
-        t0 = time.perf_counter()
-        rc = dilumen(["fit", str(folder / "measurement.exr"), "--variance", str(folder / "measurement_var.exr"),
-                      "--reference", str(folder / "reference.exr"), "--reference-variance",
-                      str(folder / "reference_var.exr"), "--setup", str(setup), "--multiple-scattering", mode,
-                      "--ms-spp", str(MS_SPP), "--out", str(folder / f"fit_{mode}")])
-        if rc != 0:
-            raise RuntimeError(f"dilumen fit exited {rc}")
-        out[f"t_{mode}"] = time.perf_counter() - t0
-        result = json.loads((folder / f"fit_{mode}" / "fit.json").read_text())
-        rows = []
-        for ch in result["channels"]:
-            e, t = result["estimates"][ch], truth[ch]
-            corr = result["diagnostics"][ch].get("multiple_scattering_correction") or {}
-            rows.append({"channel": ch, "sigma_s": e["sigma_s"]["value"] / t["sigma_s"] - 1,
-                         "sigma_s_std": e["sigma_s"]["std"] / t["sigma_s"],
-                         "sigma_t": e["sigma_t"]["value"] / t["sigma_t"] - 1,
-                         "sigma_t_std": e["sigma_t"]["std"] / t["sigma_t"],
-                         "g": e["g"]["value"] - t["g"], "g_std": e["g"]["std"],
-                         "ms": result["diagnostics"][ch].get("multiple_scattering_fraction"),
-                         "iterations": corr.get("iterations"), "converged": corr.get("converged")})
-        out[mode] = rows
+        result, out[f"t_{mode}"] = _fit(folder, setup, mode, "", f"fit_{mode}")
+        out[mode] = _errors(result, truth)
+    out["check_q"] = _errors(_fit(folder, setup, "check", "_q", "fit_check_q")[0], truth)
     return out
 
 
@@ -108,9 +147,10 @@ def run(work: Path | None = None) -> str:
         cases = [_case(work, *c) for c in CASES]
     lines = []
     for c in cases:
-        for ss, co in zip(c["check"], c["correct"]):
+        for ss, co, sq in zip(c["check"], c["correct"], c["check_q"]):
             lines.append(f"| {c['label']} ({c['volume']:g} ml) | {ss['channel']} | "
                          f"{(co['ms'] or 0):.0%} | {ss['sigma_s']:+.1%} / {ss['sigma_t']:+.1%} / {ss['g']:+.3f} | "
+                         f"{sq['sigma_s']:+.1%} | "
                          f"{co['sigma_s']:+.1%} ± {co['sigma_s_std']:.1%} / {co['sigma_t']:+.1%} ± "
                          f"{co['sigma_t_std']:.1%} / {co['g']:+.3f} ± {co['g_std']:.3f} | {co['iterations']}"
                          f"{'' if co['converged'] else ' (not converged)'} |")
@@ -119,16 +159,18 @@ def run(work: Path | None = None) -> str:
     return f"""## Fits of Mitsuba 3 photographs (issue 7)
 
 Mitsuba 3 (scalar_rgb, volpath) renders the reference and the measurement
-({RESOLUTION[0]}×{RESOLUTION[1]}, {SEEDS} seeds × {SPP} paths per pixel, variance from the
-seeds' spread); `dilumen fit` with the single-scattering model and with
+({RESOLUTION[0]}×{RESOLUTION[1]}, {SEEDS} seeds × {SPP} paths per pixel, the same seeds for both,
+variance from the seeds' spread); `dilumen fit` with the single-scattering model and with
 `--multiple-scattering correct` ({MS_SPP} paths per pixel of our renderer per correction).
-Errors of σs / σt (relative) / g (absolute); MS the share the correction found.
+Errors of σs / σt (relative) / g (absolute); MS the share the correction found; "σs, ¼" the
+single-scattering fit's σs on the mean of the first {SEEDS // 4} seeds alone, which shows
+how far Mitsuba's heavy-tailed pixels are from converged (module docstring).
 
-| case | ch | MS | single scattering σs / σt / g | corrected σs / σt / g | corrections |
-|---|---|---|---|---|---|
+| case | ch | MS | single scattering σs / σt / g | σs, ¼ | corrected σs / σt / g | corrections |
+|---|---|---|---|---|---|---|
 {chr(10).join(lines)}
 
-Times: {times}.
+Times: {times} (Mitsuba's time is 0 when its seeds were kept from an earlier run).
 """
 
 
