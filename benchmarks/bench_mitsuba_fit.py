@@ -17,8 +17,10 @@ then usually below the true mean where the glow is faint, and the fit is a nonli
 function of the photo: with 8 seeds of 512 paths (stop 21) the single-scattering fit's σs was −5.6 / −8.2 /
 −12.9 %, with 32 seeds −13.6 / −14.5 / −19.2 %, against −16.5 / −17.0 / −19.5 % on our
 renderer's photograph of the same scene, and the corrected fit +22.7 / +20.4 / +13.1 %
-against +2.4 / +11.2 / +3.0 %. So the photographs need 128 seeds, and the single fit of
-the first quarter of them is reported beside the whole as the measure of what is left.
+against +2.4 / +11.2 / +3.0 %. So the photographs take 128 seeds (about 45 minutes of
+Mitsuba on 2 cores for the pair), and the single fit of the first quarter of them is
+reported beside the whole as the measure of what is left: −13.2 / −14.6 / −19.3 %
+against −17.3 / −18.8 / −20.6 % with all 128.
 
 Run: ``python benchmarks/bench_mitsuba_fit.py [WORKDIR]`` (needs ``pip install mitsuba``).
 """
@@ -154,8 +156,9 @@ def run(work: Path | None = None) -> str:
                          f"{co['sigma_s']:+.1%} ± {co['sigma_s_std']:.1%} / {co['sigma_t']:+.1%} ± "
                          f"{co['sigma_t_std']:.1%} / {co['g']:+.3f} ± {co['g_std']:.3f} | {co['iterations']}"
                          f"{'' if co['converged'] else ' (not converged)'} |")
-    times = ", ".join(f"{c['label']}: Mitsuba {c['t_render']:.0f} s, single {c['t_check']:.0f} s, corrected "
-                      f"{c['t_correct']:.0f} s" for c in cases)
+    times = ", ".join(f"{c['label']}: Mitsuba {c['t_render']:.0f} s"
+                      f"{' (its seeds kept from an earlier run)' if c['t_render'] < 60 else ''}, single "
+                      f"{c['t_check']:.0f} s, corrected {c['t_correct']:.0f} s" for c in cases)
     return f"""## Fits of Mitsuba 3 photographs (issue 7)
 
 Mitsuba 3 (scalar_rgb, volpath) renders the reference and the measurement
@@ -170,7 +173,7 @@ how far Mitsuba's heavy-tailed pixels are from converged (module docstring).
 |---|---|---|---|---|---|---|
 {chr(10).join(lines)}
 
-Times: {times} (Mitsuba's time is 0 when its seeds were kept from an earlier run).
+Times: {times}. Mitsuba's 2 × {SEEDS} renders take about 45 minutes here (9.5–11 s a seed).
 """
 
 

@@ -114,6 +114,13 @@ def _text(cases: list[dict]) -> str:
                 f"{co['g']:+.3f} ± {co['g_std']:.3f} | {its} | {'yes' if _meets(co) else '**no**'} |")
     n_ok = sum(_meets(r) for c in cases for r in c["correct"])
     n = sum(len(c["correct"]) for c in cases)
+    # calibration: how often the truth lies in the reported 90 % interval (±1.645 std)
+    covered = {k: sum(abs(r[k]) <= 1.645 * r[f"{k}_std"] for c in cases for r in c["correct"])
+               for k in ("sigma_s", "sigma_t", "g")}
+    gains = [(r["correction"] or {}).get("fixed_point_gain") for c in cases for r in c["correct"]]
+    gains = [x for x in gains if x is not None]
+    gain_text = (f" The iteration's gain (largest |eigenvalue| of ∂F/∂q₀, `fixed_point_gain`) is "
+                 f"{min(gains):.2f}–{max(gains):.2f}; the stds are the fixed point's." if gains else "")
     def secs(t):
         return "–" if t != t else f"{t:.0f} s"
 
@@ -128,7 +135,7 @@ single-scattering fit) and `--multiple-scattering correct` ({MS_SPP} Monte Carlo
 pixel per correction in 8 seeds, averaged over the tank's 8 mirror symmetries; the
 corrections within 4 std of the latest estimate pooled). Default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, the published
 dilutions. Errors of σs / σt (relative) / g (absolute), ± the reported std (data and the
-correction's Monte Carlo noise); MS the share multiple scattering adds to the
+correction's Monte Carlo noise, carried to the iteration's fixed point); MS the share multiple scattering adds to the
 single-scattered glow in the truth's render. Targets of the corrected fit: σs and σt
 within 3 %, g within 0.02, ≤ 5 corrections, < 5 minutes.
 
@@ -136,7 +143,9 @@ within 3 %, g within 0.02, ≤ 5 corrections, < 5 minutes.
 |---|---|---|---|---|---|---|
 {chr(10).join(lines)}
 
-{n_ok} of {n} channels meet the targets. Times: {times}.
+{n_ok} of {n} channels meet the targets. The truth lies within ±1.645 reported std (the 90 %
+interval) in {covered["sigma_s"]} of {n} channels for σs, {covered["sigma_t"]} for σt and {covered["g"]} for g.{gain_text}
+Times: {times}.
 """
 
 

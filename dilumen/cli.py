@@ -7,6 +7,7 @@ naming the file, key, option or value — and 1 on an internal error.
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import sys
 from pathlib import Path
@@ -380,7 +381,9 @@ def cmd_fit(args) -> int:
             from fit.multiple import MsSettings, correction_summary, fit_with_ms_correction
 
             settings = MsSettings(spp=args.ms_spp, seed=args.seed)
-            fitted = fit_with_ms_correction(problem, render_glow_orders, settings, single=lsq,
+            # With the derivative tallies (~20 % more time): the fixed point's gain (fit.multiple)
+            render = functools.partial(render_glow_orders, tallies=True)
+            fitted = fit_with_ms_correction(problem, render, settings, single=lsq,
                                             progress=lambda text: bar.update(task, description=text))
             problem, lsq = fitted.problem, fitted.lsq
             correction = correction_summary(fitted, problem.channels)

@@ -107,9 +107,10 @@ plain window, before the ring profile, −12…−19 %. With more paths per corr
 σs stays 2–4 % high in R and G: +4.0/+3.9/−2.1 % at 1024 (141 s), +4.4/+3.2/+1.1 % at 2048
 (497 s), σt within 1.1 % — a bias of a few per cent rather than the map's noise; regular
 milk's σs −3.7/−8.1/−9.2 % at 2048 (σt within 0.7 %), still the wandering. On Mitsuba 3's
-photographs of espresso (RESULTS, "Fits of Mitsuba 3 photographs") σs comes out 13–23 % high
-with κ free (σt within 3.0 %), 0.7–7.0 % high with κ fixed (σt 5–11 % high): with σt pinned
-by the bulb, σs takes whatever our renderer's correction and Mitsuba's glow disagree on.
+photographs of espresso (RESULTS, "Fits of Mitsuba 3 photographs", 128 seeds of 512 paths)
+σs comes out −1.2/+4.5/+1.8 % (1.8 std in G), σt within 1.1 %, g within 0.002, from a
+single-scattering fit 17–21 % low; from 8 seeds, whose heavy-tailed mean lay below
+Mitsuba's true glow away from the bulb, it had come out 13–23 % high.
 fit.result warns above 50 %.
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
@@ -118,6 +119,25 @@ order, moves the optimum by δq_b = (JᵀJ)⁻¹ Jᵀ w (model(r_b) − model(r�
 step from the converged fit), and the covariance of the estimate from r̄, the mean of the
 batches, is that of the δq_b over the number of batches. It is added to the Laplace
 covariance and reported as ``mc_std``.
+
+The estimate is the iteration's fixed point q̂ = F(q̂), F the fit to the map rendered at
+its argument, and a disturbance ε of F (the photo's noise, the map's) moves a fixed point
+by (I − G)⁻¹ ε, G = ∂F/∂q₀ (``fixed_point_gain``): the covariance of one fit, data's and
+Monte Carlo's, is carried through (I − G)⁻¹ (``through_fixed_point``) and the factor by
+which that widens the std of σs, σt and g is reported (``std_inflation``) with G's largest
+|eigenvalue| (``fixed_point_gain``; fit.result warns above 0.5). G comes from the
+renderer's derivative tallies, which say how the map moves with q₀ (∂ log r = a_k
+∂ log σs₀ − a_L ∂σt₀ + a_g ∂g₀, in rings), minus what the model's own slopes already
+follow, through the fit's linear response; `dilumen fit` renders with the tallies (~20 %
+more time). Checked against the corrected fits from maps rendered at the truth and at
+0.9 σs with σt kept (the same seeds, the weights kept): F's σs moved by −1.3/−1.9/−1.2 %
+on espresso, −1.1/−2.0/−1.8 % predicted; by −11.6/−9.3/−8.9 % on regular milk, −12.6/−11.2/
+−11.4 % predicted, where G's largest eigenvalue is 0.86–1.18 — the neutral direction, and
+there the fixed point is not pinned by the photograph, which the std now says. On the
+benchmark (RESULTS, "Beyond single scattering") σs's std widens 0.98–1.27× up to 26 %
+multiple scattering and 5–23× on the milks (regular milk: 9–20 %, its σs 10–12 % low); the
+truth lies in the 90 % interval in 11 of 15 channels for σs (6 with F's own std), 12 for
+σt, 12 for g (8).
 
 fit/ does not import the Monte Carlo renderer (data_synthetic is a sibling stage): the
 caller passes a ``RenderAllOrders`` function (dilumen.cli builds it from
@@ -143,7 +163,7 @@ from .problem import FitProblem, ms_growth, to_theta
 
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance",
-           "similarity_start"]
+           "similarity_start", "fixed_point_gain", "through_fixed_point"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths, and, for
@@ -210,6 +230,9 @@ class MsCorrection:
     seconds: float
     single_glow: np.ndarray  # (C, P) the model's single-scattered glow S at that estimate
     symmetries: int = 1  # mirror images of the setup its Monte Carlo images were averaged over
+    # (C, 3, P) a_k, a_L, a_g from the derivative tallies in rings, whatever ``slopes`` the
+    # model uses (None: the renderer gave no tallies); ``fixed_point_gain`` compares the two
+    tally_slopes: np.ndarray | None = None
 
     @property
     def sigma_s0(self) -> np.ndarray:
@@ -252,6 +275,8 @@ class MsFit:
     derivatives: bool = False  # whether the excess's slopes came from derivative tallies (MsSettings)
     similarity: np.ndarray | None = None  # (C,) bool: channels started from ``similarity_start``
     seconds: float = 0.0
+    gain: np.ndarray | None = None  # (C, 5, 5) ∂F/∂q₀ at the last fit (``fixed_point_gain``; None without tallies)
+    std_inflation: np.ndarray | None = None  # (C, 3) std of σs, σt, g at the fixed point / F's own
 
     @property
     def converged(self) -> bool:
@@ -373,7 +398,8 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     if settings.derivatives and len(runs[0]) < 3:
         raise ValueError("MsSettings.derivatives needs a renderer that returns the derivative tallies "
                          "(data_synthetic.montecarlo.render_glow_orders with tallies=True)")
-    if settings.derivatives:
+    tally_slopes = None
+    if len(runs[0]) >= 3:
         m_raw = np.mean([r[0] - r[1] for r in runs], axis=0)  # M and the Monte Carlo S, all batches
         s_raw = np.mean([r[1] for r in runs], axis=0)
         multiple, single = smooth(m_raw), smooth(s_raw)
@@ -383,18 +409,21 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
         m_sum, s_sum = np.sum(multiple, axis=(0, 1)), np.sum(single, axis=(0, 1))
         mean = [np.sum(a, axis=(0, 1)) / np.maximum(b, 1e-300) for a, b in
                 ((sm[0], m_sum), (sm[1], m_sum), (sm[2], m_sum), (sm[3], s_sum), (sm[4], s_sum))]
-        if settings.slopes == "rings":
-            # Ratios of ring sums about the bulb's image: a_k grows outward (regular milk:
-            # 1.4 by the bulb to 3.4 far from it, from renders at σs and 0.9 σs), which the
-            # image's mean misses, and a ring sums hundreds of pixels' tallies.
-            def ring(i, den, fallback):
-                where = ok & (den > 0)
-                return np.where(where.any(axis=(0, 1)), _ring_quotient(tallies[..., i], den, where, centre), fallback)
 
-            a_k = ring(0, m_raw, mean[0]) - 1.0
-            a_l = ring(1, m_raw, mean[1]) - ring(3, s_raw, mean[3])
-            a_g = ring(2, m_raw, mean[2]) - ring(4, s_raw, mean[4])
-            slopes = np.stack([_to_image(a, problem.shape) for a in (a_k, a_l, a_g)], axis=1)
+        # Ratios of ring sums about the bulb's image: a_k grows outward (regular milk:
+        # 1.4 by the bulb to 3.4 far from it, from renders at σs and 0.9 σs), which the
+        # image's mean misses, and a ring sums hundreds of pixels' tallies.
+        def ring(i, den, fallback):
+            where = ok & (den > 0)
+            return np.where(where.any(axis=(0, 1)), _ring_quotient(tallies[..., i], den, where, centre), fallback)
+
+        a_k = ring(0, m_raw, mean[0]) - 1.0
+        a_l = ring(1, m_raw, mean[1]) - ring(3, s_raw, mean[3])
+        a_g = ring(2, m_raw, mean[2]) - ring(4, s_raw, mean[4])
+        tally_slopes = np.stack([_to_image(a, problem.shape) for a in (a_k, a_l, a_g)], axis=1)
+    if settings.derivatives:
+        if settings.slopes == "rings":
+            slopes = tally_slopes
         elif settings.slopes == "pixels":
             faint = multiple <= 1e-3 * np.max(multiple, axis=(0, 1), keepdims=True)
             dim = single <= 1e-6 * np.max(single, axis=(0, 1), keepdims=True)
@@ -415,7 +444,8 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     single_sum = np.sum([r[1] for r in runs], axis=0).sum(axis=(0, 1))
     share = np.where(single_sum > 0, glow / np.where(single_sum > 0, single_sum, 1.0) - 1.0, np.nan)
     return MsCorrection(at=_physical(q), ratio=np.mean(batch_ratio, axis=0), batch_ratio=batch_ratio, slopes=slopes,
-                        share=share, seconds=time.perf_counter() - start, single_glow=ss, symmetries=len(maps))
+                        share=share, seconds=time.perf_counter() - start, single_glow=ss, symmetries=len(maps),
+                        tally_slopes=tally_slopes)
 
 
 def _radial_profile(ratio: np.ndarray, ok: np.ndarray, centre: tuple[float, float]) -> np.ndarray:
@@ -475,10 +505,12 @@ def pool_corrections(corrections: list) -> MsCorrection:
     batch_ratio = np.concatenate([c.batch_ratio * c.growth(q_latest)[None] for c in corrections])
     n = np.array([len(c.batch_ratio) for c in corrections], float)
     slopes = np.sum([k * c.slopes for k, c in zip(n, corrections)], axis=0) / n.sum()
+    tally_slopes = (np.sum([k * c.tally_slopes for k, c in zip(n, corrections)], axis=0) / n.sum()
+                    if all(c.tally_slopes is not None for c in corrections) else None)
     return MsCorrection(at=latest.at, ratio=np.mean(batch_ratio, axis=0), batch_ratio=batch_ratio, slopes=slopes,
                         share=np.sum([k * c.share for k, c in zip(n, corrections)], axis=0) / n.sum(),
                         seconds=sum(c.seconds for c in corrections), single_glow=latest.single_glow,
-                        symmetries=min(c.symmetries for c in corrections))
+                        symmetries=min(c.symmetries for c in corrections), tally_slopes=tally_slopes)
 
 
 def _q_of(at: np.ndarray) -> np.ndarray:
@@ -533,32 +565,73 @@ def _start(q: np.ndarray) -> np.ndarray:
     return to_theta(sigma_t, q[:, 1] / sigma_t, np.tanh(q[:, 2]), np.exp(q[:, 3]))
 
 
-def mc_covariance(problem: FitProblem, lsq: LsqResult, correction: MsCorrection) -> np.ndarray:
-    """(C, 5, 5) covariance of q due to the correction's Monte Carlo noise (module docstring)."""
+def _linear_response(problem: FitProblem, lsq: LsqResult, correction: MsCorrection):
+    """How the corrected fit's optimum moves when its map changes: a function of the change
+    of log r (C, P) → δq (C, 5), one Gauss–Newton step from the converged fit.
+
+    The model is T·reference + glow·(1 + r̄·E(q)), E the ratio's growth from where it was
+    rendered: a map r̄(1 + δ) changes it by S·E·r̄·δ, S = glow / (1 + r̄ E) the single-
+    scattered part — no render needed. The residual changes by −w·Δmodel, and
+    δq = −H⁻¹ Jᵀ δres with H⁻¹ = (JᵀJ)⁻¹ at the same point and weights (``fit_least_squares``)."""
     q = lsq.q
     path = jnp.asarray(problem.path)
-    w = jnp.asarray(lsq.weights)
+    w = np.asarray(lsq.weights)
     m = jnp.asarray(problem.measurement)
     r = tuple(jnp.asarray(a) for a in problem.reference_terms)
-    _, jac = _jacobian_physical(problem.geom, jnp.asarray(q), m, w, r, path, jnp.asarray(problem.log_source),
-                                jnp.asarray(problem.prior_std))
-    jac = np.asarray(jac)  # (C, P + priors, 5), of the residual (m − model)·w
-    hess_inv = lsq.cov_unscaled  # (JᵀJ)⁻¹ at the same point and weights (fit_least_squares)
-    # The model is T·reference + glow·(1 + r̄·E(q)), E the ratio's growth from where it was
-    # rendered: another ratio r_b changes it by glow·E (r_b − r̄) / (1 + r̄ E) — no render per batch.
+    _, jac = _jacobian_physical(problem.geom, jnp.asarray(q), m, jnp.asarray(w), r, path,
+                                jnp.asarray(problem.log_source), jnp.asarray(problem.prior_std))
+    jac = np.asarray(jac)[:, :-N_PRIORS]  # (C, P, 5), of the residual (m − model)·w
     glow = lsq.model - np.exp(-(q[:, 0] + q[:, 1])[:, None] * problem.path[None]) * problem.reference
     growth = correction.growth(q)
-    per_ratio = glow * growth / (1.0 + correction.ratio * growth)
-    shifts = []
-    for r_b in correction.batch_ratio:
-        # The residual changes by −w·Δmodel; one Gauss–Newton step: δq = −H⁻¹ Jᵀ δr.
-        dr = -np.asarray(lsq.weights) * per_ratio * (r_b - correction.ratio)
-        shifts.append(-np.einsum("cij,cpj,cp->ci", hess_inv, jac[:, :-N_PRIORS], dr))
-    shifts = np.stack(shifts)  # (B, C, 5)
+    per_log_ratio = glow * growth / (1.0 + correction.ratio * growth) * correction.ratio  # S·E·r̄
+
+    def shift(delta_log_ratio: np.ndarray) -> np.ndarray:
+        return np.einsum("cij,cpj,cp->ci", lsq.cov_unscaled, jac, w * per_log_ratio * delta_log_ratio)
+
+    return shift
+
+
+def mc_covariance(problem: FitProblem, lsq: LsqResult, correction: MsCorrection) -> np.ndarray:
+    """(C, 5, 5) covariance of q due to the correction's Monte Carlo noise (module docstring)."""
+    shift = _linear_response(problem, lsq, correction)
+    ratio = np.where(correction.ratio != 0, correction.ratio, 1.0)
+    shifts = np.stack([shift(np.where(correction.ratio != 0, (r_b - correction.ratio) / ratio, 0.0))
+                       for r_b in correction.batch_ratio])  # (B, C, 5)
     b = len(shifts)
     dev = shifts - shifts.mean(axis=0)
     # Each batch has b times the variance of their mean, which the fit used.
     return np.einsum("bci,bcj->cij", dev, dev) / max(b - 1, 1) / b
+
+
+def fixed_point_gain(problem: FitProblem, lsq: LsqResult, correction: MsCorrection) -> np.ndarray | None:
+    """(C, 5, 5) G = ∂F/∂q₀: how the corrected fit F moves when the estimate q₀ its map
+    was rendered at moves, from the derivative tallies (None without them).
+
+    The map r(q₀) changes with q₀ as its tallies say, ∂ log r = a_k ∂ log σs₀ − a_L ∂σt₀ +
+    a_g ∂g₀ (``render_correction``'s ``tally_slopes``); the model already follows the part
+    its own slopes give (``slopes``: a_k = 1, a_L = a_g = 0 by default), and G carries the
+    rest through the fit's linear response (``_linear_response``). The iteration's estimate
+    is the fixed point q̂ = F(q̂; data, map noise), so a disturbance ε of F moves it by
+    (I − G)⁻¹ ε: where G is near 1 the iteration is neutral (regular milk, σs), and the
+    standard deviations of F alone understate the estimate's."""
+    if correction.tally_slopes is None:
+        return None
+    shift = _linear_response(problem, lsq, correction)
+    da = correction.tally_slopes - correction.slopes  # (C, 3, P): a_k, a_L, a_g
+    sigma_s0, g0 = correction.at[:, 0], correction.at[:, 2]
+    d_log_ratio = [-da[:, 1],  # σa₀ (σt₀ with it)
+                   da[:, 0] / sigma_s0[:, None] - da[:, 1],  # σs₀ (σt₀ with it)
+                   da[:, 2] * (1.0 - g0**2)[:, None],  # atanh g₀
+                   np.zeros_like(da[:, 0]), np.zeros_like(da[:, 0])]  # log L, κ: the map has neither
+    return np.stack([shift(d) for d in d_log_ratio], axis=-1)  # (C, 5 moved, 5 moving)
+
+
+def through_fixed_point(cov: np.ndarray, gain: np.ndarray | None) -> np.ndarray:
+    """(C, 5, 5) the covariance of the fixed point, (I − G)⁻¹ cov (I − G)⁻ᵀ, from that of F."""
+    if gain is None:
+        return cov
+    a = np.linalg.pinv(np.eye(gain.shape[-1])[None] - gain)
+    return np.einsum("cij,cjk,clk->cil", a, cov, a)
 
 
 def _coords(q: np.ndarray) -> np.ndarray:
@@ -719,11 +792,16 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         xs.append(_coords(at) / scale)
         fs.append(_coords(lsq.q) / scale)
         at = _from_coords(anderson_step(xs, fs, settings.mixing) * scale, lsq.q)
-    lsq = dataclasses.replace(lsq, cov=lsq.cov + cov_mc, cov_unscaled=lsq.cov_unscaled + cov_mc)
+    # The estimate is the iteration's fixed point, whose noise is F's through (I − G)⁻¹.
+    gain = fixed_point_gain(fixed, lsq, correction)
+    inflation = (physical_std(through_fixed_point(lsq.cov + cov_mc, gain), lsq.q)
+                 / np.maximum(physical_std(lsq.cov + cov_mc, lsq.q), 1e-300))
+    lsq = dataclasses.replace(lsq, cov=through_fixed_point(lsq.cov + cov_mc, gain),
+                              cov_unscaled=through_fixed_point(lsq.cov_unscaled + cov_mc, gain))
     return MsFit(lsq=lsq, problem=fixed, single=single, correction=correction, iterations=len(moved),
-                 history=history, moved=moved, mc_cov=cov_mc, stopped_by=stopped_by,
+                 history=history, moved=moved, mc_cov=through_fixed_point(cov_mc, gain), stopped_by=stopped_by,
                  pooled=len(pool), seconds=time.perf_counter() - start,
-                 derivatives=settings.derivatives, similarity=similarity)
+                 derivatives=settings.derivatives, similarity=similarity, gain=gain, std_inflation=inflation)
 
 
 def correction_summary(fit: MsFit, channels) -> dict:
@@ -750,6 +828,11 @@ def correction_summary(fit: MsFit, channels) -> dict:
                    "single_scattering": {"sigma_s": float(q0[c, 1]), "sigma_t": float(q0[c, 0] + q0[c, 1]),
                                          "g": float(np.tanh(q0[c, 2]))},
                    "seconds": float(fit.seconds)}
+        if fit.gain is not None:
+            # The largest |eigenvalue| of G: the iteration contracts by it per correction; near or
+            # above 1 the fixed point is not pinned by the photograph (fixed_point_gain).
+            out[ch]["fixed_point_gain"] = float(np.max(np.abs(np.linalg.eigvals(fit.gain[c]))))
+            out[ch]["std_inflation"] = dict(zip(("sigma_s", "sigma_t", "g"), (float(v) for v in fit.std_inflation[c])))
         if fit.derivatives:
             out[ch]["slopes"] = dict(zip(("events_minus_one", "extra_path_mm", "phase_score"),
                                          (float(v) for v in slopes[c])))

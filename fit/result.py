@@ -14,6 +14,7 @@ __all__ = ["fit_summary", "natural_estimates", "posterior_samples", "physical_dr
 
 CHI2_WARN = 2.0  # reduced χ² above which the model misses something the noise does not explain
 MS_WARN = 0.05  # multiple-scattering share of the glow above which single scattering is not enough
+GAIN_WARN = 0.5  # fixed-point gain of the correction above which the fit says so (fit.multiple.fixed_point_gain)
 MS_CORRECTABLE = 0.5  # the Monte Carlo ratio correction was shown at 20-25 %, failed at 100-300 % (fit.multiple)
 
 
@@ -141,6 +142,13 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                                 f"Monte Carlo photos of milk at 100-300% sigma_s came out 6-12% off and the "
                                 f"iteration did not settle: there the fit follows the correction's map rather "
                                 f"than the photograph); dilute (dilumen plan)")
+            gain = corr.get("fixed_point_gain")
+            if gain is not None and gain > GAIN_WARN:
+                infl = corr["std_inflation"]
+                warnings.append(f"{ch}: the corrected fit follows the correction's map with a gain of {gain:.2f} "
+                                f"(1: it follows it wholly), so the photograph pins the fixed point only "
+                                f"weakly: the stds are those of the fixed point, {infl['sigma_s']:.1f}x (sigma_s), "
+                                f"{infl['sigma_t']:.1f}x (sigma_t) and {infl['g']:.1f}x (g) those of one fit")
             # The correction's own noise: when it is most of the error, more paths pay.
             for name in ("sigma_s", "sigma_t"):
                 total, mc = est[name]["std"], corr["monte_carlo_std"][name]
@@ -157,6 +165,12 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
         for ch, diag in mcmc.diagnostics.items():
             diagnostics[ch]["mcmc"] = diag
         warnings.extend(mcmc.warnings)
+        if correction is not None:
+            # emcee samples the last corrected fit's posterior, its map held fixed
+            warnings.append("the MCMC intervals hold the photograph's noise at the last correction's map only: "
+                            "the correction's Monte Carlo noise and the fixed point's gain "
+                            "(multiple_scattering_correction in the diagnostics) widen them; the Laplace "
+                            "intervals (without --mcmc) carry both")
     out = {"units": "1/mm", "channels": list(problem.channels), "method": method,
            "concentration": concentration, "estimates": estimates, "covariance": covariance,
            "diagnostics": diagnostics, "warnings": warnings}

@@ -77,6 +77,15 @@ def test_mcmc_agrees_with_laplace_and_resumes(small, tmp_path):
             mc, lp = result["estimates"][ch][key], laplace["estimates"][ch][key]
             assert abs(mc["value"] - lp["value"]) < 0.5 * lp["std"], (ch, key, mc, lp)
             assert mc["std"] == pytest.approx(lp["std"], rel=0.25), (ch, key, mc, lp)
+    # after a multiple-scattering correction the chains hold its last map fixed, and say so
+    std0 = {"sigma_s": 0.0, "sigma_t": 0.0, "g": 0.0}
+    corr = {ch: {"multiple_scattering_fraction": 0.2, "converged": True, "iterations": 2, "moved_std": [0.05],
+                 "monte_carlo_std": std0, "fixed_point_gain": 0.1,
+                 "std_inflation": {"sigma_s": 1.1, "sigma_t": 1.0, "g": 1.0}} for ch in scene.channels}
+    _, said = fit_summary(problem, lsq, mcmc=again, correction=corr)
+    assert any(w.startswith("the MCMC intervals hold the photograph's noise at the last correction") for w in said)
+    _, said = fit_summary(problem, lsq, mcmc=again)
+    assert not any("last correction" in w for w in said)
 
 
 def test_laplace_intervals_are_calibrated_over_noise_draws(small):

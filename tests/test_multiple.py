@@ -170,6 +170,11 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
         assert set(corr["single_scattering"]) == {"sigma_s", "sigma_t", "g"}
         assert corr["stopped_by"] in ("moved_below_tol", "moves_within_monte_carlo_noise", "max_iterations")
         assert corr["converged"] == (corr["stopped_by"] != "max_iterations")
+        # the renderer's tallies give the fixed point's gain, and the stds are the fixed point's
+        assert corr["fixed_point_gain"] >= 0 and set(corr["std_inflation"]) == {"sigma_s", "sigma_t", "g"}
+        assert all(v > 0 for v in corr["std_inflation"].values())
+        said = [w for w in result["warnings"] if w.startswith(f"{ch}: the corrected fit follows")]
+        assert bool(said) == (corr["fixed_point_gain"] > 0.5)
         # the warnings say when the correction's own noise is most of the std, and when the
         # share is beyond what the correction was shown to do
         est = result["estimates"][ch]
@@ -415,3 +420,58 @@ def test_a_steep_convex_excess_is_not_raised_by_the_smoothing():
             got = np.mean(corr.ratio[c][m])
             want = np.mean(0.05 * dist[m] ** 2)
             assert abs(got / want - 1) < 0.01, f"ring {lo}-{hi}, channel {c}: {got:.4f} against {want:.4f}"
+
+
+def _steep_stand_in(power: float):
+    """A RenderAllOrders with derivative tallies whose excess grows as σs^power against the
+    single glow (the model's default slope is 1): M = 0.3 (σs/σs_ref)^power S, with tallies
+    that say so (⟨k⟩_M = power + 1) and no extra path or phase score (a_L = a_g = 0)."""
+    def render(scene, medium, radiance, spp, seed):
+        glow, _ = render_components(prepare_render(scene), medium, radiance)
+        single = np.asarray(glow, np.float64)
+        multiple = 0.3 * (np.asarray(medium.sigma_s) / 2e-3) ** power * single
+        tallies = np.stack([(power + 1) * multiple, 150.0 * multiple, -0.5 * multiple, 150.0 * single,
+                            -0.5 * single], axis=-1)
+        return single + multiple, single, tallies
+    return render
+
+
+def test_fixed_point_gain_predicts_how_the_fit_follows_the_map():
+    # Where the excess grows faster with σs than the model's slope says, the corrected fit
+    # moves with the estimate its map was rendered at: G = ∂F/∂q₀ from the tallies must
+    # predict that move (a finite difference of two corrections, the weights kept), and
+    # the fixed point's covariance is F's through (I − G)⁻¹. (On the Monte Carlo renderer:
+    # σs₀ −10 % at σt kept moved F's σs by −1.1/−2.0/−1.8 % predicted and −1.3/−1.9/−1.2 %
+    # measured on espresso, −12.6/−11.2/−11.4 % and −11.6/−9.3/−8.9 % on regular milk.)
+    from fit.multiple import _start, fixed_point_gain, through_fixed_point
+
+    problem, q = _flat_problem()
+    settings = MsSettings(batches=2, size=24, spp=16)
+    render = _steep_stand_in(3.0)
+    c0 = render_correction(problem, q, render, settings)
+    assert np.allclose(c0.tally_slopes[:, 0][c0.single_glow > 0], 3.0)
+    f0 = fit_least_squares(corrected_problem(problem, c0, weigh_noise=False))
+    gain = fixed_point_gain(corrected_problem(problem, c0, weigh_noise=False), f0, c0)
+    moved = q.copy()
+    moved[:, 1] *= 1.02
+    moved[:, 0] -= 0.02 * q[:, 1]  # σt kept
+    c1 = render_correction(problem, moved, render, settings)
+    f1 = fit_least_squares(corrected_problem(problem, c1, weigh_noise=False), weights_of=f0,
+                           theta0=_start(f0.q))
+    measured = (f1.q - f0.q)[:, 1]
+    predicted = np.einsum("cij,cj->ci", gain, moved - q)[:, 1]
+    assert np.all(np.abs(measured) > 0.005 * q[:, 1])  # the map does move the fit
+    np.testing.assert_allclose(predicted, measured, rtol=0.15)  # measured: within 0.6 %
+    # a map that moves as the model says (slopes from the same tallies) leaves nothing to follow
+    matched = dataclasses.replace(c0, slopes=c0.tally_slopes)
+    assert np.all(np.abs(fixed_point_gain(corrected_problem(problem, matched, weigh_noise=False), f0, matched)) < 1e-9)
+    # without tallies there is no gain, and the covariance is F's own
+    plain = render_correction(problem, q, _stand_in(0.0), settings)
+    assert plain.tally_slopes is None and fixed_point_gain(problem, f0, plain) is None
+    assert np.array_equal(through_fixed_point(f0.cov, None), f0.cov)
+    # (I − G)⁻¹: a gain of 0.9 in one coordinate inflates its std tenfold
+    g = np.zeros((1, 5, 5))
+    g[0, 1, 1] = 0.9
+    cov = np.eye(5)[None]
+    np.testing.assert_allclose(through_fixed_point(cov, g)[0, 1, 1], 100.0)
+    np.testing.assert_allclose(np.delete(np.delete(through_fixed_point(cov, g)[0], 1, 0), 1, 1), np.eye(4))
