@@ -7,6 +7,7 @@ naming the file, key, option or value — and 1 on an internal error.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import math
 import sys
@@ -366,7 +367,7 @@ def cmd_fit(args) -> int:
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
     mode = "ignore" if not args.ms_check else args.multiple_scattering
-    correction = None
+    correction = fitted = None
     with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), transient=True) as bar:
         task = bar.add_task("least squares (Levenberg-Marquardt)", total=None)
         lsq = fit_least_squares(problem)
@@ -392,8 +393,19 @@ def cmd_fit(args) -> int:
     if args.mcmc:
         from fit.mcmc import McmcSettings, run_mcmc
 
-        mcmc = run_mcmc(problem, lsq, McmcSettings(walkers=args.walkers, steps=args.steps, seed=args.seed,
-                                                   chains=chains))
+        settings = McmcSettings(walkers=args.walkers, steps=args.steps, seed=args.seed, chains=chains)
+        if fitted is None:
+            mcmc = run_mcmc(problem, lsq, settings)
+        else:
+            # emcee samples the last corrected fit with its map fixed (walkers from that fit's own
+            # covariance); the draws are then widened to the fixed point's (fit.multiple.widen_draws)
+            from fit.multiple import widen_draws
+
+            mcmc = run_mcmc(problem, dataclasses.replace(lsq, cov=fitted.cov_one_fit), settings)
+            mcmc = dataclasses.replace(mcmc, draws=widen_draws(mcmc.draws, problem.channels, fitted.cov_one_fit,
+                                                               lsq.cov))
+            for ch in problem.channels:
+                correction[ch]["mcmc_draws_widened"] = True
     result, warnings = fit_summary(problem, lsq, mcmc=mcmc, ms_fraction=ms, concentration=concentration,
                                    seed=args.seed, correction=correction)
     result["multiple_scattering"] = mode

@@ -163,7 +163,7 @@ from .problem import FitProblem, ms_growth, to_theta
 
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance",
-           "similarity_start", "fixed_point_gain", "through_fixed_point"]
+           "similarity_start", "fixed_point_gain", "through_fixed_point", "widen_draws"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths, and, for
@@ -277,6 +277,7 @@ class MsFit:
     seconds: float = 0.0
     gain: np.ndarray | None = None  # (C, 5, 5) ∂F/∂q₀ at the last fit (``fixed_point_gain``; None without tallies)
     std_inflation: np.ndarray | None = None  # (C, 3) std of σs, σt, g at the fixed point / F's own
+    cov_one_fit: np.ndarray | None = None  # (C, 5, 5) the last fit's own covariance (its map fixed; ``widen_draws``)
 
     @property
     def converged(self) -> bool:
@@ -634,6 +635,32 @@ def through_fixed_point(cov: np.ndarray, gain: np.ndarray | None) -> np.ndarray:
     return np.einsum("cij,cjk,clk->cil", a, cov, a)
 
 
+def _sqrtm(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The symmetric square root of a covariance (n, n) and its pseudo-inverse."""
+    val, vec = np.linalg.eigh(0.5 * (cov + cov.T))
+    keep = val > max(val.max(), 0.0) * 1e-14
+    root = np.where(keep, np.sqrt(np.where(keep, val, 0.0)), 0.0)
+    inv = np.where(keep, 1.0 / np.where(keep, root, 1.0), 0.0)
+    return (vec * root) @ vec.T, (vec * inv) @ vec.T
+
+
+def widen_draws(draws: dict, channels, cov_from: np.ndarray, cov_to: np.ndarray) -> dict:
+    """Posterior draws of the last corrected fit (per channel (N, 5) of q), its map held
+    fixed, carried to the fixed point's covariance: q ↦ q̄ + A (q − q̄), A = S_to S_from⁻¹ with
+    S the symmetric square roots of ``cov_from`` (the fit's own, ``MsFit.cov_one_fit``) and
+    ``cov_to`` (``MsFit.lsq.cov``: with the correction's Monte Carlo noise and gain), so that
+    draws whose covariance is ``cov_from`` get ``cov_to`` and keep their shape otherwise
+    (the correction's part is Gaussian to first order)."""
+    out = dict(draws)
+    for c, ch in enumerate(channels):
+        d = np.asarray(draws[ch], float)
+        _, inv_from = _sqrtm(cov_from[c])
+        root_to, _ = _sqrtm(cov_to[c])
+        mean = d.mean(axis=0)
+        out[ch] = mean + (d - mean) @ (root_to @ inv_from).T
+    return out
+
+
 def _coords(q: np.ndarray) -> np.ndarray:
     """(C, 3) the coordinates the iteration moves in: log σs, log σt, atanh g."""
     return np.stack([np.log(q[:, 1]), np.log(np.maximum(q[:, 0] + q[:, 1], 1e-300)), q[:, 2]], axis=-1)
@@ -796,12 +823,14 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     gain = fixed_point_gain(fixed, lsq, correction)
     inflation = (physical_std(through_fixed_point(lsq.cov + cov_mc, gain), lsq.q)
                  / np.maximum(physical_std(lsq.cov + cov_mc, lsq.q), 1e-300))
+    cov_one_fit = lsq.cov
     lsq = dataclasses.replace(lsq, cov=through_fixed_point(lsq.cov + cov_mc, gain),
                               cov_unscaled=through_fixed_point(lsq.cov_unscaled + cov_mc, gain))
     return MsFit(lsq=lsq, problem=fixed, single=single, correction=correction, iterations=len(moved),
                  history=history, moved=moved, mc_cov=through_fixed_point(cov_mc, gain), stopped_by=stopped_by,
                  pooled=len(pool), seconds=time.perf_counter() - start,
-                 derivatives=settings.derivatives, similarity=similarity, gain=gain, std_inflation=inflation)
+                 derivatives=settings.derivatives, similarity=similarity, gain=gain, std_inflation=inflation,
+                 cov_one_fit=cov_one_fit)
 
 
 def correction_summary(fit: MsFit, channels) -> dict:

@@ -165,12 +165,12 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
         for ch, diag in mcmc.diagnostics.items():
             diagnostics[ch]["mcmc"] = diag
         warnings.extend(mcmc.warnings)
-        if correction is not None:
+        if correction is not None and not all(c.get("mcmc_draws_widened") for c in correction.values()):
             # emcee samples the last corrected fit's posterior, its map held fixed
             warnings.append("the MCMC intervals hold the photograph's noise at the last correction's map only: "
                             "the correction's Monte Carlo noise and the fixed point's gain "
-                            "(multiple_scattering_correction in the diagnostics) widen them; the Laplace "
-                            "intervals (without --mcmc) carry both")
+                            "(multiple_scattering_correction in the diagnostics) widen them "
+                            "(fit.multiple.widen_draws); the Laplace intervals carry both")
     out = {"units": "1/mm", "channels": list(problem.channels), "method": method,
            "concentration": concentration, "estimates": estimates, "covariance": covariance,
            "diagnostics": diagnostics, "warnings": warnings}

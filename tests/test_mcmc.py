@@ -86,6 +86,10 @@ def test_mcmc_agrees_with_laplace_and_resumes(small, tmp_path):
     assert any(w.startswith("the MCMC intervals hold the photograph's noise at the last correction") for w in said)
     _, said = fit_summary(problem, lsq, mcmc=again)
     assert not any("last correction" in w for w in said)
+    for ch in corr:  # dilumen fit widens the draws to the fixed point's covariance (fit.multiple.widen_draws)
+        corr[ch]["mcmc_draws_widened"] = True
+    _, said = fit_summary(problem, lsq, mcmc=again, correction=corr)
+    assert not any("last correction" in w for w in said)
 
 
 def test_laplace_intervals_are_calibrated_over_noise_draws(small):

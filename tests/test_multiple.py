@@ -475,3 +475,25 @@ def test_fixed_point_gain_predicts_how_the_fit_follows_the_map():
     cov = np.eye(5)[None]
     np.testing.assert_allclose(through_fixed_point(cov, g)[0, 1, 1], 100.0)
     np.testing.assert_allclose(np.delete(np.delete(through_fixed_point(cov, g)[0], 1, 0), 1, 1), np.eye(4))
+
+
+def test_widened_draws_take_the_fixed_points_covariance():
+    # Draws of the corrected fit with its map fixed, widened to the fixed point's covariance:
+    # Gaussian draws of cov_from come out with cov_to (within the sampling error of 40 000
+    # draws, ~1 %), their mean kept; a non-Gaussian shape is kept up to the linear map.
+    from fit.multiple import widen_draws
+
+    rng = np.random.default_rng(4)
+    a = rng.standard_normal((5, 5))
+    cov_from = a @ a.T + 0.5 * np.eye(5)
+    b = rng.standard_normal((5, 5))
+    cov_to = cov_from + b @ b.T  # wider, and otherwise correlated
+    mean = np.array([1e-5, 2e-3, 1.4, 3.0, 0.1])
+    draws = {"R": rng.multivariate_normal(mean, cov_from, size=40000)}
+    out = widen_draws(draws, ["R"], cov_from[None], cov_to[None])["R"]
+    np.testing.assert_allclose(out.mean(axis=0), draws["R"].mean(axis=0), atol=1e-12)
+    sd = np.sqrt(np.diag(cov_to))
+    np.testing.assert_allclose(np.cov(out.T) / np.outer(sd, sd), cov_to / np.outer(sd, sd), atol=0.03)
+    same = widen_draws(draws, ["R"], cov_from[None], cov_from[None])["R"]
+    np.testing.assert_allclose(same, draws["R"], atol=1e-9)
+    assert draws["R"] is not out  # the input is left as it was
