@@ -340,7 +340,8 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     a_g = ⟨G⟩_M − ⟨G⟩_S, the means over the multiply (M) and singly (S) scattered light
     of its number of events, water path and phase score; where M is too faint to say, the
     image's own means (``settings.slopes``: per ring, per pixel or the image's). With ``settings.derivatives``
-    False: 1, 0, 0.
+    False: 1, 0, 0. Whenever the renderer gives the tallies, their ring slopes are kept
+    beside as ``tally_slopes`` (for ``fixed_point_gain``).
 
     Each run has ``settings.spp / settings.batches`` paths per pixel, the seeds ``seed``,
     ``seed`` + 1, ... (default ``settings.seed``)."""
