@@ -52,20 +52,22 @@ RADIANCE = 1.0e6
 MS_SPP = 512
 
 
-def _seed_stack(scene, medium, folder: Path, name: str) -> np.ndarray:
-    """(SEEDS, H, W, C) Mitsuba images, one per seed, kept in ``folder`` for a rerun."""
+def _seed_stack(scene, medium, folder: Path, name: str) -> tuple[np.ndarray, float]:
+    """(SEEDS, H, W, C) Mitsuba images, one per seed, kept in ``folder`` for a rerun, and the
+    seconds spent rendering them (0 when kept from an earlier run)."""
     import mitsuba_tank
 
     path = folder / f"{name}_seeds.npy"
     if path.exists():
         stack = np.load(path)
         if len(stack) == SEEDS:
-            return stack
+            return stack, 0.0
+    start = time.perf_counter()
     imgs = [mitsuba_tank.render(scene, *medium, RADIANCE, spp=SPP, seed=SEED0 + 17 * s)[0] for s in range(SEEDS)]
     stack = np.stack(imgs)
     np.save(folder / f"{name}_seeds.tmp.npy", stack)
     (folder / f"{name}_seeds.tmp.npy").replace(path)
-    return stack
+    return stack, time.perf_counter() - start
 
 
 def _write_photo(folder: Path, name: str, stack: np.ndarray, channels) -> None:
@@ -79,16 +81,17 @@ def _write_photo(folder: Path, name: str, stack: np.ndarray, channels) -> None:
 
 def _mitsuba_pair(scene, medium, folder: Path) -> float:
     """Render (or reuse) the seeds; write the photographs of all of them and of the first
-    quarter (``*_q``)."""
+    quarter (``*_q``). Returns the seconds Mitsuba rendered (0: all kept)."""
     c = medium.n_channels
-    start = time.perf_counter()
+    seconds = 0.0
     for name, coeffs in {"reference": (np.zeros(c), np.zeros(c), np.zeros(c)),
                          "measurement": (np.asarray(medium.sigma_a), np.asarray(medium.sigma_s),
                                          np.asarray(medium.g))}.items():
-        stack = _seed_stack(scene, coeffs, folder, name)
+        stack, t = _seed_stack(scene, coeffs, folder, name)
+        seconds += t
         _write_photo(folder, name, stack, scene.channels)
         _write_photo(folder, name + "_q", stack[: SEEDS // 4], scene.channels)
-    return time.perf_counter() - start
+    return seconds
 
 
 def _errors(result: dict, truth: dict) -> list[dict]:
@@ -157,7 +160,7 @@ def run(work: Path | None = None) -> str:
                          f"{co['sigma_t_std']:.1%} / {co['g']:+.3f} ± {co['g_std']:.3f} | {co['iterations']}"
                          f"{'' if co['converged'] else ' (not converged)'} |")
     times = ", ".join(f"{c['label']}: Mitsuba {c['t_render']:.0f} s"
-                      f"{' (its seeds kept from an earlier run)' if c['t_render'] < 60 else ''}, single "
+                      f"{' (its seeds kept from an earlier run)' if c['t_render'] == 0 else ''}, single "
                       f"{c['t_check']:.0f} s, corrected {c['t_correct']:.0f} s" for c in cases)
     return f"""## Fits of Mitsuba 3 photographs (issue 7)
 

@@ -393,15 +393,15 @@ def cmd_fit(args) -> int:
     if args.mcmc:
         from fit.mcmc import McmcSettings, run_mcmc
 
-        settings = McmcSettings(walkers=args.walkers, steps=args.steps, seed=args.seed, chains=chains)
+        mcmc_settings = McmcSettings(walkers=args.walkers, steps=args.steps, seed=args.seed, chains=chains)
         if fitted is None:
-            mcmc = run_mcmc(problem, lsq, settings)
+            mcmc = run_mcmc(problem, lsq, mcmc_settings)
         else:
             # emcee samples the last corrected fit with its map fixed (walkers from that fit's own
             # covariance); the draws are then widened to the fixed point's (fit.multiple.widen_draws)
             from fit.multiple import widen_draws
 
-            mcmc = run_mcmc(problem, dataclasses.replace(lsq, cov=fitted.cov_one_fit), settings)
+            mcmc = run_mcmc(problem, dataclasses.replace(lsq, cov=fitted.cov_one_fit), mcmc_settings)
             mcmc = dataclasses.replace(mcmc, draws=widen_draws(mcmc.draws, problem.channels, fitted.cov_one_fit,
                                                                lsq.cov))
             for ch in problem.channels:

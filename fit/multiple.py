@@ -569,10 +569,10 @@ def _start(q: np.ndarray) -> np.ndarray:
 
 def _linear_response(problem: FitProblem, lsq: LsqResult, correction: MsCorrection):
     """How the corrected fit's optimum moves when its map changes: a function of the change
-    of log r (C, P) → δq (C, 5), one Gauss–Newton step from the converged fit.
+    of the ratio δr (C, P) → δq (C, 5), one Gauss–Newton step from the converged fit.
 
     The model is T·reference + glow·(1 + r̄·E(q)), E the ratio's growth from where it was
-    rendered: a map r̄(1 + δ) changes it by S·E·r̄·δ, S = glow / (1 + r̄ E) the single-
+    rendered: a map r̄ + δr changes it by S·E·δr, S = glow / (1 + r̄ E) the single-
     scattered part — no render needed. The residual changes by −w·Δmodel, and
     δq = −H⁻¹ Jᵀ δres with H⁻¹ = (JᵀJ)⁻¹ at the same point and weights (``fit_least_squares``)."""
     q = lsq.q
@@ -585,10 +585,10 @@ def _linear_response(problem: FitProblem, lsq: LsqResult, correction: MsCorrecti
     jac = np.asarray(jac)[:, :-N_PRIORS]  # (C, P, 5), of the residual (m − model)·w
     glow = lsq.model - np.exp(-(q[:, 0] + q[:, 1])[:, None] * problem.path[None]) * problem.reference
     growth = correction.growth(q)
-    per_log_ratio = glow * growth / (1.0 + correction.ratio * growth) * correction.ratio  # S·E·r̄
+    per_ratio = glow * growth / (1.0 + correction.ratio * growth)  # S·E
 
-    def shift(delta_log_ratio: np.ndarray) -> np.ndarray:
-        return np.einsum("cij,cpj,cp->ci", lsq.cov_unscaled, jac, w * per_log_ratio * delta_log_ratio)
+    def shift(delta_ratio: np.ndarray) -> np.ndarray:
+        return np.einsum("cij,cpj,cp->ci", lsq.cov_unscaled, jac, w * per_ratio * delta_ratio)
 
     return shift
 
@@ -596,9 +596,7 @@ def _linear_response(problem: FitProblem, lsq: LsqResult, correction: MsCorrecti
 def mc_covariance(problem: FitProblem, lsq: LsqResult, correction: MsCorrection) -> np.ndarray:
     """(C, 5, 5) covariance of q due to the correction's Monte Carlo noise (module docstring)."""
     shift = _linear_response(problem, lsq, correction)
-    ratio = np.where(correction.ratio != 0, correction.ratio, 1.0)
-    shifts = np.stack([shift(np.where(correction.ratio != 0, (r_b - correction.ratio) / ratio, 0.0))
-                       for r_b in correction.batch_ratio])  # (B, C, 5)
+    shifts = np.stack([shift(r_b - correction.ratio) for r_b in correction.batch_ratio])  # (B, C, 5)
     b = len(shifts)
     dev = shifts - shifts.mean(axis=0)
     # Each batch has b times the variance of their mean, which the fit used.
@@ -625,7 +623,7 @@ def fixed_point_gain(problem: FitProblem, lsq: LsqResult, correction: MsCorrecti
                    da[:, 0] / sigma_s0[:, None] - da[:, 1],  # σs₀ (σt₀ with it)
                    da[:, 2] * (1.0 - g0**2)[:, None],  # atanh g₀
                    np.zeros_like(da[:, 0]), np.zeros_like(da[:, 0])]  # log L, κ: the map has neither
-    return np.stack([shift(d) for d in d_log_ratio], axis=-1)  # (C, 5 moved, 5 moving)
+    return np.stack([shift(correction.ratio * d) for d in d_log_ratio], axis=-1)  # (C, 5 moved, 5 moving)
 
 
 def through_fixed_point(cov: np.ndarray, gain: np.ndarray | None) -> np.ndarray:
@@ -822,10 +820,10 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         at = _from_coords(anderson_step(xs, fs, settings.mixing) * scale, lsq.q)
     # The estimate is the iteration's fixed point, whose noise is F's through (I − G)⁻¹.
     gain = fixed_point_gain(fixed, lsq, correction)
-    inflation = (physical_std(through_fixed_point(lsq.cov + cov_mc, gain), lsq.q)
-                 / np.maximum(physical_std(lsq.cov + cov_mc, lsq.q), 1e-300))
+    cov_fixed_point = through_fixed_point(cov_total, gain)
+    inflation = physical_std(cov_fixed_point, lsq.q) / np.maximum(physical_std(cov_total, lsq.q), 1e-300)
     cov_one_fit = lsq.cov
-    lsq = dataclasses.replace(lsq, cov=through_fixed_point(lsq.cov + cov_mc, gain),
+    lsq = dataclasses.replace(lsq, cov=cov_fixed_point,
                               cov_unscaled=through_fixed_point(lsq.cov_unscaled + cov_mc, gain))
     return MsFit(lsq=lsq, problem=fixed, single=single, correction=correction, iterations=len(moved),
                  history=history, moved=moved, mc_cov=through_fixed_point(cov_mc, gain), stopped_by=stopped_by,
