@@ -1,10 +1,11 @@
 """`dilumen plan`'s recommendation, rendered and fitted, against the published dilution (issue 7).
 
-For lowfat milk in the default tank (96×96): `dilumen plan` picks an amount; Monte Carlo
-photographs (all orders, camera simulator, `dilumen measure`) at that amount and at the
-published 16 ml in 23 l are fitted by `dilumen fit` (single scattering with the check;
-at 16 ml also with the correction, from bench_multiple's work folder when it is there).
-The recommendation should be at least as accurate as the published dilution.
+For lowfat milk in the default tank (bench_multiple's resolution): `dilumen plan` (planned
+for the corrected fit, its default) picks an amount; Monte Carlo photographs (all orders,
+camera simulator, `dilumen measure`) at that amount and at the published 16 ml in 23 l are
+fitted by `dilumen fit`, single scattering with the check and with the correction (at 16 ml
+from bench_multiple's work folder when it is there). The recommendation, fitted as it was
+planned for, should be at least as accurate as the published dilution's better fit.
 """
 
 from __future__ import annotations
@@ -21,6 +22,9 @@ import bench_multiple  # noqa: E402
 from dilumen.cli import main as dilumen  # noqa: E402
 
 MATERIAL, PUBLISHED_ML = "Lowfat Milk", 16.0
+# Paths per pixel of the photographs, bench_multiple's (at 1024 the planned amount's photo held
+# 11x the camera's noise, reduced chi-square 121)
+PHOTO_SPP = next(spp for label, material, ml, spp in bench_multiple.CASES if material == MATERIAL)
 
 
 def _worst(rows: list[dict]) -> dict:
@@ -48,12 +52,19 @@ def run(work: Path | None = None) -> str:
     plan = json.loads((work / "plan.json").read_text())
     best = plan["recommended"]
     volume = round(best["volume_ml"], 3)
-    planned = bench_multiple._case(work, "planned milk", MATERIAL, volume, 1024, seed=41, modes=("check",))
+    # the amount in the folder's name: a work folder reused after the plan changed must not
+    # hand the photos of another amount to this one
+    planned = bench_multiple._case(work, f"planned milk {volume:g} ml", MATERIAL, volume, PHOTO_SPP, seed=41)
     # bench_multiple's photographs and fits of the published dilution, when they are there
-    published = bench_multiple._case(work, "lowfat milk", MATERIAL, PUBLISHED_ML, 1024, seed=25, reuse_fits=True)
+    published = bench_multiple._case(work, "lowfat milk", MATERIAL, PUBLISHED_ML, PHOTO_SPP, seed=25, reuse_fits=True)
+    spp = {c["label"]: json.loads((work / c["label"].replace(" ", "_") / "synth" / "truth.json").read_text())
+           ["render"]["spp"] for c in (planned, published)}
     if tmp is not None:
         tmp.cleanup()
-    w_plan, w_pub, w_cor = _worst(planned["check"]), _worst(published["check"]), _worst(published["correct"])
+    w_single, w_pub, w_cor = _worst(planned["check"]), _worst(published["check"]), _worst(published["correct"])
+    w_corrected = _worst(planned["correct"])
+    planned_for = plan.get("fit", "single")
+    w_plan = w_corrected if planned_for == "corrected" else w_single
     exp = best["channels"]
 
     def fmt(w, key=None):
@@ -70,22 +81,24 @@ def run(work: Path | None = None) -> str:
                + (f"; **not** in {', '.join(worse)}" if worse else ""))
     return f"""## `dilumen plan` against the published dilution (issue 7)
 
-`dilumen plan --material "{MATERIAL}"` on the default tank at {bench_multiple.RESOLUTION[0]}×{bench_multiple.RESOLUTION[1]}
+`dilumen plan --material "{MATERIAL}"` (planned for the {planned_for} fit) on the default tank at {bench_multiple.RESOLUTION[0]}×{bench_multiple.RESOLUTION[1]}
 recommends **{best['volume_ml']:.3g} ml** in 23 l (expected std of σs
 {100 * max(v['std_sigma_s_relative'] for v in exp.values()):.2f} %, of σt
 {100 * max(v['std_sigma_t_relative'] for v in exp.values()):.1f} %, multiple scattering
 {100 * max(v['multiple_scattering_fraction'] for v in exp.values()):.1f} %, {best['frames']} frames); multiple
 scattering stays below 5 % up to {plan['ms_limit_ml']:.3g} ml. Both amounts rendered with all orders
-(1024 paths per pixel), taken by the camera simulator, merged and fitted; worst channel's
+({spp[planned['label']]} and {spp[published['label']]} paths per pixel), taken by the camera simulator, merged and fitted; worst channel's
 |error| of σs / σt / g:
 
 | amount | fit | worst σs / σt / g |
 |---|---|---|
-| {volume:g} ml (plan) | single scattering | {fmt(w_plan)} |
+| {volume:g} ml (plan) | single scattering | {fmt(w_single)} |
+| {volume:g} ml (plan) | corrected | {fmt(w_corrected)} |
 | {PUBLISHED_ML:g} ml (published) | single scattering | {fmt(w_pub)} |
 | {PUBLISHED_ML:g} ml (published) | corrected | {fmt(w_cor)} |
 
-The recommendation is {verdict}.
+The recommendation, fitted {'with the correction' if planned_for == 'corrected' else 'with single scattering'}
+as it was planned for, is {verdict}.
 """
 
 

@@ -516,10 +516,13 @@ def cmd_plan(args) -> int:
 
     with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), transient=True) as bar:
         task = bar.add_task("planning", total=None)
-        plan = plan_dilution(scene, natural, share, total_ml=args.total_ml, electrons=args.electrons,
+        plan = plan_dilution(scene, natural, share, total_ml=args.total_ml, electrons=args.electrons, fit=args.fit,
                              progress=lambda text: bar.update(task, description=text))
     channels = scene.channels
-    print(f"{label} in {args.total_ml:g} ml, {args.electrons:g} electrons per pixel in its best frame")
+    fit_text = ("dilumen fit --multiple-scattering correct" if args.fit == "corrected"
+                else "a single-scattering fit")
+    print(f"{label} in {args.total_ml:g} ml, {args.electrons:g} electrons per pixel in its best frame, "
+          f"planned for {fit_text}")
     print(f"{'ml':>10} {'sigma_t max':>12} {'MS share':>9} {'std sigma_s':>12} {'std sigma_t':>12} {'std g':>8} "
           f"{'error':>7} {'frames':>6}")
     for r in plan.rows:
@@ -537,7 +540,7 @@ def cmd_plan(args) -> int:
         print(f"multiple scattering stays below {100 * MS_LIMIT:.0f}% up to {plan.ms_limit_ml:.3g} ml")
     if out is not None:
         doc = {"software": f"dilumen {__version__}", "material": label, "total_ml": args.total_ml,
-               "electrons": args.electrons, "channels": list(channels),
+               "electrons": args.electrons, "channels": list(channels), "fit": plan.fit,
                "recommended": _plan_row(b, channels), "ms_limit_ml": plan.ms_limit_ml,
                "rows": [_plan_row(r, channels) for r in plan.rows]}
         with atomic_path(out) as tmp:
@@ -777,6 +780,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="electrons per pixel in its best-exposed frame of the HDR bracket (default 20000)")
     p.add_argument("--ms-spp", type=int, default=16, help="Monte Carlo paths per pixel of the "
                    "multiple-scattering estimates (default 16)")
+    p.add_argument("--fit", choices=("corrected", "single"), default="corrected",
+                   help="the fit the measurement will use: corrected (--multiple-scattering correct, the default) "
+                        "or single (single scattering), which leaves the bias of multiple scattering in")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="write the plan as JSON")
     p.set_defaults(func=cmd_plan)

@@ -11,8 +11,21 @@ correction (fit.multiple) removes most of it at the price of Monte Carlo time. T
 minimises the expected relative error √(std(v)² + (β m(v))²), std the larger of σs's and
 σt's relative standard deviations (in a dilute medium σt rests on the bulb's small
 attenuation and is the first to go; σs's std has a floor from the 0.5 % accuracy of the
-bulb's flux), β = 1 for a single-scattering fit, worst channel, over a logarithmic grid
-of amounts, and reports where m crosses 5 % (the fit's warning).
+bulb's flux), worst channel, over a logarithmic grid of amounts, and reports where m
+crosses 5 % (the fit's warning). β is the bias left per unit of m by the fit the
+measurement will use (``RESIDUAL_BIAS``): 1 for a single-scattering fit; 0.2 for the
+corrected one (`dilumen fit --multiple-scattering correct`), what benchmarks/RESULTS.md
+measured at 22–26 % multiple scattering (σs within 1.2–6.7 %, σt within 1.8 %), and only
+up to ``CORRECTED_MS_MAX`` (50 %), beyond which the correction was not shown to hold (milk
+at 98–304 %: σs 6–50 % off), so β = 1 there.
+
+Planned for a single-scattering fit, lowfat milk got 0.86 ml (4–7 % multiple scattering),
+where the bulb's attenuation is 6–8 % and the glow on its image 3 %: rendered and fitted,
+σt came out 0 in one channel (the warning's trade-off of the two; 1024 paths per pixel).
+Planned for the corrected fit it gets 1.83 ml (15 % multiple scattering, a 16 % attenuation),
+where the corrected fit came out within 4.1 % in σs, 3.4 % in σt and 0.003 in g, the
+single-scattering fit 6.6–10.5 % low in σs; at the published 16 ml the corrected fit is
+50 % / 37 % / 1.85 off in its worst channel (64×64, 8192 paths per pixel).
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
 every pixel in some frame to between a quarter and all of the sensor's full well, so its
@@ -40,10 +53,13 @@ from model.bundle import Bundle
 from .lsq import _jacobian_physical, physical_std
 from .problem import build_problem
 
-__all__ = ["PlanRow", "Plan", "expected_std", "plan_dilution", "MS_LIMIT"]
+__all__ = ["PlanRow", "Plan", "expected_std", "plan_dilution", "MS_LIMIT", "RESIDUAL_BIAS", "CORRECTED_MS_MAX"]
 
 MS_LIMIT = 0.05  # the share of multiple scattering above which the fit warns
 STOPS_PER_FRAME = 2.0
+# The bias of σs and σt left per unit of the multiple-scattering share by each fit (module docstring)
+RESIDUAL_BIAS = {"single": 1.0, "corrected": 0.2}
+CORRECTED_MS_MAX = 0.5  # the share up to which the correction was shown to hold
 
 # (scene, medium) → (C,) share that multiple scattering adds to the glow
 MultipleShare = Callable[[Scene, Medium], np.ndarray]
@@ -67,6 +83,7 @@ class Plan:
     ms_limit_ml: float | None  # the largest amount on the grid with multiple scattering ≤ MS_LIMIT
     total_ml: float
     electrons: float
+    fit: str = "single"  # the fit it plans for: a key of RESIDUAL_BIAS
 
 
 def _photos(scene: Scene, geom, medium: Medium, electrons: float, radiance: float = 1.0):
@@ -112,11 +129,14 @@ def expected_std(scene: Scene, medium: Medium, electrons: float = 20000.0, geom=
 
 def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare, total_ml: float = 23000.0,
                   electrons: float = 20000.0, sigma_t_range=(1e-4, 3e-2), n: int = 16, n_ms: int = 6,
-                  bias_factor: float = 1.0, progress: Callable[[str], None] | None = None) -> Plan:
-    """The plan for a material of natural coefficients ``natural`` (module docstring).
+                  fit: str = "corrected", progress: Callable[[str], None] | None = None) -> Plan:
+    """The plan for a material of natural coefficients ``natural`` (module docstring), for
+    the ``fit`` the measurement will use: "corrected" or "single" (``RESIDUAL_BIAS``).
 
     The grid spans the tank's σt (largest channel) over ``sigma_t_range`` in ``n`` log
     steps; multiple scattering is computed at ``n_ms`` of them and interpolated."""
+    if fit not in RESIDUAL_BIAS:
+        raise ValueError(f"fit: one of {', '.join(RESIDUAL_BIAS)}, got {fit!r}")
     geom = prepare_render(scene)
     sigma_t_nat = float(np.max(np.asarray(natural.sigma_a) + np.asarray(natural.sigma_s)))
     if not sigma_t_nat > 0:
@@ -144,12 +164,14 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare, total_
         m = np.exp([np.interp(log_v[k], log_v[at], np.log(shares[:, c])) for c in range(shares.shape[1])])
         std, dyn = expected_std(scene, medium_at(v), electrons, geom)
         # The worse of σs and σt (a dilute medium pins σt only through the bulb's small
-        # attenuation), with multiple scattering's bias on top.
-        error = float(np.max(np.sqrt(np.maximum(std["sigma_s"], std["sigma_t"]) ** 2 + (bias_factor * m) ** 2)))
+        # attenuation), with the bias multiple scattering leaves in this fit on top.
+        bias = RESIDUAL_BIAS[fit] if fit == "single" or np.all(m <= CORRECTED_MS_MAX) else RESIDUAL_BIAS["single"]
+        error = float(np.max(np.sqrt(np.maximum(std["sigma_s"], std["sigma_t"]) ** 2 + (bias * m) ** 2)))
         med = medium_at(v)
         frames = int(np.ceil(np.log2(max(dyn, 1.0)) / STOPS_PER_FRAME)) + 1
         rows.append(PlanRow(volume_ml=float(v), sigma_t=np.asarray(med.sigma_a) + np.asarray(med.sigma_s), std=std,
                             multiple_scattering=m, error=error, frames=frames, dynamic_range=dyn))
     best = min(rows, key=lambda r: r.error)
     ok = [r.volume_ml for r in rows if np.all(r.multiple_scattering <= MS_LIMIT)]
-    return Plan(rows=rows, best=best, ms_limit_ml=max(ok) if ok else None, total_ml=total_ml, electrons=electrons)
+    return Plan(rows=rows, best=best, ms_limit_ml=max(ok) if ok else None, total_ml=total_ml, electrons=electrons,
+                fit=fit)

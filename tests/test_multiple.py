@@ -210,25 +210,47 @@ def test_expected_std_is_the_scatter_of_fits_with_that_noise():
 
 
 def test_plan_recommends_less_milk_than_published_and_rejects_bad_requests(tmp_path, capsys):
+    from fit.plan import CORRECTED_MS_MAX, RESIDUAL_BIAS
+
     setup = write_setup(tmp_path / "setup.toml", make_scene(**{"camera.resolution": [48, 48]}))
-    rc, err = run_cli(capsys, "plan", "--setup", str(setup), "--material", "Lowfat Milk", "--out",
-                      str(tmp_path / "plan.json"))
-    assert rc == 0, err
-    plan = json.loads((tmp_path / "plan.json").read_text())
-    best = plan["recommended"]
-    # The published 16 ml in 23 l roughly doubles the glow by multiple scattering.
-    assert 0.05 < best["volume_ml"] < 4.0
-    assert all(v["multiple_scattering_fraction"] < 0.15 for v in best["channels"].values())
-    assert best["frames"] >= 3
-    errors = [r["expected_relative_error"] for r in plan["rows"]]
-    assert best["expected_relative_error"] == min(errors)
-    assert errors[-1] > 3 * best["expected_relative_error"]
+    plans = {}
+    for fit in ("single", "corrected"):
+        rc, err = run_cli(capsys, "plan", "--setup", str(setup), "--material", "Lowfat Milk", "--fit", fit, "--out",
+                          str(tmp_path / f"plan_{fit}.json"))
+        assert rc == 0, err
+        plans[fit] = json.loads((tmp_path / f"plan_{fit}.json").read_text())
+        assert plans[fit]["fit"] == fit
+    for fit, plan in plans.items():
+        best = plan["recommended"]
+        errors = [r["expected_relative_error"] for r in plan["rows"]]
+        assert best["expected_relative_error"] == min(errors)
+        assert errors[-1] > 3 * best["expected_relative_error"]
+        assert best["frames"] >= 3
+        # The published 16 ml in 23 l roughly doubles the glow by multiple scattering.
+        assert 0.05 < best["volume_ml"] < 8.0
+    single, corrected = plans["single"]["recommended"], plans["corrected"]["recommended"]
+    assert all(v["multiple_scattering_fraction"] < 0.15 for v in single["channels"].values())
+    # Planned for the correction: more material, up to where the correction was shown to hold,
+    # and an error no larger (its bias per unit of multiple scattering is smaller, RESIDUAL_BIAS).
+    assert RESIDUAL_BIAS["corrected"] < RESIDUAL_BIAS["single"]
+    assert all(v["multiple_scattering_fraction"] <= CORRECTED_MS_MAX for v in corrected["channels"].values())
+    assert corrected["volume_ml"] >= single["volume_ml"]
+    assert corrected["expected_relative_error"] <= single["expected_relative_error"]
+    # Each row's error is the larger std with the fit's bias on top, worst channel.
+    for fit, plan in plans.items():
+        for row in plan["rows"]:
+            ms = np.array([v["multiple_scattering_fraction"] for v in row["channels"].values()])
+            beta = RESIDUAL_BIAS[fit] if fit == "single" or np.all(ms <= CORRECTED_MS_MAX) else 1.0
+            want = max(np.hypot(max(v["std_sigma_s_relative"], v["std_sigma_t_relative"]),
+                                beta * v["multiple_scattering_fraction"]) for v in row["channels"].values())
+            assert row["expected_relative_error"] == pytest.approx(want, rel=1e-9)
     for argv, word in [(["--material", "Lowfat Milk", "--guess", "0,0.1,0.9"], "one of"),
                        ([], "one of"),
                        (["--material", "Liquid Unobtainium"], "Unobtainium"),
                        (["--guess", "0,0.1"], "--guess"),
                        (["--guess", "0,0.1,1.5"], "--guess"),
-                       (["--material", "Lowfat Milk", "--electrons", "-1"], "--electrons")]:
+                       (["--material", "Lowfat Milk", "--electrons", "-1"], "--electrons"),
+                       (["--material", "Lowfat Milk", "--fit", "both"], "--fit")]:
         rc, err = run_cli(capsys, "plan", "--setup", str(setup), *argv)
         assert rc == 2 and word in err and len(err.splitlines()) == 1, (argv, err)
 
