@@ -57,7 +57,11 @@ The start: the single-scattering fit, except when a quick look (16 paths per pix
 finds multiple scattering above ``similarity_above`` (50 %) of the glow in a channel: there
 that fit misplaces σs and g, and the iteration from it reached a second fixed point
 (lowfat milk B, σt −88 %); those start from σt and σs(1 − g) of the single fit with a high
-albedo (``similarity_start``).
+albedo (``similarity_start``). A channel whose single-scattering fit absorbs negatively
+(σa below 0 by 3 std and a tenth of σs, ``unphysical_channels``: lowfat milk R, σa −2.1 σt,
+g −0.88) starts from its own bulb's σt with the albedo and g of the nearest channel that
+does not (``borrowed_start``): from its own minimum it had stayed lost (σs −50 %, σt −37 %,
+g −1.85 off); from the neighbour's, σs −2.8 %, σt −2.1 %, g −0.007.
 
 The iteration: fit; render the correction at the estimate; refit; until σs, σt and g
 move by less than ``tol`` of their standard deviations (the data's and the correction's
@@ -92,16 +96,17 @@ bulb, where the ratio is not smoothed), hence ``MsSettings.weigh_noise``.
 
 Measured (benchmarks/RESULTS.md, "Beyond single scattering"; Monte Carlo photos, 64×64,
 8192 paths per pixel; 512 per correction, averaged over the tank's 8 mirror symmetries;
-κ free, the default since stop 21): σt within 3 % in 14 of 15 channels (κ fixed at the same
+κ free, the default since stop 21): σt within 3 % in all 15 channels (14 before ``borrowed_start``; κ fixed at the same
 seeds: 5); at 22–26 % multiple scattering σs from 17–21 % low to within 1.2–6.7 % (espresso
 R +6.7 %, B −4.1 %: 2.6 std each, the correction's Monte Carlo noise 80–85 % of it), g
 within 0.002; at 1–2 % (apple juice) σs within 3.7 %; at 198–304 % (regular milk) σs
 −9.8/−11.9/−11.1 %, g −0.009…−0.019, not converged in 5 corrections — the neutral
 direction above, where the iterates wander (κ fixed at the same seeds: σs −3.4/−3.6/−5.8 %
-but σt −6.2/−5.2/−7.1 %); lowfat milk G and B σs +6.3/+6.8 %, σt within 2.4 %, its R channel
-lost with the single-scattering fit's unphysical minimum (σa < 0, g −0.88), which the
-start inherits; 6 of 15 channels within the targets (κ fixed: 4 at the same seeds, 7 at
-stop 18's overlapping seeds); corrected fits 44–131 s. From the truth's own correction
+but σt −6.2/−5.2/−7.1 %); lowfat milk σs −2.8/+9.8/+4.4 %, σt within 2.8 %, its R channel
+started from G's albedo and g (``borrowed_start``; before, lost with its single-scattering
+fit's unphysical minimum: σs −50 %, σt −37 %); 7 of 15 channels within the targets (6 before
+the borrowed start; κ fixed: 4 at the same seeds, 7 at stop 18's overlapping seeds);
+corrected fits 59–259 s. From the truth's own correction
 (512 paths per pixel) regular milk fits to σs −6.1…+3.6 % over 4 seeds (κ free); with the
 plain window, before the ring profile, −12…−19 %. With more paths per correction espresso's
 σs stays 2–4 % high in R and G: +4.0/+3.9/−2.1 % at 1024 (141 s), +4.4/+3.2/+1.1 % at 2048
@@ -136,8 +141,9 @@ on espresso, −1.1/−2.0/−1.8 % predicted; by −11.6/−9.3/−8.9 % on reg
 there the fixed point is not pinned by the photograph, which the std now says. On the
 benchmark (RESULTS, "Beyond single scattering") σs's std widens 0.98–1.27× up to 26 %
 multiple scattering and 5–23× on the milks (regular milk: 9–20 %, its σs 10–12 % low); the
-truth lies in the 90 % interval in 11 of 15 channels for σs (6 with F's own std), 12 for
-σt, 12 for g (8).
+truth lies in the 90 % interval in 12 of 15 channels for σs (6 with F's own std), 13 for
+σt, 13 for g (8); lowfat milk's G channel, at a gain of 1.01, is given σs ± 450 %: not
+determined.
 
 fit/ does not import the Monte Carlo renderer (data_synthetic is a sibling stage): the
 caller passes a ``RenderAllOrders`` function (dilumen.cli builds it from
@@ -158,12 +164,13 @@ import numpy as np
 from model import Medium, Scene
 from model.scene import image_symmetries, with_resolution
 
-from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_squares, physical_std
+from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_squares, initial_guess, physical_std
 from .problem import FitProblem, ms_growth, to_theta
 
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance",
-           "similarity_start", "fixed_point_gain", "through_fixed_point", "widen_draws"]
+           "similarity_start", "fixed_point_gain", "through_fixed_point", "widen_draws", "unphysical_channels",
+           "borrowed_start"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths, and, for
@@ -274,6 +281,7 @@ class MsFit:
     pooled: int = 1  # corrections pooled into the last map
     derivatives: bool = False  # whether the excess's slopes came from derivative tallies (MsSettings)
     similarity: np.ndarray | None = None  # (C,) bool: channels started from ``similarity_start``
+    borrowed: np.ndarray | None = None  # (C,) bool: channels started from ``borrowed_start`` (unphysical single fit)
     seconds: float = 0.0
     gain: np.ndarray | None = None  # (C, 5, 5) ∂F/∂q₀ at the last fit (``fixed_point_gain``; None without tallies)
     std_inflation: np.ndarray | None = None  # (C, 3) std of σs, σt, g at the fixed point / F's own
@@ -712,6 +720,36 @@ def similarity_start(q: np.ndarray, channels: np.ndarray) -> np.ndarray:
     return np.where(np.asarray(channels, bool)[:, None], new, np.asarray(q, float))
 
 
+UNPHYSICAL_STD = 3.0  # σa this many std below 0 (and below −10 % of σs): no medium absorbs negatively
+
+
+def unphysical_channels(single: LsqResult) -> np.ndarray:
+    """(C,) bool: channels whose single-scattering estimate has σa below 0 by more than
+    ``UNPHYSICAL_STD`` of its std and by more than a tenth of σs — a minimum of the wrong
+    model rather than a noisy σa ≈ 0 (lowfat milk's R channel at 16 ml: σa = −2.1 σt, g −0.88,
+    which ``similarity_start`` then carried on: σs −50 %, σt −37 %)."""
+    q = single.q
+    std_a = np.sqrt(np.maximum(single.cov[:, 0, 0], 0.0))
+    return (q[:, 0] < -UNPHYSICAL_STD * std_a) & (q[:, 0] < -0.1 * q[:, 1])
+
+
+def borrowed_start(q: np.ndarray, bad: np.ndarray, sigma_t: np.ndarray) -> np.ndarray:
+    """The start (C, 5) of channels ``bad``: their own σt (``sigma_t``, e.g. the bulb's
+    attenuation in ``fit.lsq.initial_guess``) with the albedo and g of the nearest channel
+    that is not bad (one material's albedo and g change slowly across the colour channels;
+    a start only, the fit moves them freely); the other channels keep q."""
+    bad = np.asarray(bad, bool)
+    good = np.flatnonzero(~bad)
+    out = np.array(q, float)
+    if not good.size:
+        return out
+    for c in np.flatnonzero(bad):
+        k = good[np.argmin(np.abs(good - c))]
+        albedo = q[k, 1] / max(q[k, 0] + q[k, 1], 1e-300)
+        out[c] = [sigma_t[c] * (1.0 - albedo), sigma_t[c] * albedo, q[k, 2], q[c, 3], 0.0]
+    return out
+
+
 def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, settings: MsSettings = MsSettings(),
                            single: LsqResult | None = None,
                            progress: Callable[[str], None] | None = None) -> MsFit:
@@ -761,6 +799,15 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         if similarity.any():
             at = similarity_start(at, similarity)
             history.append(at)
+    # A channel whose single-scattering fit is unphysical (σa well below 0) starts from its
+    # neighbours' albedo and g instead: from its own minimum, or the similarity start of it,
+    # the iteration stayed there.
+    borrowed = unphysical_channels(single)
+    if borrowed.any() and not borrowed.all():
+        at = borrowed_start(at, borrowed, np.exp(initial_guess(problem)[:, 0]))
+        history.append(at)
+    else:
+        borrowed = np.zeros(len(at), bool)
     rendered = []  # (estimate it was rendered at, correction) of every iteration
     stopped_by = "max_iterations"
     correction = fixed = lsq = first = None
@@ -828,7 +875,8 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     return MsFit(lsq=lsq, problem=fixed, single=single, correction=correction, iterations=len(moved),
                  history=history, moved=moved, mc_cov=through_fixed_point(cov_mc, gain), stopped_by=stopped_by,
                  pooled=len(pool), seconds=time.perf_counter() - start,
-                 derivatives=settings.derivatives, similarity=similarity, gain=gain, std_inflation=inflation,
+                 derivatives=settings.derivatives, similarity=similarity, borrowed=borrowed, gain=gain,
+                 std_inflation=inflation,
                  cov_one_fit=cov_one_fit)
 
 
@@ -849,7 +897,9 @@ def correction_summary(fit: MsFit, channels) -> dict:
                    "converged": bool(fit.converged), "stopped_by": fit.stopped_by,
                    "corrections_pooled": int(fit.pooled), "symmetries": int(fit.correction.symmetries),
                    "moved_std": [float(m) for m in fit.moved],
-                   "start": "similarity" if fit.similarity is not None and fit.similarity[c] else "single scattering",
+                   "start": ("neighbouring channel" if fit.borrowed is not None and fit.borrowed[c]
+                             else "similarity" if fit.similarity is not None and fit.similarity[c]
+                             else "single scattering"),
                    "multiple_scattering_fraction": float(fit.correction.share[c]),
                    "monte_carlo_std": {"sigma_s": float(std_mc[c, 0]), "sigma_t": float(std_mc[c, 1]),
                                        "g": float(std_mc[c, 2])},

@@ -142,6 +142,12 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                                 f"Monte Carlo photos of milk at 100-300% sigma_s came out 6-12% off and the "
                                 f"iteration did not settle: there the fit follows the correction's map rather "
                                 f"than the photograph); dilute (dilumen plan)")
+            if corr.get("start") == "neighbouring channel":
+                single = corr["single_scattering"]
+                warnings.append(f"{ch}: the single-scattering fit absorbs negatively (sigma_t {single['sigma_t']:.3g} "
+                                f"below sigma_s {single['sigma_s']:.3g} 1/mm, g {single['g']:.2f}): a minimum of "
+                                f"the wrong model, so the correction started this channel from the albedo and g "
+                                f"of its neighbour (fit.multiple.borrowed_start)")
             gain = corr.get("fixed_point_gain")
             if gain is not None and gain > GAIN_WARN:
                 infl = corr["std_inflation"]

@@ -519,3 +519,66 @@ def test_widened_draws_take_the_fixed_points_covariance():
     same = widen_draws(draws, ["R"], cov_from[None], cov_from[None])["R"]
     np.testing.assert_allclose(same, draws["R"], atol=1e-9)
     assert draws["R"] is not out  # the input is left as it was
+
+
+def test_unphysical_channel_starts_from_its_neighbours():
+    """A channel whose single-scattering fit absorbs negatively (σa far below 0) starts the
+    correction from its own σt and its neighbour's albedo and g; a σa at 0 within its noise,
+    and the other channels, are left alone."""
+    from types import SimpleNamespace
+
+    from fit.multiple import borrowed_start, unphysical_channels
+
+    sigma_s = np.array([2.7e-3, 5.0e-3, 6.0e-3])
+    sigma_a = np.array([-1.9e-3, -2.0e-6, 3.0e-4])  # R: −0.7 σs; G: −2e-6 ± 1e-5 (σa ≈ 0)
+    std_a = np.array([1.0e-4, 1.0e-5, 1.0e-5])
+    q = np.stack([sigma_a, sigma_s, np.arctanh([-0.88, 0.90, 0.85]), np.zeros(3), np.zeros(3)], axis=-1)
+    cov = np.zeros((3, 5, 5))
+    cov[:, 0, 0] = std_a**2
+    bad = unphysical_channels(SimpleNamespace(q=q, cov=cov))
+    assert bad.tolist() == [True, False, False]
+    # a σa below 0 by more than 3 std but within a tenth of σs is not a wrong minimum
+    q2 = q.copy()
+    q2[1, 0] = -5e-5
+    assert unphysical_channels(SimpleNamespace(q=q2, cov=cov)).tolist() == [True, False, False]
+    sigma_t = np.array([7.0e-3, 8.0e-3, 9.0e-3])
+    start = borrowed_start(q, bad, sigma_t)
+    albedo_g = q[1, 1] / (q[1, 0] + q[1, 1])
+    assert start[0, 0] + start[0, 1] == pytest.approx(sigma_t[0])
+    assert start[0, 1] / sigma_t[0] == pytest.approx(albedo_g)
+    assert start[0, 2] == q[1, 2] and start[0, 4] == 0.0
+    assert np.array_equal(start[1:], q[1:])
+    assert np.array_equal(borrowed_start(q, np.ones(3, bool), sigma_t), q)  # nothing to borrow from
+
+
+def test_the_correction_starts_an_unphysical_channel_from_its_neighbour():
+    # A single-scattering fit lost in a minimum with σa far below 0 (lowfat milk R at 16 ml)
+    # hands the correction a start it does not leave; from its neighbour's albedo and g
+    # (and its own bulb's σt) the corrected fit finds the channel again, and says so.
+    from fit.multiple import correction_summary
+    from fit.result import fit_summary
+
+    problem, q = _flat_problem()
+    single = fit_least_squares(problem)
+    # the stand-in's halo sends every channel's single fit below σa = 0; the neighbours are
+    # given the truth, channel 0 a lost minimum like lowfat milk R's
+    lost = q.copy()
+    lost[0, 0], lost[0, 1], lost[0, 2] = -0.7 * 2.5 * q[0, 1], 2.5 * q[0, 1], np.arctanh(-0.88)
+    single = dataclasses.replace(single, q=lost)
+    settings = MsSettings(batches=2, size=24, spp=16, max_iterations=3, similarity_above=None)
+    fitted = fit_with_ms_correction(problem, _stand_in(0.0), settings, single=single)
+    assert fitted.borrowed.tolist() == [True] + [False] * (problem.n_channels - 1)
+    start = fitted.history[1]
+    assert start[0, 2] == lost[1, 2]  # g of the neighbour
+    assert start[0, 1] / (start[0, 0] + start[0, 1]) == pytest.approx(lost[1, 1] / (lost[1, 0] + lost[1, 1]))
+    np.testing.assert_array_equal(start[1:], lost[1:])
+    phys = np.stack([fitted.lsq.q[:, 1], fitted.lsq.q[:, 0] + fitted.lsq.q[:, 1], np.tanh(fitted.lsq.q[:, 2])], -1)
+    truth = np.stack([q[:, 1], q[:, 0] + q[:, 1], np.tanh(q[:, 2])], -1)
+    np.testing.assert_allclose(phys[0, :2], truth[0, :2], rtol=0.03)
+    assert abs(phys[0, 2] - truth[0, 2]) < 0.02
+    summary = correction_summary(fitted, problem.channels)
+    assert summary[problem.channels[0]]["start"] == "neighbouring channel"
+    assert all(summary[ch]["start"] == "single scattering" for ch in problem.channels[1:])
+    _, warnings = fit_summary(fitted.problem, fitted.lsq, correction=summary)
+    said = [w for w in warnings if "absorbs negatively" in w]
+    assert len(said) == 1 and said[0].startswith(f"{problem.channels[0]}:")
