@@ -51,7 +51,15 @@ growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (`
   not 1 there but 1.4 by the bulb to 4 far from it (the derivative tallies in rings,
   ``MsSettings.slopes``: within 2 % of renders at σs and 0.9 σs); given those slopes, the fit
   from the truth's own map lands 11–27 % low in σs (lower χ² to first order, not at the
-  truth): not a remedy yet, hence ``derivatives`` off.
+  truth): not a remedy yet, hence ``derivatives`` off. That is not the map's noise nor its
+  smoothing: the Gauss–Newton step from the truth with those slopes is −15…−23 % in σs
+  (g −0.04…−0.08, κ −0.2…−0.3; 7 std of its own) with maps of 512, 2048 and 4096 paths
+  per pixel and windows of 0.5–3 pixels, against −0.3…−3.5 % with the σs scaling (std
+  0.8–0.9 %), while ring by ring the photo agrees with S + M at the truth within 0.97–1.03
+  (2 std) inside 32 pixels; and 20 % away the exponential growth undershoots the ratio
+  rendered there by 5–10 %, so a search on the self-consistent χ² (renders at every
+  step, the same seeds) found it flat to ±20–60 for 5 % moves along that valley, with a
+  floor of +7…+86 from the map's discreteness for moves under 1 %: no remedy either.
 
 The start: the single-scattering fit, except when a quick look (16 paths per pixel)
 finds multiple scattering above ``similarity_above`` (50 %) of the glow in a channel: there
