@@ -8,24 +8,29 @@ adds to the glow a share m(v) that grows with the amount v: the single-scatterin
 estimates are biased by about that share (measured on Monte Carlo photos: σs by −1.2 to
 +1.6 % at m = 1–1.6 %, by +4 to +15 % at m = 3–10 %, benchmarks/RESULTS.md), and a
 correction (fit.multiple) removes most of it at the price of Monte Carlo time. The plan
-minimises the expected relative error √(std(v)² + (β m(v))²), std the larger of σs's and
-σt's relative standard deviations (in a dilute medium σt rests on the bulb's small
-attenuation and is the first to go; σs's std has a floor from the 0.5 % accuracy of the
-bulb's flux), worst channel, over a logarithmic grid of amounts, and reports where m
-crosses 5 % (the fit's warning). β is the bias left per unit of m by the fit the
-measurement will use (``RESIDUAL_BIAS``): 1 for a single-scattering fit; 0.2 for the
-corrected one (`dilumen fit --multiple-scattering correct`), what benchmarks/RESULTS.md
-measured at 22–26 % multiple scattering (σs within 1.2–6.7 %, σt within 1.8 %), and only
-up to ``CORRECTED_MS_MAX`` (50 %), beyond which the correction was not shown to hold (milk
-at 98–304 %: σs 6–50 % off), so β = 1 there.
+minimises the expected relative error of σs and σt, worst channel, over a logarithmic grid
+of amounts, and reports where m crosses 5 % (the fit's warning). Each is its relative
+standard deviation with the bias multiple scattering leaves on top, √(std(v)² + (β m(v))²):
+in a dilute medium σt rests on the bulb's small attenuation and its std is the first to
+grow; σs's std has a floor from the 0.5 % accuracy of the bulb's flux. β is the bias left
+per unit of m by the fit the measurement will use (``RESIDUAL_BIAS``), measured in
+benchmarks/RESULTS.md ("Beyond single scattering"): for σs 1 with a single-scattering fit
+(17–21 % low at 22–26 %) and 0.2 with the corrected one (`dilumen fit --multiple-scattering
+correct`: within 1.2–6.7 % there), only up to ``CORRECTED_MS_MAX`` (50 %), beyond which
+the correction was not shown to hold for σs (milk at 98–304 %: 3–12 % off, its std up to
+450 %), so 1 there; for σt 0.07 with either (σt, measured by the bulb's attenuation, within
+0.2–1.6 % single and 0.2–1.8 % corrected at 22–26 %, within 3 % corrected up to 300 %).
+(An earlier form put the single-scattering bias on the larger of the two stds, which
+charged σt with σs's bias: it planned 1.83 ml of lowfat milk for the corrected fit, σt's
+expected std 4.3 %.)
 
 Planned for a single-scattering fit, lowfat milk got 0.86 ml (4–7 % multiple scattering),
 where the bulb's attenuation is 6–8 % and the glow on its image 3 %: rendered and fitted,
 σt came out 0 in one channel (the warning's trade-off of the two; 1024 paths per pixel).
-Planned for the corrected fit it gets 1.83 ml (15 % multiple scattering, a 16 % attenuation),
-where the corrected fit came out within 4.1 % in σs, 3.4 % in σt and 0.003 in g, the
-single-scattering fit 6.6–10.5 % low in σs; at the published 16 ml the corrected fit is
-50 % / 37 % / 1.85 off in its worst channel (64×64, 8192 paths per pixel).
+Planned for the corrected fit it gets 2.68 ml (20 % multiple scattering, a 23 % attenuation),
+where the corrected fit came out within 3.5 % in σs, 3.0 % in σt and 0.002 in g, the
+single-scattering fit 9–15 % low in σs; at the published 16 ml the corrected fit is 9.8 % /
+2.8 % / 0.007 off in its worst channel, its σs's std up to 450 % (64×64, 8192 paths per pixel).
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
 every pixel in some frame to between a quarter and all of the sensor's full well, so its
@@ -57,8 +62,8 @@ __all__ = ["PlanRow", "Plan", "expected_std", "plan_dilution", "MS_LIMIT", "RESI
 
 MS_LIMIT = 0.05  # the share of multiple scattering above which the fit warns
 STOPS_PER_FRAME = 2.0
-# The bias of σs and σt left per unit of the multiple-scattering share by each fit (module docstring)
-RESIDUAL_BIAS = {"single": 1.0, "corrected": 0.2}
+# The bias of σs and of σt left per unit of the multiple-scattering share by each fit (module docstring)
+RESIDUAL_BIAS = {"single": (1.0, 0.07), "corrected": (0.2, 0.07)}
 CORRECTED_MS_MAX = 0.5  # the share up to which the correction was shown to hold
 
 # (scene, medium) → (C,) share that multiple scattering adds to the glow
@@ -164,9 +169,11 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare, total_
         m = np.exp([np.interp(log_v[k], log_v[at], np.log(shares[:, c])) for c in range(shares.shape[1])])
         std, dyn = expected_std(scene, medium_at(v), electrons, geom)
         # The worse of σs and σt (a dilute medium pins σt only through the bulb's small
-        # attenuation), with the bias multiple scattering leaves in this fit on top.
-        bias = RESIDUAL_BIAS[fit] if fit == "single" or np.all(m <= CORRECTED_MS_MAX) else RESIDUAL_BIAS["single"]
-        error = float(np.max(np.sqrt(np.maximum(std["sigma_s"], std["sigma_t"]) ** 2 + (bias * m) ** 2)))
+        # attenuation), each with the bias multiple scattering leaves in this fit on top.
+        bias_s, bias_t = RESIDUAL_BIAS[fit]
+        if fit == "corrected" and np.any(m > CORRECTED_MS_MAX):
+            bias_s = RESIDUAL_BIAS["single"][0]
+        error = float(np.max(np.maximum(np.hypot(std["sigma_s"], bias_s * m), np.hypot(std["sigma_t"], bias_t * m))))
         med = medium_at(v)
         frames = int(np.ceil(np.log2(max(dyn, 1.0)) / STOPS_PER_FRAME)) + 1
         rows.append(PlanRow(volume_ml=float(v), sigma_t=np.asarray(med.sigma_a) + np.asarray(med.sigma_s), std=std,

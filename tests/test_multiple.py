@@ -232,17 +232,19 @@ def test_plan_recommends_less_milk_than_published_and_rejects_bad_requests(tmp_p
     assert all(v["multiple_scattering_fraction"] < 0.15 for v in single["channels"].values())
     # Planned for the correction: more material, up to where the correction was shown to hold,
     # and an error no larger (its bias per unit of multiple scattering is smaller, RESIDUAL_BIAS).
-    assert RESIDUAL_BIAS["corrected"] < RESIDUAL_BIAS["single"]
+    assert RESIDUAL_BIAS["corrected"][0] < RESIDUAL_BIAS["single"][0]
     assert all(v["multiple_scattering_fraction"] <= CORRECTED_MS_MAX for v in corrected["channels"].values())
     assert corrected["volume_ml"] >= single["volume_ml"]
     assert corrected["expected_relative_error"] <= single["expected_relative_error"]
-    # Each row's error is the larger std with the fit's bias on top, worst channel.
+    # Each row's error: the worse of σs's and σt's std, each with the fit's bias on top, worst channel.
     for fit, plan in plans.items():
         for row in plan["rows"]:
             ms = np.array([v["multiple_scattering_fraction"] for v in row["channels"].values()])
-            beta = RESIDUAL_BIAS[fit] if fit == "single" or np.all(ms <= CORRECTED_MS_MAX) else 1.0
-            want = max(np.hypot(max(v["std_sigma_s_relative"], v["std_sigma_t_relative"]),
-                                beta * v["multiple_scattering_fraction"]) for v in row["channels"].values())
+            beta_s, beta_t = RESIDUAL_BIAS[fit]
+            beta_s = beta_s if fit == "single" or np.all(ms <= CORRECTED_MS_MAX) else 1.0
+            want = max(max(np.hypot(v["std_sigma_s_relative"], beta_s * v["multiple_scattering_fraction"]),
+                           np.hypot(v["std_sigma_t_relative"], beta_t * v["multiple_scattering_fraction"]))
+                       for v in row["channels"].values())
             assert row["expected_relative_error"] == pytest.approx(want, rel=1e-9)
     for argv, word in [(["--material", "Lowfat Milk", "--guess", "0,0.1,0.9"], "one of"),
                        ([], "one of"),
