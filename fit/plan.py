@@ -88,7 +88,7 @@ class Plan:
     ms_limit_ml: float | None  # the largest amount on the grid with multiple scattering ≤ MS_LIMIT
     total_ml: float
     electrons: float
-    fit: str = "single"  # the fit it plans for: a key of RESIDUAL_BIAS
+    fit: str  # the fit it plans for: a key of RESIDUAL_BIAS
 
 
 def _photos(scene: Scene, geom, medium: Medium, electrons: float, radiance: float = 1.0):
