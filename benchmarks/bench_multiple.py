@@ -78,7 +78,8 @@ def _case(work: Path, label: str, material: str, volume: float, spp: int, seed: 
             _run(["measure", str(folder / "synth" / name), "--out", str(folder / f"{name}.bundle")])
     t_synth = time.perf_counter() - t0
     truth = json.loads((folder / "synth" / "truth.json").read_text())
-    out = {"label": label, "material": material, "volume": volume, "spp": spp, "t_synth": t_synth}
+    # the paths the photographs were rendered with (a reused folder's may differ from ``spp``)
+    out = {"label": label, "material": material, "volume": volume, "spp": truth["render"]["spp"], "t_synth": t_synth}
     for mode in modes:
         t0 = time.perf_counter()
         done = reuse_fits and (folder / f"fit_{mode}" / "fit.json").exists()

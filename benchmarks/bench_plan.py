@@ -57,13 +57,11 @@ def run(work: Path | None = None) -> str:
     planned = bench_multiple._case(work, f"planned milk {volume:g} ml", MATERIAL, volume, PHOTO_SPP, seed=41)
     # bench_multiple's photographs and fits of the published dilution, when they are there
     published = bench_multiple._case(work, "lowfat milk", MATERIAL, PUBLISHED_ML, PHOTO_SPP, seed=25, reuse_fits=True)
-    spp = {c["label"]: json.loads((work / c["label"].replace(" ", "_") / "synth" / "truth.json").read_text())
-           ["render"]["spp"] for c in (planned, published)}
     if tmp is not None:
         tmp.cleanup()
     w_single, w_pub, w_cor = _worst(planned["check"]), _worst(published["check"]), _worst(published["correct"])
     w_corrected = _worst(planned["correct"])
-    planned_for = plan.get("fit", "single")
+    planned_for = plan["fit"]
     w_plan = w_corrected if planned_for == "corrected" else w_single
     exp = best["channels"]
 
@@ -87,7 +85,7 @@ recommends **{best['volume_ml']:.3g} ml** in 23 l (expected std of σs
 {100 * max(v['std_sigma_t_relative'] for v in exp.values()):.1f} %, multiple scattering
 {100 * max(v['multiple_scattering_fraction'] for v in exp.values()):.1f} %, {best['frames']} frames); multiple
 scattering stays below 5 % up to {plan['ms_limit_ml']:.3g} ml. Both amounts rendered with all orders
-({spp[planned['label']]} and {spp[published['label']]} paths per pixel), taken by the camera simulator, merged and fitted; worst channel's
+({planned['spp']} and {published['spp']} paths per pixel), taken by the camera simulator, merged and fitted; worst channel's
 |error| of σs / σt / g:
 
 | amount | fit | worst σs / σt / g |
