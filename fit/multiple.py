@@ -23,6 +23,17 @@ growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (`
   photograph's own excess within its noise, ring by ring. It is not bounded: far from the
   bulb the excess rides on rare paths of large contribution, and a bound of 100× the single glow per pixel and
   batch had dropped 30–65 % of it 16–40 pixels from the bulb on lowfat milk.
+- A photo wider than ``size`` gets a coarser correction image (``_Grids``): its pixels
+  hold area means of M and S, so the profile is corrected for the averaging of the convex
+  ratio over each coarse pixel with the photo's own S, and evaluated at the photo's
+  pixels' distances; outside the tank's image the rest is held at its nearest value
+  inside. Before (the coarse ratio interpolated bilinearly from the coarse pixels'
+  centres, zeros outside the tank), fits of 64-pixel photos from the truth's own
+  correction at 32 pixels (2048 paths, the cost of 64 pixels at 512) came out σs −6…−13 %
+  on espresso and −11…−19 % on regular milk (σt +5…+7 %), at 16 pixels (8192 paths)
+  −8…−17 % and −20…−31 % (σt +14…+21 %); now −2.9…+4.2 % and −3.5…+5.2 % (σt within
+  1.5 %) at 32, −2.3…+10.3 % and −4.9…+2.4 % (σt within 2.0 %) at 16 (3 seeds each; at
+  64 pixels, the photo's own, −4.5…+5.6 % and −6.1…+4.9 %, unchanged).
 - By default the excess is scaled with σs to first order (a_k = 1, a_L = a_g = 0: double
   scattering, the bulk of it, grows as σs² against single scattering's σs): the fit then
   knows that more σs brings more multiple scattering. (A factor frozen at θ₀ leaves that
@@ -185,6 +196,9 @@ __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_cor
 # ``MsSettings.derivatives``, their derivative tallies (H, W, C, 5): Σ c·k, Σ c·L, Σ c·G
 # over the contributions c of two or more scattering events, Σ c·L, Σ c·G over those of one
 # (k events, water path L in mm, G = Σ ∂ log p(μ_i)/∂g; data_synthetic.montecarlo._TALLIES).
+# corrections of the ratio's radial profile for the averaging over a coarser correction's pixels (``_Grids.profile``)
+PROFILE_STEPS = 3
+
 RenderAllOrders = Callable[[Scene, Medium, np.ndarray, int, int], tuple]
 
 
@@ -374,15 +388,17 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     q_single = np.concatenate([q[:, :4], np.zeros((len(q), 1))], axis=1)  # κ = 0: the medium's own σt
     model, t = _model_at(dataclasses.replace(problem, ms_terms=None), q_single)
     ss = model - t * problem.reference  # (C, P) the model's single-scattered glow
-    ss_small = _to_grid(ss, problem.shape, runs[0][0].shape[:2])  # the same on the correction's pixels
+    cov = np.asarray(problem.geom.bulb_coverage, float).reshape(problem.shape)
+    rows, cols = np.mgrid[0:problem.shape[0], 0:problem.shape[1]]
+    centre_f = tuple(float(np.sum(a * cov) / max(cov.sum(), 1e-300) + 0.5) for a in (rows, cols))
+    grids = _Grids.between(problem.shape, runs[0][0].shape[:2], centre_f, ss)
+    ss_small = grids.single  # the same on the correction's pixels
+    centre = grids.centre_small
     maps = _symmetries(small, ss_small) if settings.symmetry else [None]
     if len(maps) > 1:
         runs = [tuple(_symmetrised(a, maps) for a in r) for r in runs]
     top = np.max(ss_small, axis=(0, 1), keepdims=True)
     ok = ss_small > 1e-6 * top
-    cov = np.asarray(problem.geom.bulb_coverage, float).reshape(problem.shape)
-    rows, cols = np.mgrid[0:problem.shape[0], 0:problem.shape[1]]
-    centre = tuple(float(np.sum(a * cov) / max(cov.sum(), 1e-300) + 0.5) / k for a in (rows, cols))
 
     weight = _smoothed(ok.astype(float), settings.window, centre)
 
@@ -399,15 +415,20 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     # from 0.3 to 16 over 20 pixels), and a Gaussian window raises a convex profile by
     # about ½σ²r'': it put the correction 6-12 % above the photograph's own excess 5-16
     # pixels out (and 6-12 % below it beyond 22) at the truth. So the radial profile is
-    # taken out first — ring means, 1 pixel wide, from all batches — and only the rest, which
-    # varies slowly, is smoothed; with the profile the same for every batch, the ratio stays
-    # linear in each batch's image (the mean over batches and the smoothing keep it unbiased).
-    profile = _radial_profile(np.mean(raw, axis=0), ok, centre)
-    flat = profile > 0
+    # taken out first — ring means, one pixel of the correction wide, from all batches —
+    # and only the rest, which varies slowly, is smoothed; with the profile the same for
+    # every batch, the ratio stays linear in each batch's image (the mean over batches and
+    # the smoothing keep it unbiased). The profile is a function of the distance from the
+    # bulb, evaluated at the photo's own pixels (``_Grids.profile``).
+    profile = grids.profile(np.mean(raw, axis=0), ok)
+    flat = profile.small > 0
+    # Outside the tank's image the rest is held at the nearest pixel inside, so that its
+    # bilinear interpolation to the photo's pixels along the outline mixes in no zeros.
+    fill = _nearest_inside(ok)
 
     def ratio_of(ratio):
-        rest = np.where(flat, ratio / np.where(flat, profile, 1.0), 0.0)
-        return _to_image(profile * smooth(rest), problem.shape)
+        rest = np.where(flat, ratio / np.where(flat, profile.small, 1.0), 0.0)
+        return profile.photo * grids.to_photo(_filled(smooth(rest), fill))
 
     batch_ratio = np.stack([ratio_of(r) for r in raw])
     n_ch = len(q)
@@ -433,12 +454,13 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
         # image's mean misses, and a ring sums hundreds of pixels' tallies.
         def ring(i, den, fallback):
             where = ok & (den > 0)
-            return np.where(where.any(axis=(0, 1)), _ring_quotient(tallies[..., i], den, where, centre), fallback)
+            fall = np.asarray(fallback, float)[:, None]
+            return np.where(where.any(axis=(0, 1))[:, None], grids.rings(tallies[..., i], den, where), fall)
 
         a_k = ring(0, m_raw, mean[0]) - 1.0
         a_l = ring(1, m_raw, mean[1]) - ring(3, s_raw, mean[3])
         a_g = ring(2, m_raw, mean[2]) - ring(4, s_raw, mean[4])
-        tally_slopes = np.stack([_to_image(a, problem.shape) for a in (a_k, a_l, a_g)], axis=1)
+        tally_slopes = np.stack([a_k, a_l, a_g], axis=1)
     if settings.derivatives:
         if settings.slopes == "rings":
             slopes = tally_slopes
@@ -466,31 +488,157 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
                         tally_slopes=tally_slopes)
 
 
-def _radial_profile(ratio: np.ndarray, ok: np.ndarray, centre: tuple[float, float]) -> np.ndarray:
-    """(h, w, C) the ratio's mean over rings 1 pixel wide about the bulb's image ``centre``
-    (only the ``ok`` pixels), interpolated linearly in the distance between the rings' mean
-    distances (the ends held); 0 in a channel where the ratio is 0 throughout."""
-    return _ring_quotient(ratio, np.ones_like(ratio), ok, centre)
+@dataclass
+class _Profile:
+    """A function of the distance from the bulb's image, on both grids."""
+
+    small: np.ndarray  # (h, w, C) on the correction's pixels
+    photo: np.ndarray  # (C, P) on the photo's pixels
 
 
-def _ring_quotient(num: np.ndarray, den: np.ndarray, ok: np.ndarray, centre: tuple[float, float]) -> np.ndarray:
-    """(h, w, C) Σ num / Σ den over rings 1 pixel wide about ``centre`` (the ``ok`` pixels),
-    interpolated linearly in the distance between the rings' mean distances (the ends held;
-    rings whose Σ den is 0 skipped); 0 in a channel without such a ring."""
-    dist = _distance(num.shape[:2], centre)
-    ring = np.floor(dist).astype(int)
-    out = np.zeros(num.shape)
-    for c in range(num.shape[-1]):
-        m = ok[..., c]
-        n = np.bincount(ring[m], minlength=ring.max() + 1)
-        d_sum = np.bincount(ring[m], weights=den[..., c][m], minlength=len(n))
-        seen = (n > 0) & (d_sum > 0)
-        if not seen.any():
-            continue
-        at = np.bincount(ring[m], weights=dist[m], minlength=len(n))[seen] / n[seen]
-        quotient = np.bincount(ring[m], weights=num[..., c][m], minlength=len(n))[seen] / d_sum[seen]
-        out[..., c] = np.interp(dist, at, quotient)
-    return out
+@dataclass
+class _Grids:
+    """The photo's pixels and the coarser ones of the correction image, which span the same
+    field of view: area means down (``down``), bilinear up (``to_photo``), the ratio's
+    radial profile (``profile``) and ring quotients (``rings``).
+
+    A pixel of the correction image holds the area means of M and S over the photo's
+    pixels it covers. Near the bulb S falls steeply within it and the ratio M / S grows
+    steeply and convexly, so a coarse pixel's ratio is not the ratio at its centre: the
+    profile is corrected for that averaging, with the photo's own S (``profile``), and
+    evaluated at the photo's pixels' own distances."""
+
+    shape: tuple[int, int]  # the photo's (H, W)
+    small_shape: tuple[int, int]  # the correction's (h, w)
+    down: object  # scipy.sparse (h·w, H·W): the area means of the photo's pixels over the correction's
+    centre_small: tuple[float, float]  # the bulb's image, in the correction's pixels (row, column)
+    photo_distance: np.ndarray  # (P,) the photo's pixels' distances from it, in the correction's pixels
+    photo_single: np.ndarray  # (C, P) the model's single-scattered glow S on the photo's pixels
+    single: np.ndarray  # (h, w, C) its area means on the correction's
+
+    @staticmethod
+    def between(shape: tuple[int, int], small: tuple[int, int], centre: tuple[float, float],
+                single: np.ndarray) -> "_Grids":
+        """``shape`` the photo's, ``small`` the correction's, ``centre`` the bulb's image on
+        the photo (row, column, pixels), ``single`` (C, P) the model's S on the photo."""
+        from scipy import sparse
+
+        rows, cols = _area_weights(shape[0], small[0]), _area_weights(shape[1], small[1])
+        down = sparse.kron(sparse.csr_matrix(rows), sparse.csr_matrix(cols), format="csr")
+        scale = (shape[0] / small[0], shape[1] / small[1])  # photo pixels per correction pixel
+        centre_small = (centre[0] / scale[0], centre[1] / scale[1])
+        rr, cc = np.mgrid[0:shape[0], 0:shape[1]]
+        dist = np.hypot((rr + 0.5 - centre[0]) / scale[0], (cc + 0.5 - centre[1]) / scale[1])
+        single = np.asarray(single, float)
+        s_small = np.asarray(down @ single.T).reshape(tuple(small) + (len(single),))
+        return _Grids(tuple(shape), tuple(small), down, centre_small, dist.ravel(), single, s_small)
+
+    def to_photo(self, img: np.ndarray) -> np.ndarray:
+        """(h, w, C) on the correction image → (C, P) on the photo's pixels, bilinear."""
+        return _to_image(img, self.shape)
+
+    def profile(self, ratio: np.ndarray, ok: np.ndarray, steps: int = PROFILE_STEPS) -> _Profile:
+        """The radial profile of the ratio (h, w, C) on the correction's pixels: its means over
+        rings one pixel wide about the bulb's image (the ``ok`` pixels), linear in the distance
+        between the rings' mean distances, the ends held; 0 in a channel without such a ring.
+
+        Where the correction is coarser than the photo, a coarse pixel's ratio is the S-weighted
+        mean of the profile over the photo's pixels it covers, not the profile at its centre:
+        the rings' values are corrected ``steps`` times by what that averaging, with the
+        photo's own S, does to the profile so far (a partial deconvolution, on the rings'
+        values, whose noise it amplifies little; at the photo's own pixels it does nothing)."""
+        h, w, n_ch = ratio.shape
+        dist = _distance((h, w), self.centre_small)
+        ring = np.floor(dist).astype(int)
+        small, photo = np.zeros(ratio.shape), np.zeros_like(self.photo_single)
+        for c in range(n_ch):
+            m = ok[..., c]
+            if not m.any():
+                continue
+            n = np.bincount(ring[m], minlength=ring.max() + 1)
+            seen = n > 0
+            at = np.bincount(ring[m], weights=dist[m], minlength=len(n))[seen] / n[seen]
+            observed = np.bincount(ring[m], weights=ratio[..., c][m], minlength=len(n))[seen] / n[seen]
+            s_bar = self.single[..., c]
+            inv = 1.0 / np.where(s_bar > 0, s_bar, 1.0)
+
+            def at_photo(values):
+                return np.interp(self.photo_distance, *_to_centre(at, values))
+
+            def averaged(values):
+                # the coarse pixels' ratio that the profile ``values`` gives: area mean of r·S over S's
+                return (self.down @ (self.photo_single[c] * at_photo(values))).reshape(h, w) * inv
+
+            values = observed
+            for _ in range(steps if self.coarser else 0):
+                got = np.bincount(ring[m], weights=averaged(values)[m], minlength=len(n))[seen] / n[seen]
+                values = np.maximum(values + observed - got, 0.0)
+            small[..., c] = averaged(values) if self.coarser else np.interp(dist, *_to_centre(at, values))
+            photo[c] = at_photo(values)
+        return _Profile(small, photo)
+
+    @property
+    def coarser(self) -> bool:
+        return tuple(self.small_shape) != tuple(self.shape)
+
+    def rings(self, num: np.ndarray, den: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """(C, P) Σ num / Σ den over rings one correction pixel wide about the bulb's image
+        (the ``ok`` pixels; rings whose Σ den is 0 skipped), linear in the distance between
+        the rings' mean distances, the ends held, at the photo's pixels; 0 in a channel
+        without such a ring."""
+        h, w, n_ch = num.shape
+        dist = _distance((h, w), self.centre_small)
+        ring = np.floor(dist).astype(int)
+        out = np.zeros((n_ch, self.photo_distance.size))
+        for c in range(n_ch):
+            m = ok[..., c]
+            n = np.bincount(ring[m], minlength=ring.max() + 1)
+            d_sum = np.bincount(ring[m], weights=den[..., c][m], minlength=len(n))
+            seen = (n > 0) & (d_sum > 0)
+            if not seen.any():
+                continue
+            at = np.bincount(ring[m], weights=dist[m], minlength=len(n))[seen] / n[seen]
+            quotient = np.bincount(ring[m], weights=num[..., c][m], minlength=len(n))[seen] / d_sum[seen]
+            out[c] = np.interp(self.photo_distance, at, quotient)
+        return out
+
+
+def _to_centre(at: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The nodes of a radial profile with one more at the centre, extrapolated linearly
+    from the first two (at least 0), where the innermost ring's mean distance is not 0: the
+    photo's pixels inside it, which a coarser correction has, would otherwise be held at
+    the innermost ring's value."""
+    if len(at) < 2 or at[0] <= 0:
+        return at, values
+    slope = (values[1] - values[0]) / (at[1] - at[0])
+    return np.concatenate([[0.0], at]), np.concatenate([[max(values[0] - slope * at[0], 0.0)], values])
+
+
+def _area_weights(n_big: int, n_small: int) -> np.ndarray:
+    """(n_small, n_big): the share of each small pixel that each big-grid pixel covers (the
+    two spanning the same length; rows sum to 1)."""
+    edges_big = np.arange(n_big + 1) / n_big
+    edges_small = np.arange(n_small + 1) / n_small
+    lo = np.maximum(edges_small[:-1, None], edges_big[None, :-1])
+    hi = np.minimum(edges_small[1:, None], edges_big[None, 1:])
+    return np.clip(hi - lo, 0.0, None) * n_small
+
+
+def _nearest_inside(ok: np.ndarray) -> np.ndarray:
+    """(2, h, w, C) the row and column of the nearest ``ok`` pixel of every pixel, per channel."""
+    from scipy.ndimage import distance_transform_edt
+
+    idx = np.zeros((2,) + ok.shape, int)
+    for c in range(ok.shape[-1]):
+        if ok[..., c].any():
+            idx[:, :, :, c] = distance_transform_edt(~ok[..., c], return_distances=False, return_indices=True)
+    return idx
+
+
+def _filled(img: np.ndarray, nearest: np.ndarray) -> np.ndarray:
+    """(h, w, C) with every pixel replaced by its nearest ``ok`` pixel's (``_nearest_inside``)."""
+    chan = np.broadcast_to(np.arange(img.shape[-1]), img.shape)
+    return img[nearest[0], nearest[1], chan]
 
 
 def _symmetries(scene: Scene, single: np.ndarray) -> list:
@@ -535,16 +683,6 @@ def _q_of(at: np.ndarray) -> np.ndarray:
     """q (C, 5) with the σs, σt, g of ``at`` (C, 3) (log L, κ = 0: ``growth`` uses neither)."""
     sigma_s, sigma_t, g = at[:, 0], at[:, 1], at[:, 2]
     return np.stack([sigma_t - sigma_s, sigma_s, np.arctanh(g), 0 * g, 0 * g], axis=-1)
-
-
-def _to_grid(image: np.ndarray, shape: tuple[int, int], small: tuple[int, int]) -> np.ndarray:
-    """(C, P) on the photo's pixels → (h, w, C) on the correction image's (area means)."""
-    from skimage.transform import resize
-
-    img = np.moveaxis(image.reshape((-1,) + tuple(shape)), 0, -1)
-    if tuple(small) == tuple(shape):
-        return img
-    return resize(img, tuple(small) + (img.shape[-1],), order=1, mode="edge", anti_aliasing=True)
 
 
 def _to_image(c_small: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

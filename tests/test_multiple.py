@@ -403,7 +403,9 @@ def test_symmetric_setup_averages_the_correction_over_its_mirrors():
     plain = render_correction(problem, q, _stand_in(0.5), dataclasses.replace(settings, symmetry=False), seed=40)
     mirrored = render_correction(problem, q, _stand_in(0.5), settings, seed=40)
     assert plain.symmetries == 1 and mirrored.symmetries == 8 and truth.symmetries == 1
-    inside = truth.ratio > 1e-3 * truth.ratio.max(axis=1, keepdims=True)
+    # where there is glow (outside the tank's image the ratio holds the nearest value inside)
+    inside = ((truth.ratio > 1e-3 * truth.ratio.max(axis=1, keepdims=True))
+              & (truth.single_glow > 1e-3 * truth.single_glow.max(axis=1, keepdims=True)))
     err_plain = (plain.ratio - truth.ratio)[inside] / truth.ratio[inside]
     err_mirrored = (mirrored.ratio - truth.ratio)[inside] / truth.ratio[inside]
     assert np.var(err_mirrored) < 0.4 * np.var(err_plain), (np.var(err_mirrored), np.var(err_plain))
@@ -444,6 +446,45 @@ def test_a_steep_convex_excess_is_not_raised_by_the_smoothing():
             got = np.mean(corr.ratio[c][m])
             want = np.mean(0.05 * dist[m] ** 2)
             assert abs(got / want - 1) < 0.01, f"ring {lo}-{hi}, channel {c}: {got:.4f} against {want:.4f}"
+
+
+def test_a_coarser_correction_image_keeps_the_photos_excess_to_the_tanks_outline():
+    # A photo of 48 pixels with a correction image of 24 or 12: each correction pixel holds
+    # the area means of M and S over the photo's pixels it covers (here exactly, without
+    # noise), with M / S = 0.05 d² (d in the photo's pixels) steep and convex. The excess the
+    # correction puts on the photo's pixels must keep M ring by ring and along the tank's
+    # outline. (Bilinear interpolation of the coarse ratio from the coarse pixels' centres,
+    # with zeros outside the tank, had kept 54-59 % of it along the outline, and 89 % 5-8
+    # pixels from the bulb at 12 pixels.)
+    problem, medium = _ms_photos(resolution=48)
+    q = np.stack([np.asarray(medium.sigma_a), np.asarray(medium.sigma_s), np.arctanh(np.asarray(medium.g)),
+                  problem.log_source, np.zeros(problem.n_channels)], axis=-1)
+    h, w = problem.shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    dist = np.hypot(rows + 0.5 - h / 2, cols + 0.5 - w / 2)
+    single = np.asarray(render_components(problem.geom, medium, np.exp(q[:, 3]))[0], np.float64)
+    excess = single * (0.05 * dist ** 2)[..., None]
+
+    def area_means(scene, medium_, radiance, spp, seed):
+        nx, ny = scene.camera.resolution
+        k = h // ny
+
+        def down(a):
+            return a.reshape(ny, k, nx, k, -1).mean(axis=(1, 3))
+        return down(single + excess), down(single)
+
+    inside = single.max(axis=-1) > 0
+    padded = np.pad(inside, 1)
+    outline = inside & ~(padded[2:, 1:-1] & padded[:-2, 1:-1] & padded[1:-1, 2:] & padded[1:-1, :-2])
+    assert outline.sum() > 50 and dist[inside].max() > 20
+    for size in (24, 12):
+        corr = render_correction(problem, q, area_means, MsSettings(batches=2, size=size, spp=16, symmetry=False))
+        got = np.moveaxis(corr.ratio.reshape(-1, h, w), 0, -1) * single
+        for lo, hi in ((3, 5), (5, 8), (8, 12), (12, 16), (16, 20), (20, 40)):
+            m = (dist >= lo) & (dist < hi) & inside
+            assert abs(got[m].sum() / excess[m].sum() - 1) < 0.04, (size, lo, hi, got[m].sum() / excess[m].sum())
+        assert abs(got[outline].sum() / excess[outline].sum() - 1) < 0.02, (size, got[outline].sum() / excess[outline].sum())
+        assert abs(got[inside].sum() / excess[inside].sum() - 1) < 0.01
 
 
 def _steep_stand_in(power: float):
