@@ -349,6 +349,8 @@ def cmd_fit(args) -> int:
         raise UsageError(f"--model-error: must be at least 0, got {args.model_error}")
     if args.ms_spp < 8:
         raise UsageError(f"--ms-spp: must be at least 8, got {args.ms_spp}")
+    if args.ms_size < 8:
+        raise UsageError(f"--ms-size: must be at least 8 pixels, got {args.ms_size}")
     if args.mcmc and (args.walkers < 8 or args.steps < 1):  # before the fit, not after it
         raise UsageError(f"--walkers must be at least 8 and --steps at least 1 (got {args.walkers}, {args.steps})")
     concentration = None
@@ -381,7 +383,7 @@ def cmd_fit(args) -> int:
             from data_synthetic.montecarlo import render_glow_orders
             from fit.multiple import MsSettings, correction_summary, fit_with_ms_correction
 
-            settings = MsSettings(spp=args.ms_spp, seed=args.seed)
+            settings = MsSettings(spp=args.ms_spp, size=args.ms_size, seed=args.seed)
             # With the derivative tallies (~20 % more time): the fixed point's gain (fit.multiple)
             render = functools.partial(render_glow_orders, tallies=True)
             fitted = fit_with_ms_correction(problem, render, settings, single=lsq,
@@ -704,6 +706,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "until it is consistent (minutes; the Monte Carlo noise enters the std); ignore: neither")
     p.add_argument("--ms-spp", type=int, default=256,
                    help="Monte Carlo paths per pixel of each correction (default 256)")
+    p.add_argument("--ms-size", type=int, default=128,
+                   help="pixels across of the correction image, at most the photo's (default 128): a wider "
+                   "photo gets a coarser correction, which costs less per path per pixel")
     p.add_argument("--no-ms-check", dest="ms_check", action="store_false",
                    help="the same as --multiple-scattering ignore")
     p.add_argument("--mcmc", action="store_true", help="sample the posterior with emcee (chains in OUT/chains.h5; "

@@ -259,6 +259,7 @@ class MsCorrection:
     seconds: float
     single_glow: np.ndarray  # (C, P) the model's single-scattered glow S at that estimate
     symmetries: int = 1  # mirror images of the setup its Monte Carlo images were averaged over
+    image_shape: tuple[int, int] | None = None  # (h, w) of its Monte Carlo images (the photo's or coarser)
     # (C, 3, P) a_k, a_L, a_g from the derivative tallies in rings, whatever ``slopes`` the
     # model uses (None: the renderer gave no tallies); ``fixed_point_gain`` compares the two
     tally_slopes: np.ndarray | None = None
@@ -485,7 +486,7 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     share = np.where(single_sum > 0, glow / np.where(single_sum > 0, single_sum, 1.0) - 1.0, np.nan)
     return MsCorrection(at=_physical(q), ratio=np.mean(batch_ratio, axis=0), batch_ratio=batch_ratio, slopes=slopes,
                         share=share, seconds=time.perf_counter() - start, single_glow=ss, symmetries=len(maps),
-                        tally_slopes=tally_slopes)
+                        tally_slopes=tally_slopes, image_shape=tuple(int(n) for n in ss_small.shape[:2]))
 
 
 @dataclass
@@ -676,7 +677,8 @@ def pool_corrections(corrections: list) -> MsCorrection:
     return MsCorrection(at=latest.at, ratio=np.mean(batch_ratio, axis=0), batch_ratio=batch_ratio, slopes=slopes,
                         share=np.sum([k * c.share for k, c in zip(n, corrections)], axis=0) / n.sum(),
                         seconds=sum(c.seconds for c in corrections), single_glow=latest.single_glow,
-                        symmetries=min(c.symmetries for c in corrections), tally_slopes=tally_slopes)
+                        symmetries=min(c.symmetries for c in corrections), tally_slopes=tally_slopes,
+                        image_shape=latest.image_shape)
 
 
 def _q_of(at: np.ndarray) -> np.ndarray:
@@ -1042,6 +1044,8 @@ def correction_summary(fit: MsFit, channels) -> dict:
                    else "monte carlo ratio, iterated", "iterations": fit.iterations,
                    "converged": bool(fit.converged), "stopped_by": fit.stopped_by,
                    "corrections_pooled": int(fit.pooled), "symmetries": int(fit.correction.symmetries),
+                   "image_pixels": (None if fit.correction.image_shape is None  # width, height
+                                    else [int(fit.correction.image_shape[1]), int(fit.correction.image_shape[0])]),
                    "moved_std": [float(m) for m in fit.moved],
                    "start": ("neighbouring channel" if fit.borrowed is not None and fit.borrowed[c]
                              else "similarity" if fit.similarity is not None and fit.similarity[c]

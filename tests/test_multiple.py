@@ -157,7 +157,8 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
     assert rc == 0, err
     base = [str(tmp_path / "s" / "measurement"), "--reference", str(tmp_path / "s" / "reference"), "--setup",
             str(setup)]
-    rc, err = run_cli(capsys, "fit", *base, "--multiple-scattering", "correct", "--ms-spp", "32",
+    # a correction image half the photo's width (``_Grids``)
+    rc, err = run_cli(capsys, "fit", *base, "--multiple-scattering", "correct", "--ms-spp", "32", "--ms-size", "24",
                       "--out", str(tmp_path / "fit"))
     assert rc == 0, err
     result = json.loads((tmp_path / "fit" / "fit.json").read_text())
@@ -167,6 +168,7 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
         assert 1 <= corr["iterations"] <= 5
         assert corr["monte_carlo_std"]["sigma_s"] > 0
         assert corr["multiple_scattering_fraction"] > 0
+        assert corr["image_pixels"] == [24, 24]
         assert set(corr["single_scattering"]) == {"sigma_s", "sigma_t", "g"}
         assert corr["stopped_by"] in ("moved_below_tol", "moves_within_monte_carlo_noise", "max_iterations")
         assert corr["converged"] == (corr["stopped_by"] != "max_iterations")
@@ -185,6 +187,9 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
         assert bool(beyond) == (corr["multiple_scattering_fraction"] > 0.5)
     rc, err = run_cli(capsys, "fit", *base, "--ms-spp", "0", "--out", str(tmp_path / "bad"))
     assert rc == 2 and "--ms-spp" in err and len(err.splitlines()) == 1
+    rc, err = run_cli(capsys, "fit", *base, "--multiple-scattering", "correct", "--ms-size", "4", "--out",
+                      str(tmp_path / "bad"))
+    assert rc == 2 and "--ms-size" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "bad").exists()
     rc, err = run_cli(capsys, "fit", *base, "--multiple-scattering", "sometimes", "--out", str(tmp_path / "bad"))
     assert rc == 2 and "sometimes" in err
