@@ -63,12 +63,16 @@ def _errors(result: dict, truth: dict) -> list[dict]:
 
 
 def _case(work: Path, label: str, material: str, volume: float, spp: int, seed: int, reuse_fits: bool = False,
-          modes: tuple[str, ...] = ("check", "correct")) -> dict:
+          modes: tuple[str, ...] = ("check", "correct"), resolution: tuple[int, int] = RESOLUTION,
+          ms_spp: int = MS_SPP) -> dict:
+    """Render, measure and fit one case; ``modes`` are ``dilumen fit --multiple-scattering``
+    values, "correct:W" the corrected fit on a correction image W pixels across (``--ms-size``),
+    "correct:W:N" with N paths per pixel per correction instead of ``ms_spp``."""
     folder = work / label.replace(" ", "_")
     folder.mkdir(exist_ok=True)
     setup = folder / "setup.toml"
     data = tomllib.loads(DEFAULT_SETUP_TOML)
-    data["camera"]["resolution"] = list(RESOLUTION)
+    data["camera"]["resolution"] = list(resolution)
     setup.write_text(scene_to_toml(parse_setup(data, "benchmark setup")))
     t0 = time.perf_counter()
     if not (folder / "measurement.bundle").exists():
@@ -82,12 +86,15 @@ def _case(work: Path, label: str, material: str, volume: float, spp: int, seed: 
     out = {"label": label, "material": material, "volume": volume, "spp": truth["render"]["spp"], "t_synth": t_synth}
     for mode in modes:
         t0 = time.perf_counter()
-        done = reuse_fits and (folder / f"fit_{mode}" / "fit.json").exists()
+        name = mode.replace(":", "_")
+        how, size, spp_here = (mode.split(":") + ["", ""])[:3]
+        done = reuse_fits and (folder / f"fit_{name}" / "fit.json").exists()
         _run(["fit", str(folder / "measurement.bundle"), "--reference", str(folder / "reference.bundle"), "--setup",
-              str(setup), "--volume-ml", str(volume), "--seed", str(seed), "--multiple-scattering", mode,
-              "--ms-spp", str(MS_SPP), "--out", str(folder / f"fit_{mode}")]) if not done else None
-        result = json.loads((folder / f"fit_{mode}" / "fit.json").read_text())
-        timing = folder / f"fit_{mode}.seconds"
+              str(setup), "--volume-ml", str(volume), "--seed", str(seed), "--multiple-scattering", how,
+              "--ms-spp", spp_here or str(ms_spp), *(["--ms-size", size] if size else []),
+              "--out", str(folder / f"fit_{name}")]) if not done else None
+        result = json.loads((folder / f"fit_{name}" / "fit.json").read_text())
+        timing = folder / f"fit_{name}.seconds"
         if not done:
             timing.write_text(f"{time.perf_counter() - t0:.1f}\n")
         out[f"t_{mode}"] = float(timing.read_text()) if timing.exists() else float("nan")

@@ -24,16 +24,20 @@ growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (`
   bulb the excess rides on rare paths of large contribution, and a bound of 100× the single glow per pixel and
   batch had dropped 30–65 % of it 16–40 pixels from the bulb on lowfat milk.
 - A photo wider than ``size`` gets a coarser correction image (``_Grids``): its pixels
-  hold area means of M and S, so the profile is corrected for the averaging of the convex
-  ratio over each coarse pixel with the photo's own S, and evaluated at the photo's
-  pixels' distances; outside the tank's image the rest is held at its nearest value
-  inside. Before (the coarse ratio interpolated bilinearly from the coarse pixels'
+  hold area means of M and S (S's exact, from the photo's own), the ratio's radial profile
+  is evaluated at the photo's pixels' distances (extrapolated to the bulb's centre), and
+  outside the tank's image the rest is held at its nearest value inside. Before (the coarse ratio interpolated bilinearly from the coarse pixels'
   centres, zeros outside the tank), fits of 64-pixel photos from the truth's own
   correction at 32 pixels (2048 paths, the cost of 64 pixels at 512) came out σs −6…−13 %
   on espresso and −11…−19 % on regular milk (σt +5…+7 %), at 16 pixels (8192 paths)
-  −8…−17 % and −20…−31 % (σt +14…+21 %); now −2.9…+4.2 % and −3.5…+5.2 % (σt within
-  1.5 %) at 32, −2.3…+10.3 % and −4.9…+2.4 % (σt within 2.0 %) at 16 (3 seeds each; at
-  64 pixels, the photo's own, −4.5…+5.6 % and −6.1…+4.9 %, unchanged).
+  −8…−17 % and −20…−31 % (σt +14…+21 %); now −2.6…+4.1 % and −3.7…+4.4 % (σt within
+  1.1 %) at 32, −9.2…+7.1 % and −8.7…−1.4 % (σt −3.8…+1.3 %) at 16 (3 seeds each; at
+  64 pixels, the photo's own, −4.5…+5.6 % and −6.1…+4.9 %, unchanged). The correction's
+  noise per pixel matters more there: a 256-pixel espresso photo from the truth's own
+  128-pixel correction came out σs −5…−9 % at 256 paths per pixel (`dilumen fit`'s
+  default), −1.3…+1.6 % but G −3.7 % at 1024, and −5.1…+0.1 % on a 64-pixel correction at
+  1024 (the cost of 128 at 256); the first-order pull of that noise on least squares
+  (Σ w Var(model) grows with σs) accounts for 1.1–2.2 points of the 5–9.
 - By default the excess is scaled with σs to first order (a_k = 1, a_L = a_g = 0: double
   scattering, the bulk of it, grows as σs² against single scattering's σs): the fit then
   knows that more σs brings more multiple scattering. (A factor frozen at θ₀ leaves that
@@ -196,8 +200,9 @@ __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_cor
 # ``MsSettings.derivatives``, their derivative tallies (H, W, C, 5): Σ c·k, Σ c·L, Σ c·G
 # over the contributions c of two or more scattering events, Σ c·L, Σ c·G over those of one
 # (k events, water path L in mm, G = Σ ∂ log p(μ_i)/∂g; data_synthetic.montecarlo._TALLIES).
-# corrections of the ratio's radial profile for the averaging over a coarser correction's pixels (``_Grids.profile``)
-PROFILE_STEPS = 3
+# corrections of the ratio's radial profile for the averaging over a coarser correction's
+# pixels (``_Grids.profile``; 0: the profile's ring means as they are, which noise favoured)
+PROFILE_STEPS = 0
 
 RenderAllOrders = Callable[[Scene, Medium, np.ndarray, int, int], tuple]
 
@@ -546,8 +551,14 @@ class _Grids:
         Where the correction is coarser than the photo, a coarse pixel's ratio is the S-weighted
         mean of the profile over the photo's pixels it covers, not the profile at its centre:
         the rings' values are corrected ``steps`` times by what that averaging, with the
-        photo's own S, does to the profile so far (a partial deconvolution, on the rings'
-        values, whose noise it amplifies little; at the photo's own pixels it does nothing)."""
+        photo's own S, does to the profile so far (a deconvolution of the rings' values; at
+        the photo's own pixels it does nothing). Off by default (``PROFILE_STEPS``): three steps
+        keep the noiseless convex excess of tests/test_multiple.py within 1 % from 3 pixels out
+        to the tank's outline at 4× (48 photo pixels, 12 of the correction), against 2.8 %
+        without, but they amplify the noise: the ratio's variance per pixel rose by 11 % with
+        one step and 22 % with three on the stand-in at 2×, and fits of a 256-pixel espresso
+        photo from the truth's own 128-pixel correction (256 paths per pixel, 2 seeds) came out
+        σs −6…−21 % with three steps against −5…−9 % without."""
         h, w, n_ch = ratio.shape
         dist = _distance((h, w), self.centre_small)
         ring = np.floor(dist).astype(int)
