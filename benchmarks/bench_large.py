@@ -1,8 +1,8 @@
 """The corrected fit of a photograph wider than its correction image (issue 7).
 
 `dilumen fit --multiple-scattering correct` renders its Monte Carlo correction on an image
-at most ``--ms-size`` pixels across (default 128), so a photograph of 256 pixels gets one
-2× coarser, and with ``--ms-size 64`` 4× coarser (fit.multiple ``_Grids``: the ratio's
+at most ``--ms-size`` pixels across (default 64, before 128), so a photograph of 256 pixels
+gets one 4× coarser, and with ``--ms-size 128`` 2× coarser (fit.multiple ``_Grids``: the ratio's
 radial profile evaluated at the photo's pixels, from coarse pixels that average it with the
 photo's own S). bench_multiple's
 photographs are 64 pixels across, as wide as their correction: this is the path every
@@ -28,8 +28,8 @@ import bench_multiple
 LABEL, MATERIAL, VOLUME = "espresso", "Espresso", 8.0
 RESOLUTION = (256, 256)
 PHOTO_SPP = 2048  # 16× bench_multiple's pixels at ¼ of its paths: 4× its paths per channel
-MS_SPP = 256  # the command line's default
-MODES = ("check", "correct", "correct:64:1024")  # the two corrections at the same cost
+MS_SPP = 256  # paths per pixel of a mode that names none
+MODES = ("check", "correct:128:256", "correct:64:1024")  # the old defaults and the new, the same cost
 SEED = 321
 
 
@@ -53,9 +53,9 @@ def _text(case: dict) -> str:
 
 {LABEL.capitalize()} ({VOLUME:g} ml in 23 l), default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, {case['spp']} paths
 per pixel with all orders (`dilumen synth`, 16-bit TIFF stacks) → `dilumen measure` → `dilumen fit`:
-single scattering, and `--multiple-scattering correct` with the defaults (`--ms-spp {MS_SPP}` on
-a 128-pixel correction image, 2× coarser than the photograph) and at the same cost with
-`--ms-size 64 --ms-spp 1024` (4× coarser, 4× the paths per pixel).
+single scattering, and `--multiple-scattering correct` with the command line's former defaults
+(`--ms-size 128 --ms-spp 256`: a correction image 2× coarser than the photograph) and, at the
+same cost, its defaults now (`--ms-size 64 --ms-spp 1024`: 4× coarser, 4× the paths per pixel).
 Errors of σs / σt (relative) / g (absolute) ± the reported std, (corrections); MS the share
 in the truth's render; **no** where σs or σt is off by more than 3 % or g by more than 0.02.
 
@@ -64,7 +64,7 @@ in the truth's render; **no** where σs or σt is off by more than 3 % or g by m
 {chr(10).join(lines)}
 
 Channels within the targets: {", ".join(f"{n_ok[m]} of 3 ({pixels[m][0] if pixels[m] else '?'} px)" for m in MODES[1:])}.
-Times: photographs {case['t_synth']:.0f} s, single {case['t_check']:.0f} s, corrected {case['t_correct']:.0f} s
+Times: photographs {case['t_synth']:.0f} s, single {case['t_check']:.0f} s, corrected {case['t_correct:128:256']:.0f} s
 (128 px) and {case['t_correct:64:1024']:.0f} s (64 px).
 """
 

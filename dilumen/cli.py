@@ -704,11 +704,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="check (default): estimate the share multiple scattering adds to the glow at the fit, "
                    "warn above 5%%; correct: correct the model's glow by Monte Carlo at the estimate and refit "
                    "until it is consistent (minutes; the Monte Carlo noise enters the std); ignore: neither")
-    p.add_argument("--ms-spp", type=int, default=256,
-                   help="Monte Carlo paths per pixel of each correction (default 256)")
-    p.add_argument("--ms-size", type=int, default=128,
-                   help="pixels across of the correction image, at most the photo's (default 128): a wider "
-                   "photo gets a coarser correction, which costs less per path per pixel")
+    # 64 pixels at 1024 paths costs what 128 at 256 did; on a 256-pixel photograph the correction's
+    # noise per pixel had pulled sigma_s 3-6 % low at 128/256, and 64/1024 met the targets
+    # (benchmarks/RESULTS.md, "A photograph wider than its correction image")
+    p.add_argument("--ms-spp", type=int, default=1024,
+                   help="Monte Carlo paths per pixel of each correction (default 1024)")
+    p.add_argument("--ms-size", type=int, default=64,
+                   help="pixels across of the correction image, at most the photo's (default 64): a wider "
+                   "photo gets a coarser correction, with less noise per pixel for the same paths")
     p.add_argument("--no-ms-check", dest="ms_check", action="store_false",
                    help="the same as --multiple-scattering ignore")
     p.add_argument("--mcmc", action="store_true", help="sample the posterior with emcee (chains in OUT/chains.h5; "
