@@ -200,10 +200,6 @@ __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_cor
 # ``MsSettings.derivatives``, their derivative tallies (H, W, C, 5): Σ c·k, Σ c·L, Σ c·G
 # over the contributions c of two or more scattering events, Σ c·L, Σ c·G over those of one
 # (k events, water path L in mm, G = Σ ∂ log p(μ_i)/∂g; data_synthetic.montecarlo._TALLIES).
-# corrections of the ratio's radial profile for the averaging over a coarser correction's
-# pixels (``_Grids.profile``; 0: the profile's ring means as they are, which noise favoured)
-PROFILE_STEPS = 0
-
 RenderAllOrders = Callable[[Scene, Medium, np.ndarray, int, int], tuple]
 
 
@@ -509,10 +505,9 @@ class _Grids:
     radial profile (``profile``) and ring quotients (``rings``).
 
     A pixel of the correction image holds the area means of M and S over the photo's
-    pixels it covers. Near the bulb S falls steeply within it and the ratio M / S grows
-    steeply and convexly, so a coarse pixel's ratio is not the ratio at its centre: the
-    profile is corrected for that averaging, with the photo's own S (``profile``), and
-    evaluated at the photo's pixels' own distances."""
+    pixels it covers, so the ratio's radial profile is evaluated at the photo's pixels' own
+    distances, and what a coarse pixel holds of it is its area mean weighted by the photo's
+    own S (``profile``)."""
 
     shape: tuple[int, int]  # the photo's (H, W)
     small_shape: tuple[int, int]  # the correction's (h, w)
@@ -543,50 +538,37 @@ class _Grids:
         """(h, w, C) on the correction image → (C, P) on the photo's pixels, bilinear."""
         return _to_image(img, self.shape)
 
-    def profile(self, ratio: np.ndarray, ok: np.ndarray, steps: int = PROFILE_STEPS) -> _Profile:
+    def profile(self, ratio: np.ndarray, ok: np.ndarray) -> _Profile:
         """The radial profile of the ratio (h, w, C) on the correction's pixels: its means over
         rings one pixel wide about the bulb's image (the ``ok`` pixels), linear in the distance
-        between the rings' mean distances, the ends held; 0 in a channel without such a ring.
+        between the rings' mean distances, extrapolated to the centre (``_to_centre``) and held
+        beyond the last ring; 0 in a channel without such a ring.
 
-        Where the correction is coarser than the photo, a coarse pixel's ratio is the S-weighted
-        mean of the profile over the photo's pixels it covers, not the profile at its centre:
-        the rings' values are corrected ``steps`` times by what that averaging, with the
-        photo's own S, does to the profile so far (a deconvolution of the rings' values; at
-        the photo's own pixels it does nothing). Off by default (``PROFILE_STEPS``): three steps
-        keep the noiseless convex excess of tests/test_multiple.py within 1 % from 3 pixels out
-        to the tank's outline at 4× (48 photo pixels, 12 of the correction), against 2.8 %
-        without, but they amplify the noise: the ratio's variance per pixel rose by 11 % with
+        On the photo's pixels it is evaluated at their own distances. On a coarser correction's
+        pixels it is what they hold of it: the area mean of r·S over S's, with the photo's own
+        S. (Correcting the rings' values for that averaging, a deconvolution, kept the noiseless
+        convex excess of tests/test_multiple.py within 1 % from 3 pixels out to the tank's
+        outline at 4× (48 photo pixels, 12 of the correction) with three steps, against 2.8 %
+        without, but it amplified the noise: the ratio's variance per pixel rose by 11 % with
         one step and 22 % with three on the stand-in at 2×, and fits of a 256-pixel espresso
         photo from the truth's own 128-pixel correction (256 paths per pixel, 2 seeds) came out
-        σs −6…−21 % with three steps against −5…−9 % without."""
+        σs −6…−21 % with three steps against −5…−9 % without. So the ring means are used as
+        they are.)"""
         h, w, n_ch = ratio.shape
-        dist = _distance((h, w), self.centre_small)
-        ring = np.floor(dist).astype(int)
         small, photo = np.zeros(ratio.shape), np.zeros_like(self.photo_single)
+        dist = _distance((h, w), self.centre_small)
         for c in range(n_ch):
-            m = ok[..., c]
-            if not m.any():
+            table = self._ring_table(ratio[..., c], np.ones((h, w)), ok[..., c])
+            if table is None:
                 continue
-            n = np.bincount(ring[m], minlength=ring.max() + 1)
-            seen = n > 0
-            at = np.bincount(ring[m], weights=dist[m], minlength=len(n))[seen] / n[seen]
-            observed = np.bincount(ring[m], weights=ratio[..., c][m], minlength=len(n))[seen] / n[seen]
-            s_bar = self.single[..., c]
-            inv = 1.0 / np.where(s_bar > 0, s_bar, 1.0)
-
-            def at_photo(values):
-                return np.interp(self.photo_distance, *_to_centre(at, values))
-
-            def averaged(values):
-                # the coarse pixels' ratio that the profile ``values`` gives: area mean of r·S over S's
-                return (self.down @ (self.photo_single[c] * at_photo(values))).reshape(h, w) * inv
-
-            values = observed
-            for _ in range(steps if self.coarser else 0):
-                got = np.bincount(ring[m], weights=averaged(values)[m], minlength=len(n))[seen] / n[seen]
-                values = np.maximum(values + observed - got, 0.0)
-            small[..., c] = averaged(values) if self.coarser else np.interp(dist, *_to_centre(at, values))
-            photo[c] = at_photo(values)
+            at, values = _to_centre(*table)
+            photo[c] = np.interp(self.photo_distance, at, values)
+            if self.coarser:
+                s_bar = self.single[..., c]
+                averaged = (self.down @ (self.photo_single[c] * photo[c])).reshape(h, w)
+                small[..., c] = averaged / np.where(s_bar > 0, s_bar, 1.0)
+            else:
+                small[..., c] = np.interp(dist, at, values)
         return _Profile(small, photo)
 
     @property
@@ -598,21 +580,26 @@ class _Grids:
         (the ``ok`` pixels; rings whose Σ den is 0 skipped), linear in the distance between
         the rings' mean distances, the ends held, at the photo's pixels; 0 in a channel
         without such a ring."""
-        h, w, n_ch = num.shape
-        dist = _distance((h, w), self.centre_small)
-        ring = np.floor(dist).astype(int)
-        out = np.zeros((n_ch, self.photo_distance.size))
-        for c in range(n_ch):
-            m = ok[..., c]
-            n = np.bincount(ring[m], minlength=ring.max() + 1)
-            d_sum = np.bincount(ring[m], weights=den[..., c][m], minlength=len(n))
-            seen = (n > 0) & (d_sum > 0)
-            if not seen.any():
-                continue
-            at = np.bincount(ring[m], weights=dist[m], minlength=len(n))[seen] / n[seen]
-            quotient = np.bincount(ring[m], weights=num[..., c][m], minlength=len(n))[seen] / d_sum[seen]
-            out[c] = np.interp(self.photo_distance, at, quotient)
+        out = np.zeros((num.shape[-1], self.photo_distance.size))
+        for c in range(num.shape[-1]):
+            table = self._ring_table(num[..., c], den[..., c], ok[..., c])
+            if table is not None:
+                out[c] = np.interp(self.photo_distance, *table)
         return out
+
+    def _ring_table(self, num: np.ndarray, den: np.ndarray, ok: np.ndarray):
+        """(rings' mean distances, Σ num / Σ den) over rings one correction pixel wide about
+        the bulb's image, of the ``ok`` pixels (h, w), rings whose Σ den is 0 skipped; None
+        without such a ring."""
+        dist = _distance(num.shape, self.centre_small)
+        ring = np.floor(dist).astype(int)[ok]
+        n = np.bincount(ring, minlength=1)
+        d_sum = np.bincount(ring, weights=den[ok], minlength=len(n))
+        seen = (n > 0) & (d_sum > 0)
+        if not seen.any():
+            return None
+        at = np.bincount(ring, weights=dist[ok], minlength=len(n))[seen] / n[seen]
+        return at, np.bincount(ring, weights=num[ok], minlength=len(n))[seen] / d_sum[seen]
 
 
 def _to_centre(at: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
