@@ -113,8 +113,8 @@ def to_theta(sigma_t, albedo, g, source) -> np.ndarray:
 
 
 def _flat(img: np.ndarray) -> np.ndarray:
-    """(H, W, C) → (C, H·W)."""
-    return np.moveaxis(np.asarray(img, np.float64), -1, 0).reshape(img.shape[-1], -1)
+    """(H, W, C) → (C, H·W), a copy (the callers edit it; a view would edit the caller's bundle)."""
+    return np.array(np.moveaxis(np.asarray(img, np.float64), -1, 0).reshape(img.shape[-1], -1))
 
 
 def _dark_reference(ref: Bundle) -> np.ndarray:

@@ -323,3 +323,26 @@ def test_fit_of_a_monte_carlo_blend_agrees_with_predict(tmp_path, capsys):
             assert lo <= want[key]["value"] <= hi, (ch, key, est[key], want[key]["value"])
         assert abs(est["sigma_s"]["value"] / want["sigma_s"]["value"] - 1) < 0.03
         assert abs(est["g"]["value"] - want["g"]["value"]) < 0.01
+
+
+def test_build_problem_leaves_its_bundles_unchanged():
+    """The problem zeroes the reference where clear water was dark; on copies, not on the
+    caller's arrays (it once wrote zero variances into the caller's reference, which a
+    second build_problem of the same bundles then refused)."""
+    from data_synthetic.synth import ModelImagePairs
+    from fit import build_problem
+
+    scene = make_scene(**{"camera.resolution": [32, 32]})
+    geom = prepare_render(scene)
+    ref, meas = ModelImagePairs(scene, Medium.hg(np.full(3, 2e-5), np.full(3, 2e-3), np.full(3, 0.9)), 1e5,
+                                geom=geom).draw(np.random.default_rng(0))
+    far = np.hypot(*np.mgrid[0:32, 0:32] - 15.5) > 8
+    ref.radiance[far] = 0.0  # dark in clear water: invalid, and not because it clipped
+    ref.variance[far] = np.inf
+    before = [a.copy() for a in (meas.radiance, meas.variance, ref.radiance, ref.variance)]
+    first = build_problem(scene, meas, ref, geom=geom)
+    for a, b in zip(before, (meas.radiance, meas.variance, ref.radiance, ref.variance)):
+        np.testing.assert_array_equal(a, b)
+    again = build_problem(scene, meas, ref, geom=geom)
+    assert np.all(first.var_reference[:, far.ravel()] == 0.0)
+    np.testing.assert_array_equal(first.var_reference, again.var_reference)
