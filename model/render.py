@@ -39,9 +39,17 @@ Quadrature (all of it Gauss–Legendre, the sizes tested against brute force in
 Pixels: a sensor pixel averages over its area (a box filter). Pixels on the rim of the
 bulb's image are supersampled (the bulb with an antialiased edge on 16 × 16 samples),
 so that the bulb's flux is right even when it spans a few pixels; the glow is
-supersampled on 3 × 3 rays there, on the tank's silhouette, and wherever the pixel's
-footprint exceeds 0.15 of its distance from the bulb (the glow's curvature). Elsewhere
-a pixel is its centre ray, as DESIGN.md samples it.
+supersampled where a pixel's centre ray does not stand for its mean: on the tank's
+silhouette and where rays change the wall they leave by (3 × 3 rays), wherever the
+pixel's footprint exceeds 0.07 of its distance from the bulb (the glow's curvature; n × n
+rays, n = footprint / (0.05 · distance) between 3 and 9), and where the ray's path to the
+black walls bends enough to move the pixel's mean by 0.2 % (rays that leave by a side
+wall, floor or lid near the silhouette). Elsewhere a pixel is its centre ray, as
+DESIGN.md samples it. Against pixels averaged over 6 × 6 or 8 × 8 sub-pixels (64 × 64,
+the DESIGN.md tank; tests/test_render.py) the rings about the bulb agree within 0.2 %;
+before (3 × 3 rays where the footprint exceeded 0.15 of the distance, nothing for the
+bending paths) pixels 1-2 px from the bulb's centre were 1.4 % low, 6-10 px out 0.4 %
+low, and the last pixels before the side walls 1-4 % high.
 
 The geometry of every ray and node is fixed by the setup and computed once, in
 float64, by :func:`prepare_render`; :func:`render` is then a pure jitted function of
@@ -98,8 +106,11 @@ class RenderSettings(eqx.Module):
     table_rows: int = 64  # log-spaced impact parameters
     table_dv: float = 0.04  # spacing of the table's v axis
     table_w0: float = 0.005  # rad, grading scale of χ near the forward direction
-    glow_subsamples: int = 3  # per axis, where a pixel's centre does not represent it
-    box_filter_ratio: float = 0.15  # supersample the glow where footprint > ratio × impact parameter
+    glow_subsamples: int = 3  # per axis, where a pixel's centre does not represent it (at least)
+    max_glow_subsamples: int = 9  # per axis, at most
+    sub_ray_ratio: float = 0.05  # sub-rays per axis: footprint / (impact parameter · this), within the two
+    box_filter_ratio: float = 0.07  # supersample the glow where footprint > ratio × impact parameter (0.15: -0.4 % 6-10 px out)
+    exit_curvature: float = 0.002  # ... and where the path to the black walls bends enough to move the box mean by this share
     bulb_subsamples: int = 16  # per axis, on the rim of the bulb's image
     wall_reflection: bool = True
 
@@ -541,23 +552,28 @@ def _edge_rays(scene, ii, jj, owner_pix, n_cover, n_glow):
     """Glow rays of pixels on the tank's silhouette: coverage × mean over valid sub-rays.
 
     The fraction of the pixel that sees the water comes from n_cover² validity tests; the
-    glow from the valid rays of the n_glow² subgrid (or, if none is valid, of all valid
-    ones), so that a sharp edge's coverage is not quantised in ninths.
+    glow from the valid rays of a centred n_glow² subgrid (or, if none is valid, of the
+    valid validity tests), so that a sharp edge's coverage is not quantised in ninths and
+    the pixel's rays are as mirror-symmetric as the pixel (a pick from the 16² grid, at
+    2.5, 7.5 and 12.5 sixteenths, was not: the DESIGN.md image lost its mirror symmetry at
+    1e-4 of its peak).
     """
     rows, cols, owner = _subsample(ii, jj, n_cover)
     sub = trace_points(scene, rows, cols)
-    ok = sub["valid"].reshape(len(ii), n_cover, n_cover)
-    step = max(n_cover // n_glow, 1)
-    pick = np.zeros_like(ok)
-    pick[:, step // 2 :: step, step // 2 :: step] = True
-    chosen = ok & pick
-    none = ~chosen.reshape(len(ii), -1).any(axis=1)
-    chosen[none] = ok[none]
-    coverage = ok.reshape(len(ii), -1).mean(axis=1)
-    count = chosen.reshape(len(ii), -1).sum(axis=1)
-    sel = chosen.ravel()
-    per = np.repeat(np.where(count > 0, coverage / np.maximum(count, 1), 0.0), n_cover * n_cover)
-    return _select(sub, sel), owner_pix[owner[sel]], (sub["factor"] * per)[sel]
+    ok = sub["valid"].reshape(len(ii), n_cover * n_cover)
+    coverage = ok.mean(axis=1)
+    rows_g, cols_g, owner_g = _subsample(ii, jj, n_glow)
+    sub_g = trace_points(scene, rows_g, cols_g)
+    ok_g = sub_g["valid"].reshape(len(ii), n_glow * n_glow)
+    count_g, count = ok_g.sum(axis=1), ok.sum(axis=1)
+    own = count_g > 0  # pixels whose glow comes from their own subgrid
+    sel_g = (ok_g & own[:, None]).ravel()
+    sel = (ok & ~own[:, None]).ravel()
+    per_g = np.repeat(coverage / np.maximum(count_g, 1), n_glow * n_glow)
+    per = np.repeat(coverage / np.maximum(count, 1), n_cover * n_cover)
+    rays = {k: np.concatenate([sub_g[k][sel_g], sub[k][sel]]) for k in sub}
+    return (rays, np.concatenate([owner_pix[owner_g[sel_g]], owner_pix[owner[sel]]]),
+            np.concatenate([(sub_g["factor"] * per_g)[sel_g], (sub["factor"] * per)[sel]]))
 
 
 def _pixel_grid(height, width):
@@ -686,7 +702,13 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
     # (a kink in the path length, so in the glow).
     edge = ((valid | corners.any(axis=0)) & ~(valid & corners.all(axis=0))) | (faces != faces[:1]).any(axis=0)
     curved = valid & (fp > st.box_filter_ratio * centre["b"])
-    boxed = (rim | curved) & ~edge
+    # Rays that leave by a side wall, floor or lid near the silhouette: their path in the
+    # water, so their glow, bends steeply down to 0 over the last few pixels, and a centre
+    # ray there was 1-4 % above the pixel's mean (64×64, the DESIGN.md tank). A box mean
+    # differs from the centre by about a third of the corners' mean's difference.
+    exits = at_corners(np.where(corner_rays["valid"], corner_rays["t_exit"], 0.0))
+    steep = valid & (np.abs(exits.mean(axis=0) - centre["t_exit"]) > 3.0 * st.exit_curvature * centre["t_exit"])
+    boxed = (rim | curved | steep) & ~edge
     plain = valid & ~boxed & ~edge
 
     # Glow rays: centre rays of plain pixels, sub-rays of the others.
@@ -694,9 +716,15 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
     glow = _select(centre, plain)
     glow_index, glow_weight = pix, glow["factor"]
     parts = [(glow, glow_index, glow_weight)]
-    boxed_pix = np.flatnonzero(boxed)
-    if len(boxed_pix):
-        n = st.glow_subsamples
+    # Sub-rays per axis: enough that each one's footprint is at most ``sub_ray_ratio`` of
+    # the centre ray's distance from the bulb (3 × 3 everywhere left the pixels 1-2 px from
+    # the bulb's centre 1.4 % below their mean on 64 × 64). Not in front of the bulb, whose
+    # own light outshines that glow by orders of magnitude.
+    n_sub = np.clip(np.ceil(fp / np.maximum(centre["b"], 1e-300) / st.sub_ray_ratio), st.glow_subsamples,
+                    st.max_glow_subsamples).astype(int)
+    n_sub = np.where(centre["hit"] & ~rim, st.glow_subsamples, n_sub)
+    for n in np.unique(n_sub[boxed]):
+        boxed_pix = np.flatnonzero(boxed & (n_sub == n))
         rows, cols, owner = _subsample(ii[boxed_pix], jj[boxed_pix], n)
         sub = trace_points(scene, rows, cols)
         ok = sub["valid"]

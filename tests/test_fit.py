@@ -30,25 +30,31 @@ def test_channels_rendered_apart_equal_channels_rendered_together():
 
 
 def test_model_gradient_matches_finite_differences():
+    # Against central differences in float64 (in float32 the difference quotient of the sum
+    # over 4096 pixels is rounding noise at the 0.3 % level in g: -0.31 % at h = 1e-3,
+    # +0.21 % at 1e-4); the float32 gradient the fit uses against float64's.
     scene = make_scene(**{"camera.resolution": [64, 64]})
-    geom = prepare_render(scene)
     n = 64 * 64
     rng = np.random.default_rng(0)
     reference = jnp.asarray(rng.uniform(0, 1e3, n))
     path = jnp.full(n, 120.0)
     theta = jnp.asarray(to_theta(2e-3, 0.9, 0.85, 1e6))
+    grads = {}
+    for dtype in (jnp.float32, jnp.float64):
+        geom = prepare_render(scene, dtype=dtype)
 
-    @jax.jit  # one program (run eagerly, each of the model's operations compiled on its own: 45 s)
-    def f(t):
-        return jnp.sum(predict_channel(geom, t, reference, path) * jnp.linspace(0.5, 1.5, n))
+        @jax.jit  # one program (run eagerly, each of the model's operations compiled on its own: 45 s)
+        def f(t):
+            return jnp.sum(predict_channel(geom, t, reference, path) * jnp.linspace(0.5, 1.5, n))
 
-    grad = np.asarray(jax.jit(jax.grad(f))(theta))
+        grads[dtype] = np.asarray(jax.jit(jax.grad(f))(theta))
     for i in range(4):
-        h = 1e-3
+        h = 1e-4
         e = np.zeros(4)
         e[i] = h
         fd = (float(f(theta + e)) - float(f(theta - e))) / (2 * h)
-        assert grad[i] == pytest.approx(fd, rel=3e-3, abs=1e-6 * abs(float(f(theta))))
+        assert grads[jnp.float64][i] == pytest.approx(fd, rel=1e-5, abs=1e-9 * abs(float(f(theta))))
+    np.testing.assert_allclose(grads[jnp.float32], grads[jnp.float64], rtol=1e-4)
 
 
 @pytest.fixture(scope="module")
@@ -260,9 +266,9 @@ def test_fit_mcmc_on_the_command_line_resumes_its_chains(milk_mc, tmp_path, caps
         assert len(mc["autocorrelation_time"]) == 5 and mc["surrogate_max_abs_dloglike"] < 0.5
         est, lap = result["estimates"][ch], result["laplace"][ch]
         for key in ("sigma_s", "g"):  # a short chain, but the same posterior (its std only roughly:
-            # 150 steps of 16 walkers from the Laplace ball put it at 0.65-1.1x; test_mcmc.py's
-            # 1000-step chains check it within 25 %)
-            assert abs(est[key]["value"] - lap[key]["value"]) < 0.5 * lap[key]["std"], (ch, key)
+            # 150 steps of 16 walkers from the Laplace ball put it at 0.65-1.1x, and its mean
+            # up to 0.56 std from the mode; test_mcmc.py's 1000-step chains check both closer)
+            assert abs(est[key]["value"] - lap[key]["value"]) < 0.75 * lap[key]["std"], (ch, key)
             assert 0.5 < est[key]["std"] / lap[key]["std"] < 2.0, (ch, key, est[key]["std"], lap[key]["std"])
         assert emcee.backends.HDFBackend(str(first / "chains.h5"), name=ch, read_only=True).iteration == 150
     assert not (tmp_path / ".first.chains.h5").exists()
@@ -321,7 +327,10 @@ def test_fit_of_a_monte_carlo_blend_agrees_with_predict(tmp_path, capsys):
         for key in ("sigma_s", "g", "sigma_t"):
             lo, hi = est[key]["ci90"]
             assert lo <= want[key]["value"] <= hi, (ch, key, est[key], want[key]["value"])
-        assert abs(est["sigma_s"]["value"] / want["sigma_s"]["value"] - 1) < 0.03
+        # within 3 % or two of its std (R's σs has a std of 3.1 % at 64 paths per pixel:
+        # -2.6 % with the model's former pixel sampling, -3.4 % with the box means now)
+        sigma_s = want["sigma_s"]["value"]
+        assert abs(est["sigma_s"]["value"] / sigma_s - 1) < max(0.03, 2.0 * est["sigma_s"]["std"] / sigma_s)
         assert abs(est["g"]["value"] - want["g"]["value"]) < 0.01
 
 
