@@ -129,7 +129,11 @@ but σt −6.2/−5.2/−7.1 %); lowfat milk σs −2.8/+9.8/+4.4 %, σt within 
 started from G's albedo and g (``borrowed_start``; before, lost with its single-scattering
 fit's unphysical minimum: σs −50 %, σt −37 %); 7 of 15 channels within the targets (6 before
 the borrowed start; κ fixed: 4 at the same seeds, 7 at stop 18's overlapping seeds);
-corrected fits 59–259 s. From the truth's own correction
+corrected fits 59–259 s. (Re-fitted after the model's pixels became box means, the same
+photographs and seeds: 7 of 15 again — apple juice's G now within, σs +1.7 %; lowfat milk's
+R out, σs −9.5 %, σt −7.1 %; espresso R +5.5 %, B −5.1 %; regular milk −9…−11 %; 117–350 s.
+Over 10 seeds of one 512-path correction at espresso's truth σs spreads by 3.0–4.8 %, and
+the reported Monte Carlo std is 1.1–1.4× smaller than that spread: the map's heavy tail.) From the truth's own correction
 (512 paths per pixel) regular milk fits to σs −6.1…+3.6 % over 4 seeds (κ free); with the
 plain window, before the ring profile, −12…−19 %. With more paths per correction espresso's
 σs stays 2–4 % high in R and G: +4.0/+3.9/−2.1 % at 1024 (141 s), +4.4/+3.2/+1.1 % at 2048

@@ -41,12 +41,12 @@ bulb's image are supersampled (the bulb with an antialiased edge on 16 × 16 sam
 so that the bulb's flux is right even when it spans a few pixels; the glow is
 supersampled where a pixel's centre ray does not stand for its mean: on the tank's
 silhouette and where rays change the wall they leave by (3 × 3 rays), wherever the
-pixel's footprint exceeds 0.07 of its distance from the bulb (the glow's curvature; n × n
+pixel's footprint exceeds 0.1 of its distance from the bulb (the glow's curvature; n × n
 rays, n = footprint / (0.05 · distance) between 3 and 9), and where the ray's path to the
 black walls bends enough to move the pixel's mean by 0.2 % (rays that leave by a side
 wall, floor or lid near the silhouette). Elsewhere a pixel is its centre ray, as
 DESIGN.md samples it. Against pixels averaged over 6 × 6 or 8 × 8 sub-pixels (64 × 64,
-the DESIGN.md tank; tests/test_render.py) the rings about the bulb agree within 0.2 %;
+the DESIGN.md tank; tests/test_render.py) the rings about the bulb agree within 0.31 %;
 before (3 × 3 rays where the footprint exceeded 0.15 of the distance, nothing for the
 bending paths) pixels 1-2 px from the bulb's centre were 1.4 % low, 6-10 px out 0.4 %
 low, and the last pixels before the side walls 1-4 % high.
@@ -109,7 +109,7 @@ class RenderSettings(eqx.Module):
     glow_subsamples: int = 3  # per axis, where a pixel's centre does not represent it (at least)
     max_glow_subsamples: int = 9  # per axis, at most
     sub_ray_ratio: float = 0.05  # sub-rays per axis: footprint / (impact parameter · this), within the two
-    box_filter_ratio: float = 0.07  # supersample the glow where footprint > ratio × impact parameter (0.15: -0.4 % 6-10 px out)
+    box_filter_ratio: float = 0.1  # supersample the glow where footprint > ratio × impact parameter (0.15: -0.4 % 6-10 px out)
     exit_curvature: float = 0.002  # ... and where the path to the black walls bends enough to move the box mean by this share
     bulb_subsamples: int = 16  # per axis, on the rim of the bulb's image
     wall_reflection: bool = True
