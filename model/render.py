@@ -549,7 +549,8 @@ def _exit_face(rays, scene: Scene) -> np.ndarray:
 
 
 def _edge_rays(scene, ii, jj, owner_pix, n_cover, n_glow):
-    """Glow rays of pixels on the tank's silhouette: coverage × mean over valid sub-rays.
+    """Glow rays of pixels on the tank's silhouette: coverage × mean over valid sub-rays, as
+    two (rays, pixel, weight) parts for ``_prepare``'s list.
 
     The fraction of the pixel that sees the water comes from n_cover² validity tests; the
     glow from the valid rays of a centred n_glow² subgrid (or, if none is valid, of the
@@ -571,9 +572,8 @@ def _edge_rays(scene, ii, jj, owner_pix, n_cover, n_glow):
     sel = (ok & ~own[:, None]).ravel()
     per_g = np.repeat(coverage / np.maximum(count_g, 1), n_glow * n_glow)
     per = np.repeat(coverage / np.maximum(count, 1), n_cover * n_cover)
-    rays = {k: np.concatenate([sub_g[k][sel_g], sub[k][sel]]) for k in sub}
-    return (rays, np.concatenate([owner_pix[owner_g[sel_g]], owner_pix[owner[sel]]]),
-            np.concatenate([(sub_g["factor"] * per_g)[sel_g], (sub["factor"] * per)[sel]]))
+    return [(_select(sub_g, sel_g), owner_pix[owner_g[sel_g]], (sub_g["factor"] * per_g)[sel_g]),
+            (_select(sub, sel), owner_pix[owner[sel]], (sub["factor"] * per)[sel])]
 
 
 def _pixel_grid(height, width):
@@ -731,7 +731,7 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
         parts.append((_select(sub, ok), boxed_pix[owner[ok]], sub["factor"][ok] / n**2))
     edge_pix = np.flatnonzero(edge)
     if len(edge_pix):
-        parts.append(_edge_rays(scene, ii[edge_pix], jj[edge_pix], edge_pix, st.bulb_subsamples, st.glow_subsamples))
+        parts.extend(_edge_rays(scene, ii[edge_pix], jj[edge_pix], edge_pix, st.bulb_subsamples, st.glow_subsamples))
     glow = {k: np.concatenate([p[0][k] for p in parts]) for k in glow}
     glow_index = np.concatenate([p[1] for p in parts])
     glow_weight = np.concatenate([p[2] for p in parts])

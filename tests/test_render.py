@@ -332,7 +332,7 @@ def test_pixels_are_box_means_of_the_glow():
     band (the settings before), rings up to 1.9 % off, the band 0.96 % high (1.4 % in |err|)."""
     from scipy.ndimage import distance_transform_edt
 
-    from model.render import pixel_corners_valid
+    from fit.problem import inside_tank
 
     n, k = 48, 8
     medium = Medium.hg([2e-4], [4e-3], [0.9])
@@ -343,8 +343,7 @@ def test_pixels_are_box_means_of_the_glow():
     scene = make_scene(**{"camera.resolution": [n, n]})
     mean = glow(make_scene(**{"camera.resolution": [n * k, n * k]})).reshape(n, k, n, k).mean(axis=(1, 3))
     pix = glow(scene)
-    ok = pixel_corners_valid(scene)
-    inside = ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]
+    inside = inside_tank(scene).reshape(n, n)
     rows, cols = np.mgrid[0:n, 0:n] + 0.5
     w = mean * inside
     d = np.hypot(rows - np.sum(rows * w) / w.sum(), cols - np.sum(cols * w) / w.sum())
