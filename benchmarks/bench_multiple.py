@@ -39,7 +39,7 @@ CASES = [
 # 1024 paths per pixel it was 36–56× the camera's noise and σs's std 3–5 %; 64×64 at
 # 8192 paths has 3.6× the paths per channel.
 RESOLUTION = (64, 64)
-MS_SPP = 512
+MS_SPP = 1024  # `dilumen fit`'s default
 
 
 def _run(cli: list[str]) -> None:
@@ -107,6 +107,11 @@ def _meets(r: dict) -> bool:
     return abs(r["sigma_s"]) <= 0.03 and abs(r["sigma_t"]) <= 0.03 and abs(r["g"]) <= 0.02
 
 
+def _pinned(r: dict) -> bool:
+    """Whether the reported std of σs and σt lie within the 3 % targets themselves."""
+    return r["sigma_s_std"] <= 0.03 and r["sigma_t_std"] <= 0.03
+
+
 def _text(cases: list[dict]) -> str:
     lines = []
     for c in cases:
@@ -121,6 +126,9 @@ def _text(cases: list[dict]) -> str:
                 f"{co['sigma_s']:+.1%} ± {co['sigma_s_std']:.1%} / {co['sigma_t']:+.1%} ± {co['sigma_t_std']:.1%} / "
                 f"{co['g']:+.3f} ± {co['g_std']:.3f} | {its} | {'yes' if _meets(co) else '**no**'} |")
     n_ok = sum(_meets(r) for c in cases for r in c["correct"])
+    # A channel within the targets whose reported std of σs or σt exceeds them is inside by
+    # chance, not measured to 3 %: counted apart.
+    n_pinned = sum(_meets(r) and _pinned(r) for c in cases for r in c["correct"])
     n = sum(len(c["correct"]) for c in cases)
     # calibration: how often the truth lies in the reported 90 % interval (±1.645 std)
     covered = {k: sum(abs(r[k]) <= 1.645 * r[f"{k}_std"] for c in cases for r in c["correct"])
@@ -151,7 +159,8 @@ within 3 %, g within 0.02, ≤ 5 corrections, < 5 minutes.
 |---|---|---|---|---|---|---|
 {chr(10).join(lines)}
 
-{n_ok} of {n} channels meet the targets. The truth lies within ±1.645 reported std (the 90 %
+{n_ok} of {n} channels meet the targets, {n_pinned} of them with a reported std of σs and σt
+within 3 % (the others lie within the targets by chance: their std is larger). The truth lies within ±1.645 reported std (the 90 %
 interval) in {covered["sigma_s"]} of {n} channels for σs, {covered["sigma_t"]} for σt and {covered["g"]} for g.{gain_text}
 Times: {times}.
 """

@@ -118,31 +118,34 @@ stand-in: σs 1.2–1.5 % off with it, 0.4 % without; it downweighs the bright p
 bulb, where the ratio is not smoothed), hence ``MsSettings.weigh_noise``.
 
 Measured (benchmarks/RESULTS.md, "Beyond single scattering"; Monte Carlo photos, 64×64,
-8192 paths per pixel; 512 per correction, averaged over the tank's 8 mirror symmetries;
-κ free, the default since stop 21): σt within 3 % in all 15 channels (14 before ``borrowed_start``; κ fixed at the same
-seeds: 5); at 22–26 % multiple scattering σs from 17–21 % low to within 1.2–6.7 % (espresso
-R +6.7 %, B −4.1 %: 2.6 std each, the correction's Monte Carlo noise 80–85 % of it), g
-within 0.002; at 1–2 % (apple juice) σs within 3.7 %; at 198–304 % (regular milk) σs
-−9.8/−11.9/−11.1 %, g −0.009…−0.019, not converged in 5 corrections — the neutral
-direction above, where the iterates wander (κ fixed at the same seeds: σs −3.4/−3.6/−5.8 %
-but σt −6.2/−5.2/−7.1 %); lowfat milk σs −2.8/+9.8/+4.4 %, σt within 2.8 %, its R channel
-started from G's albedo and g (``borrowed_start``; before, lost with its single-scattering
-fit's unphysical minimum: σs −50 %, σt −37 %); 7 of 15 channels within the targets (6 before
-the borrowed start; κ fixed: 4 at the same seeds, 7 at stop 18's overlapping seeds);
-corrected fits 59–259 s. (Re-fitted after the model's pixels became box means, the same
-photographs and seeds: 7 of 15 again — apple juice's G now within, σs +1.7 %; lowfat milk's
-R out, σs −9.5 %, σt −7.1 %; espresso R +5.5 %, B −5.1 %; regular milk −9…−11 %; 117–350 s.
+8192 paths per pixel; corrections averaged over the tank's 8 mirror symmetries; κ free,
+the default since stop 21). With the box-mean model pixels (``model.render``, threshold 0.1)
+and 512 paths per pixel per correction, 12 of 15 channels met the targets, corrected fits
+42–112 s: apple juice (1–2 %) σs within 1.4 %, σt −3.0 % in G (the single fit's too, 1.5 of
+its std); shampoo and espresso (22–26 %) σs within 2.9 % and σt within 1.4 % from σs 19–22 %
+low, with σs's std 1.8–2.8 %; regular milk (197–304 %) σs −5.7/+0.9/−10.3 % and lowfat milk
+(98–183 %) +0.1/−9.0/−2.5 %, their σs's std 9–33 %: within 3 % by chance, not measured.
+Re-fitted from the same photographs with other correction seeds: shampoo 3/3 at seeds 5021
+and 6021 (σs −3.0…+1.5 %), espresso 3/3, 3/3 and 1/3 at 21, 5021 and 6021 (σs −4.8 % in R
+and G, 1.4 and 2.4 std), apple juice 2/3 twice (G's σt −3.0 %); the milks' σs −17…+22 %
+(regular milk B −17 % ± 7 %, lowfat R +22 % ± 12 %). With 1024 paths per correction
+(`dilumen fit`'s default): 11 of 15, 9 of them with σs's and σt's std within 3 % (apple juice,
+shampoo, espresso: σs within 2.3 %, its std 1.6–2.1 %), corrected fits 86–187 s. So at 20–26 % the 3 % target is met at about 1.2 of σs's std: mostly, not
+reliably. (Before, at threshold 0.07 and at the stop-24 model: 7 of 15, espresso R +5.5…+6.7 %
+and B −4.1…−5.1 %, 2–2.7 std, on the same photographs.)
 Over 10 seeds of one 512-path correction at espresso's truth σs spreads by 3.0–4.8 %, and
-the reported Monte Carlo std is 1.1–1.4× smaller than that spread: the map's heavy tail.) From the truth's own correction
+the reported Monte Carlo std is 1.1–1.4× smaller than that spread: the map's heavy tail.
+At espresso's truth, with the map fixed: six photographs (2048 paths per pixel) scatter in
+σs by 1.3/1.6/0.9 % against a reported data std of 1.5/1.4/1.3 % (calibrated); four maps of
+4096 paths scatter it by 0.8–2.0 % against a reported Monte Carlo std of 1.2–1.4 %; κ fixed
+at 0 there moves σs by −1…−5 points (κ free absorbs the photographs' Monte Carlo noise far
+from the bulb, κ = 0.01–0.10), the bench photograph's within 2 % either way. From the truth's own correction
 (512 paths per pixel) regular milk fits to σs −6.1…+3.6 % over 4 seeds (κ free); with the
-plain window, before the ring profile, −12…−19 %. With more paths per correction espresso's
-σs stays 2–4 % high in R and G: +4.0/+3.9/−2.1 % at 1024 (141 s), +4.4/+3.2/+1.1 % at 2048
-(497 s), σt within 1.1 % — a bias of a few per cent rather than the map's noise; regular
-milk's σs −3.7/−8.1/−9.2 % at 2048 (σt within 0.7 %), still the wandering. On Mitsuba 3's
-photographs of espresso (RESULTS, "Fits of Mitsuba 3 photographs", 128 seeds of 512 paths)
-σs comes out −1.2/+4.5/+1.8 % (1.8 std in G), σt within 1.1 %, g within 0.002, from a
-single-scattering fit 17–21 % low; from 8 seeds, whose heavy-tailed mean lay below
-Mitsuba's true glow away from the bulb, it had come out 13–23 % high.
+plain window, before the ring profile, −12…−19 %. On Mitsuba 3's
+photographs of espresso (RESULTS, "Fits of Mitsuba 3 photographs", 128 seeds of 512 paths;
+before the box-mean pixels) σs comes out −1.2/+4.5/+1.8 % (1.8 std in G), σt within 1.1 %,
+g within 0.002, from a single-scattering fit 17–21 % low; from 8 seeds, whose heavy-tailed
+mean lay below Mitsuba's true glow away from the bulb, it had come out 13–23 % high.
 fit.result warns above 50 %.
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
