@@ -28,9 +28,12 @@ Planned for a single-scattering fit, lowfat milk got 0.86 ml (4–7 % multiple s
 where the bulb's attenuation is 6–8 % and the glow on its image 3 %: rendered and fitted,
 σt came out 0 in one channel (the warning's trade-off of the two; 1024 paths per pixel).
 Planned for the corrected fit it gets 2.68 ml (20 % multiple scattering, a 23 % attenuation),
-where the corrected fit came out within 3.5 % in σs, 3.0 % in σt and 0.002 in g, the
-single-scattering fit 9–15 % low in σs; at the published 16 ml the corrected fit is 9.8 % /
-2.8 % / 0.007 off in its worst channel, its σs's std up to 450 % (64×64, 8192 paths per pixel).
+where the corrected fit (1024 paths per pixel per correction, the box-mean model) came out
+within 1.5 % in σs, 1.5 % in σt and 0.001 in g, the single-scattering fit up to 16 % low in
+σs; at the published 16 ml the corrected fit is 16.3 % / 2.2 % / 0.009 off in its worst
+channel, its σs's std 12–14 % (64×64, 8192 paths per pixel). (Before, with the stop-24 model
+and 512 paths per correction: 3.5 / 3.0 % / 0.002 against 9.8 / 2.8 % / 0.007, not as good
+in σt.)
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
 every pixel in some frame to between a quarter and all of the sensor's full well, so its
