@@ -69,7 +69,7 @@ def _case(work: Path, label: str, material: str, volume: float, spp: int, seed: 
     values, "correct:W" the corrected fit on a correction image W pixels across (``--ms-size``),
     "correct:W:N" with N paths per pixel per correction instead of ``ms_spp``."""
     folder = work / label.replace(" ", "_")
-    folder.mkdir(exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)  # bench_large puts its case one level down
     setup = folder / "setup.toml"
     data = tomllib.loads(DEFAULT_SETUP_TOML)
     data["camera"]["resolution"] = list(resolution)
