@@ -108,7 +108,7 @@ def _meets(r: dict) -> bool:
 
 
 def _pinned(r: dict) -> bool:
-    """Whether the reported std of σs and σt lie within the 3 % targets themselves."""
+    """Whether the reported stds of σs and σt both lie within the 3 % targets themselves."""
     return r["sigma_s_std"] <= 0.03 and r["sigma_t_std"] <= 0.03
 
 

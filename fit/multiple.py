@@ -131,14 +131,14 @@ and G, 1.4 and 2.4 std), apple juice 2/3 twice (G's σt −3.0 %); the milks' σ
 (regular milk B −17 % ± 7 %, lowfat R +22 % ± 12 %). With 1024 paths per correction
 (`dilumen fit`'s default): 11 of 15, 9 of them with σs's and σt's std within 3 % (apple juice,
 shampoo, espresso: σs within 2.3 %, its std 1.6–2.1 %), corrected fits 86–187 s; at other
-seeds of 1024 paths, 8 of 12 channel-runs (B σs +3.3…+8.5 %). Over those 24 re-fits of
+seeds of 1024 paths, 8 of 12 channel-runs (B σs +3.3…+8.5 %). So at 20–26 % the 3 % target
+is met at about 1.2 of σs's std: mostly, not reliably. Over those 24 re-fits of
 shampoo and espresso (512 and 1024 paths) σs's error follows the fitted κ with a correlation
 of 0.90, 58 % per unit of κ, every error beyond 3 % at |κ| > 0.05: where the map's noise
 reaches σs, it does so through κ (κ's prior std is 1, ``MsSettings.kappa_std``). A prior std
 of 0.03 moved espresso's worst runs only from +8.5 to +6.7 % and +6.4 to +5.1 % (B; κ held at
 ~3 of its std): the photograph and the map demand that κ, whose cause is the map's fall-off
-error in those draws, so the prior stays wide. So at 20–26 % the 3 % target is met at about 1.2 of σs's std: mostly, not
-reliably. (Before, at threshold 0.07 and at the stop-24 model: 7 of 15, espresso R +5.5…+6.7 %
+error in those draws, so the prior stays wide. (Before, at threshold 0.07 and at the stop-24 model: 7 of 15, espresso R +5.5…+6.7 %
 and B −4.1…−5.1 %, 2–2.7 std, on the same photographs.)
 Over 10 seeds of one 512-path correction at espresso's truth σs spreads by 3.0–4.8 %, and
 the reported Monte Carlo std is 1.1–1.4× smaller than that spread: the map's heavy tail.
