@@ -19,8 +19,9 @@ function of the photo: with 8 seeds of 512 paths (stop 21) the single-scattering
 renderer's photograph of the same scene, and the corrected fit +22.7 / +20.4 / +13.1 %
 against +2.4 / +11.2 / +3.0 %. So the photographs take 128 seeds (about 45 minutes of
 Mitsuba on 2 cores for the pair), and the single fit of the first quarter of them is
-reported beside the whole as the measure of what is left: −13.2 / −14.6 / −19.3 %
-against −17.3 / −18.8 / −20.6 % with all 128.
+reported beside the whole as the measure of what is left: −14.0 / −15.7 / −19.4 %
+against −17.8 / −19.6 / −21.4 % with all 128 (stop 27: mitsuba 3.9.1, the box-mean model pixels;
+−19.1 / −19.2 / −19.7 % on our renderer's photograph, bench_multiple).
 
 Run: ``python benchmarks/bench_mitsuba_fit.py [WORKDIR]`` (needs ``pip install mitsuba``).
 """
@@ -49,7 +50,7 @@ RESOLUTION = (64, 64)
 SPP, SEEDS = 512, 128  # Mitsuba paths per pixel per seed, and seeds (module docstring)
 SEED0 = 5000
 RADIANCE = 1.0e6
-MS_SPP = 512
+MS_SPP = 1024  # `dilumen fit`'s default
 
 
 def _seed_stack(scene, medium, folder: Path, name: str) -> tuple[np.ndarray, float]:

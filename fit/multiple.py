@@ -150,10 +150,28 @@ from the bulb, κ = 0.01–0.10), the bench photograph's within 2 % either way. 
 (512 paths per pixel) regular milk fits to σs −6.1…+3.6 % over 4 seeds (κ free); with the
 plain window, before the ring profile, −12…−19 %. On Mitsuba 3's
 photographs of espresso (RESULTS, "Fits of Mitsuba 3 photographs", 128 seeds of 512 paths;
-before the box-mean pixels) σs comes out −1.2/+4.5/+1.8 % (1.8 std in G), σt within 1.1 %,
-g within 0.002, from a single-scattering fit 17–21 % low; from 8 seeds, whose heavy-tailed
-mean lay below Mitsuba's true glow away from the bulb, it had come out 13–23 % high.
-fit.result warns above 50 %.
+1024 paths per correction) σs comes out +0.4/+5.8/+2.3 % (2.9 std in G), and with the
+correction seeds 5021, 6021, 7021 +0.6/−0.6/+5.9, +1.1/+0.6/+5.5, +3.2/+2.1/+1.9 %: 8 of 12
+channel-runs within 3 %, as on our renderer's photograph at the same paths, with B high on
+both (means over the four: +1.3/+2.0/+3.9 %); σt within 0.5 %, g within 0.002, from a
+single-scattering fit 18–21 % low. (From 8 seeds, whose heavy-tailed mean lay below Mitsuba's
+true glow away from the bulb, it had come out 13–23 % high.) fit.result warns above 50 %.
+
+Why the milks fail (stop 27, the bench's lowfat-milk photograph; /tmp scripts, not kept): the
+corrected fit F from a map at the truth of 16384 paths per pixel (8 × 2048, the raw batches
+reused for every variant) gives σs +4.7/−2.0/+2.0 % (window 3) and +3.5/−1.9/+1.9 % (window
+0.7), σt within 0.9 %: F is right at the truth, and what fails is the fixed point, whose gain
+is 0.4–1.3 at maps of 4096–8192 of those paths. The tally slopes (``derivatives``) make the gain 0 by
+construction, but with κ free they fail at any map (σs −25…−48 %, κ −0.45…−1.7: κ reshapes S
+and with it M = S·r, a freedom the physics does not have); with κ = 0 they give −0.3/−3.6/
+−0.3 % at 16384 paths and window 0.7, −1.5…−8.2 % at 8192, −2…−35 % at 4096 (σt with σs,
+down to −49 %): least squares lowers the map noise's share Σ w² S² E² Var(r̄) of the loss,
+and slopes a_k up to 4 make that share steep in σs and σt. The first-order correction of
+that pull, δq = −H⁻¹ Σ w² Var(r̄) S E ∇(S E), removes about half of it (4096: −35 → −21 %,
+8192: −8.2 → −5.5 %, G): not enough, and that route needs ~16k paths per pixel per
+correction, about 3 minutes a map on 2 cores here, each iteration. With the 16384-path map
+the reduced χ² on the stated variances is 1314/639/545 with window 3 against 97/74/55 with
+0.7: the window's smoothing error, which the noise of a 1024-path map hides (χ² 124–318).
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
