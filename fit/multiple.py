@@ -169,7 +169,9 @@ down to −49 %): least squares lowers the map noise's share Σ w² S² E² Var(
 and slopes a_k up to 4 make that share steep in σs and σt. The first-order correction of
 that pull, δq = −H⁻¹ Σ w² Var(r̄) S E ∇(S E), removes about half of it (4096: −35 → −21 %,
 8192: −8.2 → −5.5 %, G): not enough, and that route needs ~16k paths per pixel per
-correction, about 3 minutes a map on 2 cores here, each iteration. With the 16384-path map
+correction, about 3 minutes a map on 2 cores here, each iteration. The whole iteration so
+(4096 paths per correction, window 0.7, κ = 0, four corrections pooled) gave σs −9.8/−6.7/
++0.0 % and σt −17/−13/+0.7 % in 555 s. With the 16384-path map
 the reduced χ² on the stated variances is 1314/639/545 with window 3 against 97/74/55 with
 0.7: the window's smoothing error, which the noise of a 1024-path map hides (χ² 124–318).
 
