@@ -174,7 +174,7 @@ correction, about 3 minutes a map on 2 cores here, each iteration. The whole ite
 +0.0 % and σt −17/−13/+0.7 % in 555 s. The photograph does hold σs: at that map, the fit's
 own Jacobian weighted by the photograph's true noise (the camera's and its Monte Carlo
 variance, which the renderer reports and the fit does not know) gives σs a std of 1.2/0.9/
-0.7 % (tally slopes) or 1.2/0.9/0.7 % (σs's scaling), against 1.9/2.7/0.7 % and 2.1/1.5/0.7 %
+0.7 % with either slopes (tally or σs's scaling), against 1.9/2.7/0.7 % and 2.1/1.5/0.7 %
 with the fit's weights from its residuals (which count the map's smoothing error as noise):
 one fit uses the information; the fixed point, whose gain is near 1, throws it away. With the 16384-path map
 the reduced χ² on the stated variances is 1314/639/545 with window 3 against 97/74/55 with
