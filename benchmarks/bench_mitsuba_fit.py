@@ -51,6 +51,9 @@ SPP, SEEDS = 512, 128  # Mitsuba paths per pixel per seed, and seeds (module doc
 SEED0 = 5000
 RADIANCE = 1.0e6
 MS_SPP = 1024  # `dilumen fit`'s default
+# The correction's own seeds (`dilumen fit --seed`): the first is the table's, the others show
+# how far the correction's Monte Carlo noise alone moves σs on the same photographs.
+CORRECTION_SEEDS = (0, 5021, 6021, 7021)
 
 
 def _seed_stack(scene, medium, folder: Path, name: str) -> tuple[np.ndarray, float]:
@@ -110,12 +113,12 @@ def _errors(result: dict, truth: dict) -> list[dict]:
     return rows
 
 
-def _fit(folder: Path, setup: Path, mode: str, photos: str, out: str) -> tuple[dict, float]:
+def _fit(folder: Path, setup: Path, mode: str, photos: str, out: str, seed: int = 0) -> tuple[dict, float]:
     t0 = time.perf_counter()
     rc = dilumen(["fit", str(folder / f"measurement{photos}.exr"), "--variance",
                   str(folder / f"measurement{photos}_var.exr"), "--reference", str(folder / f"reference{photos}.exr"),
                   "--reference-variance", str(folder / f"reference{photos}_var.exr"), "--setup", str(setup),
-                  "--multiple-scattering", mode, "--ms-spp", str(MS_SPP), "--out", str(folder / out)])
+                  "--multiple-scattering", mode, "--ms-spp", str(MS_SPP), "--seed", str(seed), "--out", str(folder / out)])
     if rc != 0:
         raise RuntimeError(f"dilumen fit exited {rc}")
     return json.loads((folder / out / "fit.json").read_text()), time.perf_counter() - t0
@@ -136,6 +139,8 @@ def _case(work: Path, label: str, material: str, volume: float) -> dict:
         result, out[f"t_{mode}"] = _fit(folder, setup, mode, "", f"fit_{mode}")
         out[mode] = _errors(result, truth)
     out["check_q"] = _errors(_fit(folder, setup, "check", "_q", "fit_check_q")[0], truth)
+    out["reseeded"] = [_errors(_fit(folder, setup, "correct", "", f"fit_correct_{s}", seed=s)[0], truth)
+                       for s in CORRECTION_SEEDS[1:]]
     return out
 
 
@@ -152,14 +157,21 @@ def run(work: Path | None = None) -> str:
     else:
         cases = [_case(work, *c) for c in CASES]
     lines = []
+    within = total = 0
     for c in cases:
-        for ss, co, sq in zip(c["check"], c["correct"], c["check_q"]):
+        for i, (ss, co, sq) in enumerate(zip(c["check"], c["correct"], c["check_q"])):
+            others = [r[i] for r in c["reseeded"]]
+            runs = [co] + others
+            within += sum(abs(r["sigma_s"]) <= 0.03 and abs(r["sigma_t"]) <= 0.03 and abs(r["g"]) <= 0.02 for r in runs)
+            total += len(runs)
+            reseeded = " / ".join(f"{r['sigma_s']:+.1%}" for r in others)
             lines.append(f"| {c['label']} ({c['volume']:g} ml) | {ss['channel']} | "
                          f"{(co['ms'] or 0):.0%} | {ss['sigma_s']:+.1%} / {ss['sigma_t']:+.1%} / {ss['g']:+.3f} | "
                          f"{sq['sigma_s']:+.1%} | "
                          f"{co['sigma_s']:+.1%} ± {co['sigma_s_std']:.1%} / {co['sigma_t']:+.1%} ± "
                          f"{co['sigma_t_std']:.1%} / {co['g']:+.3f} ± {co['g_std']:.3f} | {co['iterations']}"
-                         f"{'' if co['converged'] else ' (not converged)'} |")
+                         f"{'' if co['converged'] else ' (not converged)'} | "
+                         f"{reseeded} |")
     times = ", ".join(f"{c['label']}: Mitsuba {c['t_render']:.0f} s"
                       f"{' (its seeds kept from an earlier run)' if c['t_render'] == 0 else ''}, single "
                       f"{c['t_check']:.0f} s, corrected {c['t_correct']:.0f} s" for c in cases)
@@ -171,11 +183,15 @@ variance from the seeds' spread); `dilumen fit` with the single-scattering model
 `--multiple-scattering correct` ({MS_SPP} paths per pixel of our renderer per correction).
 Errors of σs / σt (relative) / g (absolute); MS the share the correction found; "σs, ¼" the
 single-scattering fit's σs on the mean of the first {SEEDS // 4} seeds alone, which shows
-how far Mitsuba's heavy-tailed pixels are from converged (module docstring).
+how far Mitsuba's heavy-tailed pixels are from converged (module docstring); "other
+correction seeds" the corrected σs with `--seed` {", ".join(str(s) for s in CORRECTION_SEEDS[1:])}
+(the same photographs: the correction's Monte Carlo noise alone).
 
-| case | ch | MS | single scattering σs / σt / g | σs, ¼ | corrected σs / σt / g | corrections |
-|---|---|---|---|---|---|---|
+| case | ch | MS | single scattering σs / σt / g | σs, ¼ | corrected σs / σt / g | corrections | other correction seeds, σs |
+|---|---|---|---|---|---|---|---|
 {chr(10).join(lines)}
+
+Channel-runs within 3 % in σs and σt and 0.02 in g, over the {len(CORRECTION_SEEDS)} correction seeds: {within} of {total}.
 
 Times: {times}. Mitsuba's 2 × {SEEDS} renders take about 45 minutes here (9.5–11 s a seed).
 """
