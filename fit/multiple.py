@@ -132,7 +132,12 @@ and G, 1.4 and 2.4 std), apple juice 2/3 twice (G's σt −3.0 %); the milks' σ
 (`dilumen fit`'s default): 11 of 15, 9 of them with σs's and σt's std within 3 % (apple juice,
 shampoo, espresso: σs within 2.3 %, its std 1.6–2.1 %), corrected fits 86–187 s; at other
 seeds of 1024 paths, 8 of 12 channel-runs (B σs +3.3…+8.5 %). So at 20–26 % the 3 % target
-is met at about 1.2 of σs's std: mostly, not reliably. Over those 24 re-fits of
+is met at about 1.2 of σs's std: mostly, not reliably. And B, the channel with the most
+multiple scattering (25 %) and the lowest g, is biased high at 1024 paths: espresso's B σs
+over six correction seeds (21, 5021…9021) +0.1/+6.4/+8.5/+4.3/+2.3/+4.1 %, mean +4.3 % (its
+standard error 1.2; reported std 1.6–2.3 %), on Mitsuba's photograph +3.9 % over four, while
+R and G at seeds 7021–9021 stay within −0.5…+1.5 %: a bias of ~4 % that the reported std does
+not carry, with κ high in the same runs (0.05–0.14). Over those 24 re-fits of
 shampoo and espresso (512 and 1024 paths) σs's error follows the fitted κ with a correlation
 of 0.90, 58 % per unit of κ, every error beyond 3 % at |κ| > 0.05: where the map's noise
 reaches σs, it does so through κ (κ's prior std is 1, ``MsSettings.kappa_std``). A prior std
