@@ -134,7 +134,7 @@ shampoo, espresso: σs within 2.3 %, its std 1.6–2.1 %), corrected fits 86–1
 seeds of 1024 paths, 8 of 12 channel-runs (B σs +3.3…+8.5 %). So at 20–26 % the 3 % target
 is met at about 1.2 of σs's std: mostly, not reliably. And B, the channel with the most
 multiple scattering (25 %) and the lowest g, is biased high at 1024 paths: espresso's B σs
-over six correction seeds (21, 5021…9021) +0.1/+6.4/+8.5/+4.3/+2.3/+4.1 %, mean +4.3 % (its
+over six correction seeds (the bench's 221, 5021…9021) +0.1/+6.4/+8.5/+4.3/+2.3/+4.1 %, mean +4.3 % (its
 standard error 1.2; reported std 1.6–2.3 %), on Mitsuba's photograph +3.9 % over four, while
 R and G at seeds 7021–9021 stay within −0.5…+1.5 %: a bias of ~4 % that the reported std does
 not carry, with κ high in the same runs (0.05–0.14). Over those 24 re-fits of
