@@ -133,11 +133,16 @@ and G, 1.4 and 2.4 std), apple juice 2/3 twice (G's σt −3.0 %); the milks' σ
 shampoo, espresso: σs within 2.3 %, its std 1.6–2.1 %), corrected fits 86–187 s; at other
 seeds of 1024 paths, 8 of 12 channel-runs (B σs +3.3…+8.5 %). So at 20–26 % the 3 % target
 is met at about 1.2 of σs's std: mostly, not reliably. And B, the channel with the most
-multiple scattering (25 %) and the lowest g, is biased high at 1024 paths: espresso's B σs
-over six correction seeds (the bench's 221, 5021…9021) +0.1/+6.4/+8.5/+4.3/+2.3/+4.1 %, mean +4.3 % (its
-standard error 1.2; reported std 1.6–2.3 %), on Mitsuba's photograph +3.9 % over four, while
-R and G at seeds 7021–9021 stay within −0.5…+1.5 %: a bias of ~4 % that the reported std does
-not carry, with κ high in the same runs (0.05–0.14). Over those 24 re-fits of
+multiple scattering (25 %) and the lowest g, came out high at 1024 paths: espresso's B σs
+over six correction seeds (the bench's 221, 5021…9021) +0.1/+6.4/+8.5/+4.3/+2.3/+4.1 %, mean
++4.3 % (standard error 1.2 % from the seeds alone), on Mitsuba's photograph +3.9 % over four,
+while R and G at seeds 7021–9021 stay within −0.5…+1.5 %; κ is high in the same runs
+(0.05–0.14). The six share one photograph, whose own noise (B's std ~1.3 %) they do not
+average, and from maps rendered at the truth the corrected fit of that photograph gives B
++1.4 % (eight maps of 1024 paths, standard error 0.7 %; R −2.5, G −1.2 %) and +3.1 ± 1.4 %
+(one of 8192): most of the offset is there at the truth, and the iteration (gain ~0.2) adds
+about a point. Two photographs, both ~4 % high in B: a bias of that size is likely, not
+established. Over those 24 re-fits of
 shampoo and espresso (512 and 1024 paths) σs's error follows the fitted κ with a correlation
 of 0.90, 58 % per unit of κ, every error beyond 3 % at |κ| > 0.05: where the map's noise
 reaches σs, it does so through κ (κ's prior std is 1, ``MsSettings.kappa_std``). A prior std
