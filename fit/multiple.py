@@ -141,8 +141,10 @@ while R and G at seeds 7021–9021 stay within −0.5…+1.5 %; κ is high in th
 average, and from maps rendered at the truth the corrected fit of that photograph gives B
 +1.4 % (eight maps of 1024 paths, standard error 0.7 %; R −2.5, G −1.2 %) and +3.1 ± 1.4 %
 (one of 8192): most of the offset is there at the truth, and the iteration (gain ~0.2) adds
-about a point. Two photographs, both ~4 % high in B: a bias of that size is likely, not
-established. Over those 24 re-fits of
+about a point. Two photographs, both ~4 % high in B, suggest a bias of that size; but on
+two other Monte Carlo photographs (4096 paths, no camera) from two truth maps of 4096 paths
+each, B came out +1.0/+3.5/−0.1/+2.1 % and R and G as high (means +2.0/+1.8/+1.6 %): not B's
+alone, and not established. Over those 24 re-fits of
 shampoo and espresso (512 and 1024 paths) σs's error follows the fitted κ with a correlation
 of 0.90, 58 % per unit of κ, every error beyond 3 % at |κ| > 0.05: where the map's noise
 reaches σs, it does so through κ (κ's prior std is 1, ``MsSettings.kappa_std``). A prior std
