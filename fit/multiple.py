@@ -187,17 +187,19 @@ paths per pixel per correction, about 6 minutes a map on 2 cores here (8 × 45 s
 iteration. From a map of 16384 paths rendered at 0.9 σs (σt kept), the tally slopes with κ =
 0 and window 0.7 give −1.6/−7.2/−0.4 % (σt −1.8/−10.5/−0.1 %) where σs's scaling gives
 −7.1/−14.3/−12.1 %: against the fits at the truth's map, gains of 0.13/0.36/0.01 instead of
-~1, so that estimator is the route, with G's offset (−3.6 % at the truth, its σt −5.6 %) and
-its cost left. The whole iteration so (4096 paths per correction, window 0.7, κ = 0, four
-corrections pooled) gave σs −9.8/−6.7/+0.0 % and σt −17/−13/+0.7 % in 555 s. The photograph
-does hold σs: at the 16384-path map at the truth, the fit's own Jacobian weighted by the
-photograph's true noise (the camera's and its Monte Carlo variance, which the renderer
-reports and the fit does not know) gives σs a std of 1.2/0.9/0.7 % with either slopes (tally
-or σs's scaling), against 1.9/2.7/0.7 % and 2.1/1.5/0.7 % with the fit's weights from its
-residuals (which count the map's smoothing error as noise): one fit uses the information;
-the fixed point, whose gain is near 1, throws it away. With the 16384-path map the reduced
-χ² on the stated variances is 1314/639/545 with window 3 against 97/74/55 with 0.7: the
-window's smoothing error, which the noise of a 1024-path map hides (χ² 124–318).
+~1, so that estimator is the route, with G's offset and its cost left: G's is the map-noise
+pull still, at the truth −3.6 and −5.8 % from two maps of 16384 paths (σt −5.6, −8.3 %) and
+−2.1 % from both pooled (32768; σs 0.0/−2.1/−0.2 %, σt +1.0/−3.5/+0.4 %), which take 16 × 50
+s. The whole iteration so (4096 paths per correction, window 0.7, κ = 0, four corrections
+pooled) gave σs −9.8/−6.7/+0.0 % and σt −17/−13/+0.7 % in 555 s. The photograph does hold
+σs: at the 16384-path map at the truth, the fit's own Jacobian weighted by the photograph's
+true noise (the camera's and its Monte Carlo variance, which the renderer reports and the
+fit does not know) gives σs a std of 1.2/0.9/0.7 % with either slopes (tally or σs's
+scaling), against 1.9/2.7/0.7 % and 2.1/1.5/0.7 % with the fit's weights from its residuals
+(which count the map's smoothing error as noise): one fit uses the information; the fixed
+point, whose gain is near 1, throws it away. With the 16384-path map the reduced χ² on the
+stated variances is 1314/639/545 with window 3 against 97/74/55 with 0.7: the window's
+smoothing error, which the noise of a 1024-path map hides (χ² 124–318).
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
