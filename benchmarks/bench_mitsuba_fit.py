@@ -39,6 +39,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import bench_multiple  # noqa: E402
 from dilumen.cli import main as dilumen  # noqa: E402
 from model import scene_to_toml  # noqa: E402
 from model.imageio import write_exr  # noqa: E402
@@ -162,7 +163,7 @@ def run(work: Path | None = None) -> str:
         for i, (ss, co, sq) in enumerate(zip(c["check"], c["correct"], c["check_q"])):
             others = [r[i] for r in c["reseeded"]]
             runs = [co] + others
-            within += sum(abs(r["sigma_s"]) <= 0.03 and abs(r["sigma_t"]) <= 0.03 and abs(r["g"]) <= 0.02 for r in runs)
+            within += sum(bench_multiple._meets(r) for r in runs)
             total += len(runs)
             reseeded = " / ".join(f"{r['sigma_s']:+.1%}" for r in others)
             lines.append(f"| {c['label']} ({c['volume']:g} ml) | {ss['channel']} | "
