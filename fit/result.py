@@ -139,8 +139,8 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
             if ms is not None and ms > MS_CORRECTABLE:
                 warnings.append(f"{ch}: multiple scattering adds {100 * ms:.0f}% to the single-scattered glow: "
                                 f"the correction, shown at 20-25%, fails beyond ~{100 * MS_CORRECTABLE:.0f}% (on "
-                                f"Monte Carlo photos of milk at 100-300% sigma_s came out up to 10% off with a std "
-                                f"of 9-33%: there the fit follows the correction's map rather than the "
+                                f"Monte Carlo photos of milk at 100-300% sigma_s came out -17 to +22% off over correction "
+                                f"seeds, with a std of 7-58%: there the fit follows the correction's map rather than the "
                                 f"photograph); dilute (dilumen plan)")
             if corr.get("start") == "neighbouring channel":
                 single = corr["single_scattering"]
