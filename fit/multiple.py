@@ -132,7 +132,14 @@ and G, 1.4 and 2.4 std), apple juice 2/3 twice (G's σt −3.0 %); the milks' σ
 (`dilumen fit`'s default): 11 of 15, 9 of them with σs's and σt's std within 3 % (apple juice,
 shampoo, espresso: σs within 2.3 %, its std 1.6–2.1 %), corrected fits 86–187 s; at other
 seeds of 1024 paths, 8 of 12 channel-runs (B σs +3.3…+8.5 %). So at 20–26 % the 3 % target
-is met at about 1.2 of σs's std: mostly, not reliably. And B, the channel with the most
+is met at about 1.2 of σs's std: mostly, not reliably. Over those 24 re-fits of
+shampoo and espresso (512 and 1024 paths) σs's error follows the fitted κ with a correlation
+of 0.90, 58 % per unit of κ, every error beyond 3 % at |κ| > 0.05: where the map's noise
+reaches σs, it does so through κ (κ's prior std is 1, ``MsSettings.kappa_std``). A prior std
+of 0.03 moved espresso's worst runs only from +8.5 to +6.7 % and +6.4 to +5.1 % (B; κ held at
+~3 of its std): the photograph and the map demand that κ, whose cause is the map's fall-off
+error in those draws, so the prior stays wide. (Before, at threshold 0.07 and at the stop-24 model: 7 of 15, espresso R +5.5…+6.7 %
+and B −4.1…−5.1 %, 2–2.7 std, on the same photographs.) And B, the channel with the most
 multiple scattering (25 %) and the lowest g, came out high at 1024 paths: espresso's B σs
 over six correction seeds (the bench's 221, 5021…9021) +0.1/+6.4/+8.5/+4.3/+2.3/+4.1 %, mean
 +4.3 % (standard error 1.2 % from the seeds alone), on Mitsuba's photograph +3.9 % over four,
@@ -144,14 +151,7 @@ average, and from maps rendered at the truth the corrected fit of that photograp
 about a point. Two photographs, both ~4 % high in B, suggest a bias of that size; but on
 two other Monte Carlo photographs (4096 paths, no camera) from two truth maps of 4096 paths
 each, B came out +1.0/+3.5/−0.1/+2.1 % and R and G as high (means +2.0/+1.8/+1.6 %): not B's
-alone, and not established. Over those 24 re-fits of
-shampoo and espresso (512 and 1024 paths) σs's error follows the fitted κ with a correlation
-of 0.90, 58 % per unit of κ, every error beyond 3 % at |κ| > 0.05: where the map's noise
-reaches σs, it does so through κ (κ's prior std is 1, ``MsSettings.kappa_std``). A prior std
-of 0.03 moved espresso's worst runs only from +8.5 to +6.7 % and +6.4 to +5.1 % (B; κ held at
-~3 of its std): the photograph and the map demand that κ, whose cause is the map's fall-off
-error in those draws, so the prior stays wide. (Before, at threshold 0.07 and at the stop-24 model: 7 of 15, espresso R +5.5…+6.7 %
-and B −4.1…−5.1 %, 2–2.7 std, on the same photographs.)
+alone, and not established.
 Over 10 seeds of one 512-path correction at espresso's truth σs spreads by 3.0–4.8 %, and
 the reported Monte Carlo std is 1.1–1.4× smaller than that spread: the map's heavy tail.
 At espresso's truth, with the map fixed: six photographs (2048 paths per pixel) scatter in
