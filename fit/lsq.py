@@ -54,7 +54,7 @@ __all__ = ["LsqResult", "initial_guess", "fit_least_squares", "laplace_draws", "
            "G_SCAN", "sample_pixels", "estimate_excess_noise", "stated_variance", "local_mean"]
 
 N_PARAMS = 5  # per channel: σa, σs, g, L and the glow's extinction ratio κ (fit.problem.predict_q)
-N_PRIORS = 2  # residual rows after the pixels: the priors on log L and on κ
+N_PRIORS = 3  # residual rows after the pixels: the priors on log L and on κ, the floor σa ≥ 0
 POLISH_TOL = 0.05  # standard deviations: Gauss–Newton stops when no parameter moves by more
 EXCESS_CHI2 = 1.5  # reduced χ² with the stated variances above which excess noise is estimated
 G_SCAN = np.array([-0.3, 0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.92, 0.94, 0.96, 0.975])
@@ -269,15 +269,19 @@ def _solve(geom, u0, m, w, r, path, log_l, prior_std, rtol, atol, scale, max_ste
 def _loss_of(problem: FitProblem, model: np.ndarray, w: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Σ residual² per channel (the solver's loss) from a model image already computed."""
     std = problem.prior_std
-    prior = ((q[:, 3] - problem.log_source) / std[:, 0]) ** 2 + (q[:, 4] / std[:, 1]) ** 2
+    prior = (((q[:, 3] - problem.log_source) / std[:, 0]) ** 2 + (q[:, 4] / std[:, 1]) ** 2
+             + (np.minimum(q[:, 0], 0.0) / np.maximum(q[:, 1], 1e-300) / std[:, 2]) ** 2)
     return np.sum(((problem.measurement - model) * w) ** 2, axis=1) + prior
 
 
 def _residual_physical(q, args):
     """The residual in q = (σa, σs, atanh g, log L, κ), where the Laplace approximation is
     taken: linear in the coefficients, so that σa near 0 keeps a finite width."""
-    geom, m, w, r, path, log_l, prior_std = args  # r: (reference, ms_terms); prior_std: of log L and of κ
-    prior = jnp.stack([(q[3] - log_l) / prior_std[0], q[4] / prior_std[1]])
+    geom, m, w, r, path, log_l, prior_std = args  # r: (reference, ms_terms); prior_std: of log L, κ, σa < 0
+    # σa < 0 costs nothing unless the problem sets a floor (FitProblem.absorption_floor: std inf)
+    # (divided by the std last: with std inf neither the value nor its derivatives meet inf·0)
+    floor = jnp.minimum(q[0], 0.0) / jnp.maximum(q[1], 1e-12) / prior_std[2]
+    prior = jnp.stack([(q[3] - log_l) / prior_std[0], q[4] / prior_std[1], floor])
     return jnp.concatenate([(m - predict_q(geom, q, r[0], path, r[1])) * w, prior])
 
 

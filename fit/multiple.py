@@ -105,13 +105,17 @@ in variance where the smoothing window already spans the mirror images:
 tests/test_multiple.py). The maps are checked on the model's own noiseless image.
 
 The pixels are weighted by the correction's noise too: Var(model) = S² Var(r̄)
-from the spread of the batches, added to each pixel's variance (``corrected_problem``).
+from the spread of the batches, added to each pixel's variance (``corrected_problem``);
+Var(r̄) is the mean over the pixel's ring about the bulb's image (``MsSettings.variance``,
+since stop 28): the Monte Carlo excess is skewed, so a pixel's variance from a few
+batches is large where its mean came out high, and weights from it favoured the pixels
+whose excess came out low (see "Where multiple scattering dominates").
 Without it, far pixels — where the map is noisiest, with the heavy tail of near misses of
 the bulb — pulled σs 8–12 % low on Monte Carlo photos of shampoo at the truth's own map
 (presumably the bias of least squares with a noisy multiplicative model, whose noise
 term grows with the fitted amplitude); with it, σs within 0.3–4 % and the correction's
-part of σt's std from 10–12 % to 7 % (64×64, 512 paths per pixel). The weights of the
-first fit are kept for the rest of the iteration (weights re-estimated from every fit's
+part of σt's std from 10–12 % to 7 % (64×64, 512 paths per pixel). Below 50 % multiple
+scattering the weights of the first fit are kept for the rest of the iteration (weights re-estimated from every fit's
 residuals made the map jitter). The weighting has a price where the
 correction's noise is white and the excess sharp near the bulb (tests/test_multiple.py's
 stand-in: σs 1.2–1.5 % off with it, 0.4 % without; it downweighs the bright pixels by the
@@ -169,37 +173,38 @@ both (means over the four: +1.3/+2.0/+3.9 %); σt within 0.5 %, g within 0.002, 
 single-scattering fit 18–21 % low. (From 8 seeds, whose heavy-tailed mean lay below Mitsuba's
 true glow away from the bulb, it had come out 13–23 % high.) fit.result warns above 50 %.
 
-Why the milks fail (stop 27, the bench's lowfat-milk photograph; /tmp scripts, not kept):
-the corrected fit F from a map at the truth of 16384 paths per pixel (8 × 2048, the raw
-batches reused for every variant) gives σs +4.7/−2.0/+2.0 % (window 3) and +3.5/−1.9/+1.9 %
-(window 0.7), σt within 0.9 %: F is right at the truth, and what fails is the fixed point,
-whose gain is 0.4–1.3 at maps of 4096–8192 of those paths. The tally slopes
-(``derivatives``) make the gain 0 by construction, but with κ free they fail at any map (σs
-−25…−48 %, κ −0.45…−1.7: κ reshapes S and with it M = S·r, a freedom the physics does not
-have; a_k from the tallies alone, a_L = a_g = 0: R −20…−48 %, the gain still 0.1–1.5); with
-κ = 0 they give −0.3/−3.6/−0.3 % at 16384 paths and window 0.7, −1.5…−8.2 % at 8192,
-−2…−35 % at 4096 (σt with σs, down to −49 %): least squares lowers the map noise's share
-Σ w² S² E² Var(r̄) of the loss, and slopes a_k up to 4 make that share steep in σs and σt.
-The first-order correction of that pull, δq = −H⁻¹ Σ w² Var(r̄) S E ∇(S E), removes about
-half of it (4096: −35 → −21 %, 8192: −8.2 → −5.5 %, G), but evaluated at the point it gives
-it swings back (−21 ↔ −33 %): the pull is not that term alone; and that route needs ~16k
-paths per pixel per correction, about 6 minutes a map on 2 cores here (8 × 45 s), each
-iteration. From a map of 16384 paths rendered at 0.9 σs (σt kept), the tally slopes with κ =
-0 and window 0.7 give −1.6/−7.2/−0.4 % (σt −1.8/−10.5/−0.1 %) where σs's scaling gives
-−7.1/−14.3/−12.1 %: against the fits at the truth's map, gains of 0.13/0.36/0.01 instead of
-~1, so that estimator is the route, with G's offset and its cost left: G's is the map-noise
-pull still, at the truth −3.6 and −5.8 % from two maps of 16384 paths (σt −5.6, −8.3 %) and
-−2.1 % from both pooled (32768; σs 0.0/−2.1/−0.2 %, σt +1.0/−3.5/+0.4 %), which take 16 × 50
-s. The whole iteration so (4096 paths per correction, window 0.7, κ = 0, four corrections
-pooled) gave σs −9.8/−6.7/+0.0 % and σt −17/−13/+0.7 % in 555 s. The photograph does hold
-σs: at the 16384-path map at the truth, the fit's own Jacobian weighted by the photograph's
-true noise (the camera's and its Monte Carlo variance, which the renderer reports and the
-fit does not know) gives σs a std of 1.2/0.9/0.7 % with either slopes (tally or σs's
-scaling), against 1.9/2.7/0.7 % and 2.1/1.5/0.7 % with the fit's weights from its residuals
-(which count the map's smoothing error as noise): one fit uses the information; the fixed
-point, whose gain is near 1, throws it away. With the 16384-path map the reduced χ² on the
-stated variances is 1314/639/545 with window 3 against 97/74/55 with 0.7: the window's
-smoothing error, which the noise of a 1024-path map hides (χ² 124–318).
+Where multiple scattering dominates (stop 28; the bench's lowfat-milk photograph, 91-179 %):
+when the quick look finds multiple scattering above ``dominant_above`` (50 %) of the glow in
+a channel, every channel is fitted by ``dominant_settings``: the excess's slopes from the
+derivative tallies, κ = 0, σa ≥ 0 (``absorption_floor``), the window 0.7, the pixels'
+weights from every fit's own residuals, and corrections of 4, 8, 16, 16, ... batches of
+256 paths (``dominant_batches``). Why each:
+- σs's scaling alone (the default below 50 %) is right at the truth's map (σs +3.5/−1.9/
+  +1.9 % from one of 16384 paths) but the iteration's gain is 0.4-1.3 there: the fixed point
+  is not pinned, and σs's std was 7-58 %. The tally slopes make the gain ~0 (from a map at
+  0.9 σs, 0.01-0.36), so the photograph pins it; with κ free they failed (κ reshapes S, and
+  with it M = S·r, a freedom the physics does not have: σs −25…−48 %).
+- The bulb does not pin σt: at 64×64 it covers four pixels, 45 % each, and the glow in
+  front of it is 40 % of their light, so σs and σt can move together along a valley. Maps
+  of 2 × 2048 paths at the truth sent σs 7-35 % low with σt 10-49 % low, σa = σt − σs
+  down to −0.14 σt (the truth's 0.0002-0.0006 σt): the floor σa ≥ 0 (physics; the MCMC's
+  prior has it) closes that side, −35 → −18 % at worst.
+- The rest was the weights. With the variance of each pixel's ratio from two batches the
+  same maps gave σs −7…−35 %; the ratio (not the slopes) carries it: the slopes of 16
+  batches with the ratio of 2 left σs at −43…+13 %, the ratio of 16 with the slopes of 2
+  within 4.8 %. With the ring mean of that variance (and the floor), σs came out −3.8/
+  −3.4/−0.7 % on average over eight maps of 2 × 2048 paths (rms 4.5/4.7/1.1 %), −1.1/−1.0/
+  −0.4 % over four of 4 × 2048 (rms 1.5/1.2/0.4 %; σt rms 1.3/1.3/0.2 %, g within 0.003),
+  −0.1/−0.4/−0.2 % from 16. (A 32-pixel correction of 4096 paths, a quarter the cost, gave
+  −6.9/−6.3/−2.6 %: the noise that counts is the rings', so the total paths.) On espresso
+  (22-26 %) the ring variance changes little (σs's rms over eight truth maps of 1024 paths
+  3.9/2.5/2.3 → 3.6/2.5/2.3 %) and the tally slopes with κ = 0 do worse there (−10/−7/−6 %),
+  hence the switch at 50 %.
+- The iteration so, from the similarity start (σs −9/−11/−5 %): σs −0.3/−0.05/−0.3 %, σt
+  +0.6/−0.2/+0.1 %, g within 0.0013 after five corrections (σs's std 2.0/1.1/0.8 %), in
+  503 s on 2 cores: above the 5 minutes asked, and the fifth move (0.53 std) did not yet pass
+  the stopping rule. With the weights of the first fit kept (as below 50 %), R wandered to
+  +17…+19 % at the fifth correction along the same valley on its σa > 0 side.
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
@@ -253,7 +258,7 @@ from .problem import FitProblem, ms_growth, to_theta
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance",
            "similarity_start", "fixed_point_gain", "through_fixed_point", "widen_draws", "unphysical_channels",
-           "borrowed_start"]
+           "borrowed_start", "dominant_settings"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths, and, for
@@ -289,6 +294,16 @@ class MsSettings:
         (``model.scene.image_symmetries``: unbiased, the variance of that many times the paths)
     kappa_std : prior std of κ, the glow's own extinction (``fit.problem.predict_q``), in the
         corrected fit; None keeps the problem's own (κ free), ~0 fixes κ = 0
+    variance : the ratio's Monte Carlo variance in the pixels' weights (``weigh_noise``):
+        "rings", its mean over the ring about the bulb's image a pixel lies in, or "pixels",
+        each pixel's own (``MsCorrection.model_variance``)
+    absorption_floor : σa ≥ 0 imposed on the corrected fit, a one-sided prior of this std
+        relative to σs on σa < 0 (``fit.problem.FitProblem.absorption_floor``; None: not)
+    dominant_above : when the quick look finds a channel's multiple-scattering share above
+        this, every channel is fitted by ``dominant_settings`` (None: never)
+    dominant_batches : there, the batches of the k-th correction (the last repeated), each of
+        ``dominant_batch_spp`` paths per pixel, so that cheap early maps carry the estimate
+        near the answer and the pooled late ones measure it
     """
 
     spp: int = 256
@@ -306,6 +321,19 @@ class MsSettings:
     similarity_above: float | None = 0.5
     symmetry: bool = True
     kappa_std: float | None = None
+    variance: str = "rings"
+    absorption_floor: float | None = None
+    dominant_above: float | None = 0.5
+    dominant_batches: tuple[int, ...] = (4, 8, 16)
+    dominant_batch_spp: int = 256
+
+
+def dominant_settings(settings: MsSettings) -> MsSettings:
+    """The correction's settings where multiple scattering dominates the glow (module
+    docstring, "Where multiple scattering dominates"): the excess's slopes from the
+    derivative tallies, κ = 0, σa ≥ 0, the narrow window."""
+    return dataclasses.replace(settings, derivatives=True, slopes="rings", kappa_std=1e-6, absorption_floor=1e-3,
+                               window=min(settings.window, 0.7), variance="rings", weigh_noise=True)
 
 
 @dataclass
@@ -324,6 +352,9 @@ class MsCorrection:
     # (C, 3, P) a_k, a_L, a_g from the derivative tallies in rings, whatever ``slopes`` the
     # model uses (None: the renderer gave no tallies); ``fixed_point_gain`` compares the two
     tally_slopes: np.ndarray | None = None
+    # (P,) the ring about the bulb's image, one photo pixel wide, of every photo pixel, over
+    # which ``model_variance`` averages the ratio's variance (None: per pixel)
+    rings: np.ndarray | None = None
 
     @property
     def sigma_s0(self) -> np.ndarray:
@@ -332,9 +363,12 @@ class MsCorrection:
     @property
     def model_variance(self) -> np.ndarray:
         """(C, P) variance of the corrected glow due to the Monte Carlo noise of the ratio,
-        S² Var(r̄), Var(r̄) from the spread of the batches."""
+        S² Var(r̄), Var(r̄) from the spread of the batches: per pixel, or with ``rings`` its
+        mean over the ring about the bulb's image that the pixel lies in (``_ring_means``)."""
         b = len(self.batch_ratio)
         var_r = np.var(self.batch_ratio, axis=0, ddof=1) / b if b > 1 else np.zeros_like(self.ratio)
+        if self.rings is not None:
+            var_r = _ring_means(var_r, self.rings, self.single_glow > 0)
         return self.single_glow**2 * var_r
 
     @property
@@ -370,6 +404,7 @@ class MsFit:
     gain: np.ndarray | None = None  # (C, 5, 5) ∂F/∂q₀ at the last fit (``fixed_point_gain``; None without tallies)
     std_inflation: np.ndarray | None = None  # (C, 3) std of σs, σt, g at the fixed point / F's own
     cov_one_fit: np.ndarray | None = None  # (C, 5, 5) the last fit's own covariance (its map fixed; ``widen_draws``)
+    dominant: bool = False  # fitted by ``dominant_settings`` (the quick look found multiple scattering dominating)
 
     @property
     def converged(self) -> bool:
@@ -453,6 +488,9 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     cov = np.asarray(problem.geom.bulb_coverage, float).reshape(problem.shape)
     rows, cols = np.mgrid[0:problem.shape[0], 0:problem.shape[1]]
     centre_f = tuple(float(np.sum(a * cov) / max(cov.sum(), 1e-300) + 0.5) for a in (rows, cols))
+    if settings.variance not in ("rings", "pixels"):
+        raise ValueError(f"MsSettings.variance: rings or pixels, got {settings.variance!r}")
+    rings = np.floor(_distance(problem.shape, centre_f)).astype(int).ravel() if settings.variance == "rings" else None
     grids = _Grids.between(problem.shape, runs[0][0].shape[:2], centre_f, ss)
     ss_small = grids.single  # the same on the correction's pixels
     centre = grids.centre_small
@@ -547,7 +585,8 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     share = np.where(single_sum > 0, glow / np.where(single_sum > 0, single_sum, 1.0) - 1.0, np.nan)
     return MsCorrection(at=_physical(q), ratio=np.mean(batch_ratio, axis=0), batch_ratio=batch_ratio, slopes=slopes,
                         share=share, seconds=time.perf_counter() - start, single_glow=ss, symmetries=len(maps),
-                        tally_slopes=tally_slopes, image_shape=tuple(int(n) for n in ss_small.shape[:2]))
+                        tally_slopes=tally_slopes, image_shape=tuple(int(n) for n in ss_small.shape[:2]),
+                        rings=rings)
 
 
 @dataclass
@@ -700,6 +739,18 @@ def _filled(img: np.ndarray, nearest: np.ndarray) -> np.ndarray:
     return img[nearest[0], nearest[1], chan]
 
 
+def _ring_means(values: np.ndarray, rings: np.ndarray, use: np.ndarray) -> np.ndarray:
+    """(C, P) every ``use`` pixel's value replaced by the mean over the ``use`` pixels of its
+    ring (``rings`` (P,), ring indices), 0 elsewhere."""
+    out = np.zeros_like(values, dtype=float)
+    for c in range(values.shape[0]):
+        ring = rings[use[c]]
+        n = np.bincount(ring, minlength=rings.max() + 1)
+        total = np.bincount(ring, weights=values[c][use[c]], minlength=len(n))
+        out[c][use[c]] = (total / np.maximum(n, 1))[ring]
+    return out
+
+
 def _symmetries(scene: Scene, single: np.ndarray) -> list:
     """The pixel maps of the setup's mirror symmetries (``model.scene.image_symmetries``)
     under which the model's own single-scattered glow (h, w, C) is invariant too (within
@@ -736,7 +787,7 @@ def pool_corrections(corrections: list) -> MsCorrection:
                         share=np.sum([k * c.share for k, c in zip(n, corrections)], axis=0) / n.sum(),
                         seconds=sum(c.seconds for c in corrections), single_glow=latest.single_glow,
                         symmetries=min(c.symmetries for c in corrections), tally_slopes=tally_slopes,
-                        image_shape=latest.image_shape)
+                        image_shape=latest.image_shape, rings=latest.rings)
 
 
 def _q_of(at: np.ndarray) -> np.ndarray:
@@ -756,13 +807,16 @@ def _to_image(c_small: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 
 def corrected_problem(problem: FitProblem, correction: MsCorrection, weigh_noise: bool = True,
-                      kappa_std: float | None = None) -> FitProblem:
+                      kappa_std: float | None = None, absorption_floor: float | None = None) -> FitProblem:
     """The problem whose glow carries the correction's excess; with ``weigh_noise``, the
     pixels weighted by the correction's Monte Carlo noise too (``MsCorrection.model_variance``);
-    ``kappa_std`` the prior std of κ (None: the problem's own, κ free)."""
+    ``kappa_std`` the prior std of κ (None: the problem's own, κ free); ``absorption_floor``
+    σa ≥ 0 imposed (``FitProblem.absorption_floor``; None: the problem's own)."""
     var_model = correction.model_variance if weigh_noise else None
     kappa = problem.kappa_std if kappa_std is None else kappa_std
-    return dataclasses.replace(problem, ms_terms=correction.terms, kappa_std=kappa, var_model=var_model)
+    floor = problem.absorption_floor if absorption_floor is None else absorption_floor
+    return dataclasses.replace(problem, ms_terms=correction.terms, kappa_std=kappa, var_model=var_model,
+                               absorption_floor=floor)
 
 
 def _physical(q: np.ndarray) -> np.ndarray:
@@ -1005,6 +1059,14 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         if similarity.any():
             at = similarity_start(at, similarity)
             history.append(at)
+    dominant = False
+    if settings.dominant_above is not None:
+        if settings.similarity_above is None:
+            look = dataclasses.replace(settings, spp=16, batches=1, size=48, derivatives=False)
+            share = np.nan_to_num(render_correction(problem, at, render, look, seed=settings.seed + 999).share)
+        dominant = bool(np.any(share > settings.dominant_above))
+        if dominant:
+            settings = dominant_settings(settings)
     # A channel whose single-scattering fit is unphysical (σa well below 0) starts from its
     # neighbours' albedo and g instead: from its own minimum, or the similarity start of it,
     # the iteration stayed there.
@@ -1027,17 +1089,29 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # (with the same seeds every time it stayed, and the estimate wandered by 0.5-1.4
         # std). (A first correction of a quarter of the batches, to carry the estimate most
         # of the way cheaply, threw σt 20-35 % off on shampoo and espresso.)
-        new = render_correction(problem, at, render, settings, seed=settings.seed + 1000 * it)
+        this = settings
+        if dominant:
+            batches = settings.dominant_batches[min(it, len(settings.dominant_batches)) - 1]
+            this = dataclasses.replace(settings, batches=batches, spp=batches * settings.dominant_batch_spp)
+        new = render_correction(problem, at, render, this, seed=settings.seed + 1000 * it)
         rendered.append((at, new))
         near = [i for i, (q_c, _) in enumerate(rendered[:-1])
                 if cov_total is not None and settings.pool_within > 0
                 and moved_by(q_c, at, cov_total) <= settings.pool_within]
         pool = near + [len(rendered) - 1]
         correction = pool_corrections([rendered[i][1] for i in pool])
-        fixed = corrected_problem(problem, correction, settings.weigh_noise, settings.kappa_std)
+        fixed = corrected_problem(problem, correction, settings.weigh_noise, settings.kappa_std,
+                                  settings.absorption_floor)
         # The first corrected fit weighs the pixels by its own residuals; the later ones keep
         # those weights, so that the iteration's map moves with the correction only (with
         # weights re-estimated from every fit's residuals it jittered by ~0.5 std).
+        # Where multiple scattering dominates, every fit weighs the pixels by its own
+        # residuals: kept from an earlier fit (a cheaper map, an estimate further off), the
+        # weights left lowfat milk's R wandering along σs ≈ σt (−3.5 → +17 % at the fifth
+        # correction, and −1.0 → +19 % with the weights of the first 16-batch fit); with its
+        # own, R, G and B came within 0.6 % in σs and σt.
+        if dominant:
+            first = None
         lsq = fit_least_squares(fixed, theta0=_start(at), weights_of=first)
         first = lsq if first is None else first
         # Moves within the correction's own Monte Carlo noise mean nothing: the test is in
@@ -1083,7 +1157,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
                  pooled=len(pool), seconds=time.perf_counter() - start,
                  derivatives=settings.derivatives, similarity=similarity, borrowed=borrowed, gain=gain,
                  std_inflation=inflation,
-                 cov_one_fit=cov_one_fit)
+                 cov_one_fit=cov_one_fit, dominant=dominant)
 
 
 def correction_summary(fit: MsFit, channels) -> dict:
@@ -1102,6 +1176,9 @@ def correction_summary(fit: MsFit, channels) -> dict:
                    else "monte carlo ratio, iterated", "iterations": fit.iterations,
                    "converged": bool(fit.converged), "stopped_by": fit.stopped_by,
                    "corrections_pooled": int(fit.pooled), "symmetries": int(fit.correction.symmetries),
+                   # where the quick look found multiple scattering dominating: tally slopes,
+                   # κ = 0, σa ≥ 0 (dominant_settings)
+                   "dominant_multiple_scattering": bool(fit.dominant),
                    "image_pixels": (None if fit.correction.image_shape is None  # width, height
                                     else [int(fit.correction.image_shape[1]), int(fit.correction.image_shape[0])]),
                    "moved_std": [float(m) for m in fit.moved],

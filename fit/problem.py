@@ -77,6 +77,10 @@ class FitProblem:
     # (C, P) variance of the model itself (the correction's Monte Carlo noise), added to the
     # pixels' variance in the weights; None: none
     var_model: np.ndarray | None = None
+    # σa ≥ 0 imposed by a one-sided prior: σa < 0 costs (σa / (absorption_floor · σs))²
+    # (fit.multiple: the corrected fit of a nearly white medium, whose σt the glow-covered
+    # bulb no longer pins); None: σa of either sign, as the data say
+    absorption_floor: float | None = None
 
     @property
     def n_channels(self) -> int:
@@ -84,8 +88,11 @@ class FitProblem:
 
     @property
     def prior_std(self) -> np.ndarray:
-        """(C, 2) standard deviations of the Gaussian priors on log L and on κ."""
-        return np.stack([self.log_source_std, np.full(self.n_channels, self.kappa_std)], axis=-1)
+        """(C, 3) standard deviations of the Gaussian priors on log L and on κ, and of the
+        one-sided one on σa < 0 relative to σs (inf: none; ``absorption_floor``)."""
+        floor = np.inf if self.absorption_floor is None else self.absorption_floor
+        return np.stack([self.log_source_std, np.full(self.n_channels, self.kappa_std),
+                         np.full(self.n_channels, floor)], axis=-1)
 
     @property
     def reference_terms(self) -> tuple[np.ndarray, np.ndarray]:

@@ -17,7 +17,7 @@ import pytest
 
 from fit import build_problem, fit_least_squares
 from fit.multiple import (MsCorrection, MsSettings, _smoothed, anderson_step, corrected_problem, fit_with_ms_correction,
-                          render_correction,
+                          render_correction, correction_summary,
                           mc_covariance, pool_corrections)
 from model import Medium, prepare_render, render_components
 from model.bundle import Bundle
@@ -26,14 +26,14 @@ from tests.conftest import make_scene, run_cli, write_setup
 MS_AMPLITUDE = 80.0  # the stand-in's multiple scattering adds A·σs to the glow (16–22 % here)
 
 
-def _multiple(single, sigma_s):
+def _multiple(single, sigma_s, amplitude=MS_AMPLITUDE):
     """The stand-in's multiple scattering: a diffuse halo, the single-scattered glow
     spread by a 2-pixel Gaussian, of total A·σs times the glow's (so it grows as σs²)."""
     from scipy.ndimage import gaussian_filter
 
     halo = gaussian_filter(single, sigma=(2, 2, 0), mode="constant")
     norm = single.sum(axis=(0, 1)) / np.maximum(halo.sum(axis=(0, 1)), 1e-300)
-    return halo * norm * MS_AMPLITUDE * np.asarray(sigma_s)[None, None, :]
+    return halo * norm * amplitude * np.asarray(sigma_s)[None, None, :]
 
 
 def _stand_in(noise: float):
@@ -49,8 +49,9 @@ def _stand_in(noise: float):
     return render
 
 
-def _ms_photos(resolution=48):
-    """Reference and measurement of a milk-like medium whose glow has 25–35 % extra light."""
+def _ms_photos(resolution=48, amplitude=MS_AMPLITUDE):
+    """Reference and measurement of a milk-like medium whose glow has 25–35 % extra light
+    (at the default ``amplitude``)."""
     scene = make_scene(**{"camera.resolution": [resolution, resolution]})
     geom = prepare_render(scene)
     c = scene.n_channels
@@ -59,7 +60,7 @@ def _ms_photos(resolution=48):
     radiance = 1e4
     clear = render_components(geom, Medium.hg(np.zeros(c), np.zeros(c), np.zeros(c)), radiance)
     glow, bulb = (np.asarray(a, np.float64) for a in render_components(geom, medium, radiance))
-    glow = glow + _multiple(glow, sigma_s)
+    glow = glow + _multiple(glow, sigma_s, amplitude)
     rng = np.random.default_rng(3)
     out = []
     for img in (np.asarray(clear[0] + clear[1], np.float64), glow + bulb):
@@ -630,3 +631,108 @@ def test_the_correction_starts_an_unphysical_channel_from_its_neighbour():
     _, warnings = fit_summary(fitted.problem, fitted.lsq, correction=summary)
     said = [w for w in warnings if "absorbs negatively" in w]
     assert len(said) == 1 and said[0].startswith(f"{problem.channels[0]}:")
+
+
+def _skewed_stand_in(shape: float):
+    """A RenderAllOrders whose excess carries skewed noise, as Monte Carlo's does (rare
+    bright paths): each pixel's excess times Gamma(shape)/shape, mean 1, per seed."""
+    def render(scene, medium, radiance, spp, seed):
+        glow, _ = render_components(prepare_render(scene), medium, radiance)
+        single = np.asarray(glow, np.float64)
+        extra = _multiple(single, medium.sigma_s)
+        return single + extra * np.random.default_rng(seed).gamma(shape, 1.0 / shape, extra.shape), single
+    return render
+
+
+def test_the_ratios_variance_in_the_weights_is_a_ring_mean():
+    # Skewed noise makes a pixel's variance from a few batches large where its mean came out
+    # high, so weights from it favour the pixels whose excess came out low, and least squares
+    # follows them down (lowfat milk at its truth's own map of 2 × 2048 paths: σs −7…−35 %
+    # with those weights, −0.2…−7 % with the rings'; benchmarks/RESULTS.md). The mean
+    # variance over the pixel's ring about the bulb does not follow any one pixel's draw.
+    problem, medium = _ms_photos(resolution=32)
+    q = np.stack([np.asarray(medium.sigma_a), np.asarray(medium.sigma_s), np.arctanh(np.asarray(medium.g)),
+                  problem.log_source, np.zeros(problem.n_channels)], axis=-1)
+    draws = {"pixels": [], "rings": []}
+    for seed in range(16):
+        for how in draws:
+            corr = render_correction(problem, q, _skewed_stand_in(0.5),
+                                     MsSettings(batches=2, size=32, variance=how, symmetry=False), seed=10 * seed)
+            draws[how].append((corr.ratio, corr.model_variance))
+    ratio = np.stack([r for r, _ in draws["pixels"]])  # the same draws either way
+    np.testing.assert_allclose(ratio, np.stack([r for r, _ in draws["rings"]]))
+    glow = ratio.mean(axis=0) > 0
+    deviation = (ratio - ratio.mean(axis=0))[:, glow]
+    for how, want in (("pixels", (0.1, 1.0)), ("rings", (-0.08, 0.08))):
+        var = np.stack([v for _, v in draws[how]])[:, glow]
+        spread = var - var.mean(axis=0)
+        corr = np.sum(deviation * spread) / np.sqrt(np.sum(deviation**2) * np.sum(spread**2))
+        # the correlation of a pixel's weight's variance with its own draw: measured 0.14 per
+        # pixel (the window's smoothing dilutes it), 0.05 with the rings' means
+        assert want[0] < corr < want[1], (how, corr)
+    # the ring means themselves: every pixel of a ring gets the ring's mean, outside the glow 0
+    from fit.multiple import _ring_means
+
+    values = np.arange(12.0).reshape(2, 6)
+    use = np.array([[True, True, False, True, True, True], [True] * 6])
+    out = _ring_means(values, np.array([0, 0, 1, 1, 2, 2]), use)
+    np.testing.assert_allclose(out, [[0.5, 0.5, 0.0, 3.0, 4.5, 4.5], [6.5, 6.5, 8.5, 8.5, 10.5, 10.5]])
+
+
+def test_the_absorption_floor_holds_sigma_a_at_zero():
+    # The stand-in's 25-35 % extra glow makes the single-scattering fit put σs up and σa
+    # below zero; the floor (a one-sided prior, fit.problem.FitProblem.absorption_floor)
+    # holds σa ≥ 0 within a thousandth of σs, and costs nothing where σa ≥ 0.
+    problem, medium = _ms_photos(resolution=24)
+    free = fit_least_squares(problem)
+    held = fit_least_squares(dataclasses.replace(problem, absorption_floor=1e-3))
+    assert np.all(free.q[:, 0] < -0.5 * free.q[:, 1])
+    assert np.all(held.q[:, 0] > -0.01 * held.q[:, 1]) and np.all(np.sqrt(held.cov[:, 0, 0]) < 0.01 * held.q[:, 1])
+    sigma_t = np.asarray(medium.sigma_a + medium.sigma_s)
+    at_truth = np.stack([np.asarray(medium.sigma_a), np.asarray(medium.sigma_s), np.arctanh(np.asarray(medium.g)),
+                         problem.log_source, np.zeros(problem.n_channels)], axis=-1)
+    from fit.lsq import _loss_of, _model_at
+
+    floored = dataclasses.replace(problem, absorption_floor=1e-3)
+    model, _ = _model_at(problem, at_truth)
+    w = np.where(problem.mask, 1.0, 0.0)
+    np.testing.assert_allclose(_loss_of(floored, model, w, at_truth), _loss_of(problem, model, w, at_truth))
+    below = at_truth.copy()
+    below[:, 0] = -0.01 * below[:, 1]  # σa 1 % of σs below 0: (0.01 / 1e-3)² = 100 more
+    np.testing.assert_allclose(_loss_of(floored, model, w, below) - _loss_of(problem, model, w, below), 100.0)
+    assert np.all(held.q[:, 0] + held.q[:, 1] > 0.9 * sigma_t)
+
+
+def test_where_multiple_scattering_dominates_the_fit_takes_the_tallies_slopes():
+    # A stand-in whose halo is double scattering: two events (a_k = 1), the same path and
+    # phase score as the single-scattered light (a_L = a_g = 0), as its tallies say. With
+    # the threshold lowered to its 16-22 % (a stronger halo of this shape sends the single
+    # fit's g to −0.9, which is not the point here), the quick look finds it above, and the
+    # fit switches to dominant_settings: the tallies' slopes, κ = 0, σa ≥ 0, the batches growing.
+    amplitude = MS_AMPLITUDE
+    problem, medium = _ms_photos(resolution=32, amplitude=amplitude)
+
+    def render(scene, medium, radiance, spp, seed):
+        glow, _ = render_components(prepare_render(scene), medium, radiance)
+        single = np.asarray(glow, np.float64)
+        extra = _multiple(single, medium.sigma_s, amplitude)
+        extra = extra * (1 + 0.05 * np.random.default_rng(seed).standard_normal(extra.shape))
+        tallies = np.stack([2.0 * extra, 150.0 * extra, -0.5 * extra, 150.0 * single, -0.5 * single], axis=-1)
+        return single + extra, single, tallies
+
+    settings = MsSettings(size=32, dominant_batches=(2, 4), dominant_batch_spp=8, dominant_above=0.1)
+    fitted = fit_with_ms_correction(problem, render, settings)
+    assert fitted.dominant and fitted.derivatives and fitted.problem.kappa_std < 1e-3
+    assert fitted.problem.absorption_floor == 1e-3
+    assert len(fitted.correction.batch_ratio) >= 4  # the later corrections have 4 batches
+    np.testing.assert_allclose(fitted.correction.slopes[:, 0][fitted.correction.single_glow > 0], 1.0, rtol=1e-6)
+    sigma_s, g = np.asarray(medium.sigma_s), np.asarray(medium.g)
+    assert np.all(fitted.correction.share > 0.1)
+    # measured: σs within 0.3 %, σt within 0.3 %, g within 0.001 (the single fit: σs +2.5-3×)
+    err = fitted.lsq.q[:, 1] / sigma_s - 1
+    assert np.all(np.abs(err) < 0.02), err
+    sigma_t = np.asarray(medium.sigma_a) + sigma_s
+    assert np.all(np.abs((fitted.lsq.q[:, 0] + fitted.lsq.q[:, 1]) / sigma_t - 1) < 0.02)
+    assert np.all(np.abs(np.tanh(fitted.lsq.q[:, 2]) - g) < 0.01)
+    assert np.all(np.abs(fitted.single.q[:, 1] / sigma_s - 1) > 0.3)
+    assert correction_summary(fitted, problem.channels)["R"]["dominant_multiple_scattering"] is True
