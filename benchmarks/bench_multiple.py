@@ -119,7 +119,8 @@ def _text(cases: list[dict]) -> str:
             corr = co["correction"] or {}
             its = (f"{corr.get('iterations', '–')}"
                    f"{'' if corr.get('converged') else ' (not converged)'}"
-                   f"{' (to the MC noise)' if corr.get('stopped_by') == 'moves_within_monte_carlo_noise' else ''}")
+                   f"{' (to the MC noise)' if corr.get('stopped_by') == 'moves_within_monte_carlo_noise' else ''}"
+                   f"{' (dominant)' if corr.get('dominant_multiple_scattering') else ''}")
             lines.append(
                 f"| {c['label']} ({c['volume']:g} ml) | {ss['channel']} | {ss['ms']:.0%} | "
                 f"{ss['sigma_s']:+.1%} / {ss['sigma_t']:+.1%} / {ss['g']:+.3f} | "
@@ -149,7 +150,10 @@ def _text(cases: list[dict]) -> str:
 simulator) → `dilumen measure` → `dilumen fit --multiple-scattering check` (the
 single-scattering fit) and `--multiple-scattering correct` ({MS_SPP} Monte Carlo paths per
 pixel per correction in 8 seeds, averaged over the tank's 8 mirror symmetries; the
-corrections within 4 std of the latest estimate pooled). Default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, the published
+corrections within 4 std of the latest estimate pooled). Where `dilumen fit`'s quick look finds
+multiple scattering above 50 % of the glow ("dominant": the milks), the corrections are 4, 8,
+16, 16, ... batches of 256 paths instead, with the excess's slopes from the derivative tallies,
+κ = 0 and σa ≥ 0 (`fit.multiple.dominant_settings`). Default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, the published
 dilutions. Errors of σs / σt (relative) / g (absolute), ± the reported std (data and the
 correction's Monte Carlo noise, carried to the iteration's fixed point); MS the share multiple scattering adds to the
 single-scattered glow in the truth's render. Targets of the corrected fit: σs and σt

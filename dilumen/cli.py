@@ -708,7 +708,8 @@ def build_parser() -> argparse.ArgumentParser:
     # noise per pixel had pulled sigma_s 3-6 % low at 128/256, and 64/1024 met the targets
     # (benchmarks/RESULTS.md, "A photograph wider than its correction image")
     p.add_argument("--ms-spp", type=int, default=1024,
-                   help="Monte Carlo paths per pixel of each correction (default 1024)")
+                   help="Monte Carlo paths per pixel of each correction (default 1024); where multiple "
+                   "scattering dominates the glow (above 50 %%) the corrections grow from that to 4x it")
     p.add_argument("--ms-size", type=int, default=64,
                    help="pixels across of the correction image, at most the photo's (default 64): a wider "
                    "photo gets a coarser correction, with less noise per pixel for the same paths")

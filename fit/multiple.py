@@ -178,7 +178,7 @@ when the quick look finds multiple scattering above ``dominant_above`` (50 %) of
 a channel, every channel is fitted by ``dominant_settings``: the excess's slopes from the
 derivative tallies, κ = 0, σa ≥ 0 (``absorption_floor``), the window 0.7, the pixels'
 weights from every fit's own residuals, and corrections of 4, 8, 16, 16, ... batches of
-256 paths (``dominant_batches``). Why each:
+256 paths (``dominant_batches``; `dilumen fit`'s 1024 paths per correction, growing to 4096). Why each:
 - σs's scaling alone (the default below 50 %) is right at the truth's map (σs +3.5/−1.9/
   +1.9 % from one of 16384 paths) but the iteration's gain is 0.4-1.3 there: the fixed point
   is not pinned, and σs's std was 7-58 %. The tally slopes make the gain ~0 (from a map at
@@ -302,8 +302,9 @@ class MsSettings:
     dominant_above : when the quick look finds a channel's multiple-scattering share above
         this, every channel is fitted by ``dominant_settings`` (None: never)
     dominant_batches : there, the batches of the k-th correction (the last repeated), each of
-        ``dominant_batch_spp`` paths per pixel, so that cheap early maps carry the estimate
-        near the answer and the pooled late ones measure it
+        ``dominant_batch_spp`` paths per pixel (None: ``spp`` over the first's batches, so the
+        corrections grow from ``spp`` to 4×: 1024 → 4096 at `dilumen fit`'s default), so that
+        cheap early maps carry the estimate near the answer and the pooled late ones measure it
     """
 
     spp: int = 256
@@ -325,7 +326,7 @@ class MsSettings:
     absorption_floor: float | None = None
     dominant_above: float | None = 0.5
     dominant_batches: tuple[int, ...] = (4, 8, 16)
-    dominant_batch_spp: int = 256
+    dominant_batch_spp: int | None = None
 
 
 def dominant_settings(settings: MsSettings) -> MsSettings:
@@ -1092,7 +1093,9 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         this = settings
         if dominant:
             batches = settings.dominant_batches[min(it, len(settings.dominant_batches)) - 1]
-            this = dataclasses.replace(settings, batches=batches, spp=batches * settings.dominant_batch_spp)
+            per_batch = (settings.dominant_batch_spp if settings.dominant_batch_spp is not None
+                         else max(settings.spp // settings.dominant_batches[0], 1))
+            this = dataclasses.replace(settings, batches=batches, spp=batches * per_batch)
         new = render_correction(problem, at, render, this, seed=settings.seed + 1000 * it)
         rendered.append((at, new))
         near = [i for i, (q_c, _) in enumerate(rendered[:-1])

@@ -15,7 +15,9 @@ __all__ = ["fit_summary", "natural_estimates", "posterior_samples", "physical_dr
 CHI2_WARN = 2.0  # reduced χ² above which the model misses something the noise does not explain
 MS_WARN = 0.05  # multiple-scattering share of the glow above which single scattering is not enough
 GAIN_WARN = 0.5  # fixed-point gain of the correction above which the fit says so (fit.multiple.fixed_point_gain)
-MS_CORRECTABLE = 0.5  # the Monte Carlo ratio correction was shown at 20-25 %, failed at 100-300 % (fit.multiple)
+# the Monte Carlo ratio correction scaled with σs was shown at 20-25 %, failed at 100-300 %;
+# beyond this the fit takes the regime where multiple scattering dominates (fit.multiple)
+MS_CORRECTABLE = 0.5
 
 
 def natural_estimates(estimates: dict, concentration: float) -> dict:
@@ -136,12 +138,19 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                 warnings.append(f"{ch}: the multiple-scattering correction did not converge in {corr['iterations']} "
                                 f"iterations (last move {corr['moved_std'][-1]:.2f} std): the estimates are the last "
                                 f"iterate's")
-            if ms is not None and ms > MS_CORRECTABLE:
+            if ms is not None and ms > MS_CORRECTABLE and corr.get("dominant_multiple_scattering"):
+                warnings.append(f"{ch}: multiple scattering adds {100 * ms:.0f}% to the single-scattered glow: fitted "
+                                f"where it dominates (the renderer's derivative tallies for its slopes, kappa 0, "
+                                f"sigma_a >= 0; on Monte Carlo photos of milk at 91-304% sigma_s and sigma_t came out "
+                                f"within 0.6%, in 6-9 minutes per 64x64 image on 2 cores), checked against this "
+                                f"project's own renderer only; a dilution (dilumen plan) is the safer measurement")
+            elif ms is not None and ms > MS_CORRECTABLE:
                 warnings.append(f"{ch}: multiple scattering adds {100 * ms:.0f}% to the single-scattered glow: "
-                                f"the correction, shown at 20-25%, fails beyond ~{100 * MS_CORRECTABLE:.0f}% (on "
-                                f"Monte Carlo photos of milk at 100-300% sigma_s came out -17 to +22% off over correction "
-                                f"seeds, with a std of 7-58%: there the fit follows the correction's map rather than the "
-                                f"photograph); dilute (dilumen plan)")
+                                f"the correction with sigma_s's scaling, shown at 20-25%, fails beyond "
+                                f"~{100 * MS_CORRECTABLE:.0f}% (on Monte Carlo photos of milk at 100-300% sigma_s came "
+                                f"out -17 to +22% off over correction seeds, with a std of 7-58%: there the fit follows "
+                                f"the correction's map rather than the photograph); let the quick look choose the "
+                                f"regime where it dominates, or dilute (dilumen plan)")
             if corr.get("start") == "neighbouring channel":
                 single = corr["single_scattering"]
                 warnings.append(f"{ch}: the single-scattering fit absorbs negatively (sigma_t {single['sigma_t']:.3g} "

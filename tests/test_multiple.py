@@ -184,8 +184,11 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
         noisy = any(corr["monte_carlo_std"][k] > 0.7 * est[k]["std"] for k in ("sigma_s", "sigma_t"))
         said = [w for w in result["warnings"] if w.startswith(f"{ch}: the Monte Carlo noise of the multiple")]
         assert bool(said) == noisy
-        beyond = [w for w in result["warnings"] if w.startswith(f"{ch}:") and "fails beyond" in w]
+        beyond = [w for w in result["warnings"] if w.startswith(f"{ch}:")
+                  and ("fails beyond" in w or "fitted where it dominates" in w)]
         assert bool(beyond) == (corr["multiple_scattering_fraction"] > 0.5)
+        if beyond:  # the warning names the regime the fit took
+            assert ("fitted where it dominates" in beyond[0]) == corr["dominant_multiple_scattering"]
     rc, err = run_cli(capsys, "fit", *base, "--ms-spp", "0", "--out", str(tmp_path / "bad"))
     assert rc == 2 and "--ms-spp" in err and len(err.splitlines()) == 1
     rc, err = run_cli(capsys, "fit", *base, "--multiple-scattering", "correct", "--ms-size", "4", "--out",
