@@ -121,7 +121,8 @@ correction's noise is white and the excess sharp near the bulb (tests/test_multi
 stand-in: σs 1.2–1.5 % off with it, 0.4 % without; it downweighs the bright pixels by the
 bulb, where the ratio is not smoothed), hence ``MsSettings.weigh_noise``.
 
-Measured (benchmarks/RESULTS.md, "Beyond single scattering"; Monte Carlo photos, 64×64,
+Measured before stop 28 (per-pixel variance, no dominant regime; benchmarks/RESULTS.md,
+"Beyond single scattering"; Monte Carlo photos, 64×64,
 8192 paths per pixel; corrections averaged over the tank's 8 mirror symmetries; κ free,
 the default since stop 21). With the box-mean model pixels (``model.render``, threshold 0.1)
 and 512 paths per pixel per correction, 12 of 15 channels met the targets, corrected fits
@@ -205,6 +206,12 @@ weights from every fit's own residuals, and corrections of 4, 8, 16, 16, ... bat
   503 s on 2 cores: above the 5 minutes asked, and the fifth move (0.53 std) did not yet pass
   the stopping rule. With the weights of the first fit kept (as below 50 %), R wandered to
   +17…+19 % at the fifth correction along the same valley on its σa > 0 side.
+- The benchmark (RESULTS, "Beyond single scattering", `dilumen fit`'s default 1024 paths):
+  15 of 15 channels within the targets, all with σs's and σt's std within 3 %: regular
+  milk (197–304 %) σs −0.1/+0.4/−0.1 %, σt within 0.5 %, g within 0.002, converged in 4
+  corrections, 354 s; lowfat milk (98–183 %) σs −0.8/−0.6/−0.4 %, σt within 0.7 %, g within
+  0.002, 5 corrections (the fifth still moved), 411 s; apple juice, shampoo and espresso
+  (the σs scaling, with the ring variance) within 3.0 %, espresso's B −0.4 %.
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first

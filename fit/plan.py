@@ -18,7 +18,10 @@ benchmarks/RESULTS.md ("Beyond single scattering"): for σs 1 with a single-scat
 (17–21 % low at 22–26 %) and 0.2 with the corrected one (`dilumen fit --multiple-scattering
 correct`: within 1.2–6.7 % there), only up to ``CORRECTED_MS_MAX`` (50 %), beyond which
 the correction was not shown to hold for σs (milk at 98–304 %: 3–12 % off, its std up to
-450 %), so 1 there; for σt 0.07 with either (σt, measured by the bulb's attenuation, within
+450 %), so 1 there — stale since stop 28, whose regime for dominant multiple scattering
+(fit.multiple) measures the milks at the published dilutions to 0.8 % (σs) and 0.7 % (σt):
+the plan's recommendation, 2.68 ml of lowfat milk (1.9 % / 1.9 % rendered and fitted), is no
+longer as accurate as the published 16 ml, and this bias model awaits revision; for σt 0.07 with either (σt, measured by the bulb's attenuation, within
 0.2–1.6 % single and 0.2–1.8 % corrected at 22–26 %, within 3 % corrected up to 300 %).
 (An earlier form put the single-scattering bias on the larger of the two stds, which
 charged σt with σs's bias: it planned 1.83 ml of lowfat milk for the corrected fit, σt's
