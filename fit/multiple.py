@@ -212,6 +212,8 @@ weights from every fit's own residuals, and corrections of 4, 8, 16, 16, ... bat
   corrections, 354 s; lowfat milk (98–183 %) σs −0.8/−0.6/−0.4 %, σt within 0.7 %, g within
   0.002, 5 corrections (the fifth still moved), 411 s; apple juice, shampoo and espresso
   (the σs scaling, with the ring variance) within 3.0 %, espresso's B −0.4 %.
+  At the correction seed 5021: regular milk σs −0.25/+0.22/−0.10 %, σt within 0.4 % (564 s,
+  converged in 5); lowfat milk σs −1.2/−1.4/+0.05 %, σt within 1.44 % (452 s, not converged).
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
