@@ -1055,13 +1055,15 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     at = single.q  # where the next correction is rendered
     history, moved, xs, fs = [single.q], [], [], []
     similarity = np.zeros(len(at), bool)
-    if settings.similarity_above is not None:
+    if settings.similarity_above is not None or settings.dominant_above is not None:
         # A quick look (16 paths per pixel, 48 pixels across, like `dilumen fit`'s check):
         # where multiple scattering dominates, start where the similarity relation says
         # (from the single-scattering start lowfat milk's B channel walked to a second
-        # fixed point, σt −88 %; from this one it came within 6-8 %).
+        # fixed point, σt −88 %; from this one it came within 6-8 %), and fit in the regime
+        # for it (``dominant_settings``).
         look = dataclasses.replace(settings, spp=16, batches=1, size=48, derivatives=False)
         share = np.nan_to_num(render_correction(problem, at, render, look, seed=settings.seed + 999).share)
+    if settings.similarity_above is not None:
         # every channel, once one is there: the channels are one material, and where the
         # single fit underestimates σs the look underestimates the share (lowfat milk R: 99 %
         # at the truth, below 50 % at the single fit's estimate; left there, σt came out 17 % low)
@@ -1069,14 +1071,11 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         if similarity.any():
             at = similarity_start(at, similarity)
             history.append(at)
-    dominant = False
-    if settings.dominant_above is not None:
-        if settings.similarity_above is None:
-            look = dataclasses.replace(settings, spp=16, batches=1, size=48, derivatives=False)
-            share = np.nan_to_num(render_correction(problem, at, render, look, seed=settings.seed + 999).share)
-        dominant = bool(np.any(share > settings.dominant_above))
-        if dominant:
-            settings = dominant_settings(settings)
+    dominant = settings.dominant_above is not None and bool(np.any(share > settings.dominant_above))
+    if dominant:
+        settings = dominant_settings(settings)
+        per_batch = (settings.dominant_batch_spp if settings.dominant_batch_spp is not None
+                     else max(settings.spp // settings.dominant_batches[0], 1))
     # A channel whose single-scattering fit is unphysical (σa well below 0) starts from its
     # neighbours' albedo and g instead: from its own minimum, or the similarity start of it,
     # the iteration stayed there.
@@ -1102,8 +1101,6 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         this = settings
         if dominant:
             batches = settings.dominant_batches[min(it, len(settings.dominant_batches)) - 1]
-            per_batch = (settings.dominant_batch_spp if settings.dominant_batch_spp is not None
-                         else max(settings.spp // settings.dominant_batches[0], 1))
             this = dataclasses.replace(settings, batches=batches, spp=batches * per_batch)
         new = render_correction(problem, at, render, this, seed=settings.seed + 1000 * it)
         rendered.append((at, new))
@@ -1122,9 +1119,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # weights left lowfat milk's R wandering along σs ≈ σt (−3.5 → +17 % at the fifth
         # correction, and −1.0 → +19 % with the weights of the first 16-batch fit); with its
         # own, R, G and B came within 0.6 % in σs and σt.
-        if dominant:
-            first = None
-        lsq = fit_least_squares(fixed, theta0=_start(at), weights_of=first)
+        lsq = fit_least_squares(fixed, theta0=_start(at), weights_of=None if dominant else first)
         first = lsq if first is None else first
         # Moves within the correction's own Monte Carlo noise mean nothing: the test is in
         # units of the whole standard deviation.
