@@ -510,28 +510,43 @@ def cmd_plan(args) -> int:
         natural = Medium.hg(np.full(c, sigma_a), np.full(c, sigma_s), np.full(c, g))
         label = f"guess {args.guess}"
 
+    if args.ms_spp < 8:
+        raise UsageError(f"--ms-spp: must be at least 8, got {args.ms_spp}")
+    if args.fit_ms_spp < 8:
+        raise UsageError(f"--fit-ms-spp: must be at least 8, got {args.fit_ms_spp}")
+
     def share(sc, medium):
         ms = multiple_scattering_share(sc, medium, 1.0, spp=args.ms_spp, size=48, seed=args.seed)
         return np.array([np.nan if v is None else v for v in ms.values()])
 
+    import functools
+
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
+    from data_synthetic.montecarlo import render_glow_orders
+    from fit.multiple import MsSettings
+
+    # the corrections the plan renders at every amount, and the fit it plans for (`dilumen fit`'s)
+    render = functools.partial(render_glow_orders, tallies=True)
+    settings = MsSettings(spp=args.fit_ms_spp, size=args.ms_size, seed=args.seed)
     with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), transient=True) as bar:
         task = bar.add_task("planning", total=None)
         plan = plan_dilution(scene, natural, share, total_ml=args.total_ml, electrons=args.electrons, fit=args.fit,
-                             progress=lambda text: bar.update(task, description=text))
+                             progress=lambda text: bar.update(task, description=text), render=render,
+                             settings=settings, spp=args.ms_spp, seed=args.seed)
     channels = scene.channels
     fit_text = ("dilumen fit --multiple-scattering correct" if args.fit == "corrected"
                 else "a single-scattering fit")
     print(f"{label} in {args.total_ml:g} ml, {args.electrons:g} electrons per pixel in its best frame, "
           f"planned for {fit_text}")
     print(f"{'ml':>10} {'sigma_t max':>12} {'MS share':>9} {'std sigma_s':>12} {'std sigma_t':>12} {'std g':>8} "
-          f"{'error':>7} {'frames':>6}")
+          f"{'error':>7} {'frames':>6}" + ("  regime" if args.fit == "corrected" else ""))
     for r in plan.rows:
         mark = "  <- recommended" if r is plan.best else ""
         print(f"{r.volume_ml:10.4g} {np.max(r.sigma_t):12.3g} {100 * np.max(r.multiple_scattering):8.1f}% "
               f"{100 * np.max(r.std['sigma_s']):11.2f}% {100 * np.max(r.std['sigma_t']):11.2f}% "
-              f"{np.max(r.std['g']):8.4f} {100 * r.error:6.2f}% {r.frames:6d}{mark}")
+              f"{np.max(r.std['g']):8.4f} {100 * r.error:6.2f}% {r.frames:6d}"
+              f"{('  dominant' if r.dominant else '  ratio') if args.fit == 'corrected' else ''}{mark}")
     b = plan.best
     print(f"recommended: {b.volume_ml:.3g} ml (expected std of sigma_s {100 * np.max(b.std['sigma_s']):.2f}%, of "
           f"sigma_t {100 * np.max(b.std['sigma_t']):.2f}%, of g {np.max(b.std['g']):.4f}; multiple scattering "
@@ -553,7 +568,7 @@ def cmd_plan(args) -> int:
 
 def _plan_row(row, channels) -> dict:
     return {"volume_ml": row.volume_ml, "expected_relative_error": row.error, "frames": row.frames,
-            "dynamic_range": row.dynamic_range,
+            "dynamic_range": row.dynamic_range, "dominant_multiple_scattering": row.dominant,
             "channels": {ch: {"sigma_t": float(row.sigma_t[i]),
                               "multiple_scattering_fraction": float(row.multiple_scattering[i]),
                               "std_sigma_s_relative": float(row.std["sigma_s"][i]),
@@ -787,8 +802,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--total-ml", type=float, default=23000.0, help="total liquid, ml (default 23000)")
     p.add_argument("--electrons", type=float, default=20000.0,
                    help="electrons per pixel in its best-exposed frame of the HDR bracket (default 20000)")
-    p.add_argument("--ms-spp", type=int, default=16, help="Monte Carlo paths per pixel of the "
-                   "multiple-scattering estimates (default 16)")
+    p.add_argument("--ms-spp", type=int, default=128, help="Monte Carlo paths per pixel of the correction "
+                   "rendered at every amount (of the multiple-scattering share for --fit single; default 128)")
+    p.add_argument("--fit-ms-spp", type=int, default=1024, help="paths per pixel of the corrections of the fit "
+                   "planned for (dilumen fit --ms-spp; default 1024)")
+    p.add_argument("--ms-size", type=int, default=64, help="pixels across of the correction image (dilumen fit "
+                   "--ms-size; default 64)")
     p.add_argument("--fit", choices=("corrected", "single"), default="corrected",
                    help="the fit the measurement will use: corrected (--multiple-scattering correct, the default) "
                         "or single (single scattering), which leaves the bias of multiple scattering in")

@@ -3,40 +3,47 @@
 Two errors pull in opposite directions (Narasimhan et al. 2006, §3; issue 7). Too little
 material and the glow is faint: the estimates' statistical error, the Cramér–Rao bound
 from the Fisher information of the model (the fit's own Jacobian, fit.lsq), grows as the
-glow weakens. Too much and multiple scattering, which single scattering does not hold,
-adds to the glow a share m(v) that grows with the amount v: the single-scattering
-estimates are biased by about that share (measured on Monte Carlo photos: σs by −1.2 to
-+1.6 % at m = 1–1.6 %, by +4 to +15 % at m = 3–10 %, benchmarks/RESULTS.md), and a
-correction (fit.multiple) removes most of it at the price of Monte Carlo time. The plan
-minimises the expected relative error of σs and σt, worst channel, over a logarithmic grid
-of amounts, and reports where m crosses 5 % (the fit's warning). Each is its relative
-standard deviation with the bias multiple scattering leaves on top, √(std(v)² + (β m(v))²):
-in a dilute medium σt rests on the bulb's small attenuation and its std is the first to
-grow; σs's std has a floor from the 0.5 % accuracy of the bulb's flux. β is the bias left
-per unit of m by the fit the measurement will use (``RESIDUAL_BIAS``), measured in
-benchmarks/RESULTS.md ("Beyond single scattering"): for σs 1 with a single-scattering fit
-(17–21 % low at 22–26 %) and 0.2 with the corrected one (`dilumen fit --multiple-scattering
-correct`: within 1.2–6.7 % there), only up to ``CORRECTED_MS_MAX`` (50 %), beyond which
-the correction was not shown to hold for σs (milk at 98–304 %: 3–12 % off, its std up to
-450 %), so 1 there — stale since stop 28, whose regime for dominant multiple scattering
-(fit.multiple) measures the milks at the published dilutions to 0.8 % (σs) and 0.7 % (σt):
-the plan's recommendation, 2.68 ml of lowfat milk (1.9 % / 1.9 % rendered and fitted), is no
-longer as accurate as the published 16 ml, and this bias model awaits revision; for σt 0.07 with either (σt, measured by the bulb's attenuation, within
-0.2–1.6 % single and 0.2–1.8 % corrected at 22–26 %, within 3 % corrected up to 300 %).
-(An earlier form put the single-scattering bias on the larger of the two stds, which
-charged σt with σs's bias: it planned 1.83 ml of lowfat milk for the corrected fit, σt's
-expected std 4.3 %.)
+glow weakens; in a dilute medium σt rests on the bulb's small attenuation and its std is
+the first to grow. Too much and multiple scattering, which single scattering does not
+hold, adds to the glow a share m(v) that grows with the amount v. The plan minimises the
+expected relative error of σs and σt, worst channel, over a logarithmic grid of amounts,
+and reports where m crosses 5 % (the fit's warning) and the exposure bracket.
 
-Planned for a single-scattering fit, lowfat milk got 0.86 ml (4–7 % multiple scattering),
-where the bulb's attenuation is 6–8 % and the glow on its image 3 %: rendered and fitted,
-σt came out 0 in one channel (the warning's trade-off of the two; 1024 paths per pixel).
-Planned for the corrected fit it gets 2.68 ml (20 % multiple scattering, a 23 % attenuation),
-where the corrected fit (1024 paths per pixel per correction, the box-mean model) came out
-within 1.5 % in σs, 1.5 % in σt and 0.001 in g, the single-scattering fit up to 16 % low in
-σs; at the published 16 ml the corrected fit is 16.3 % / 2.2 % / 0.009 off in its worst
-channel, its σs's std 12–14 % (64×64, 8192 paths per pixel). (Before, with the stop-24 model
-and 512 paths per correction: 3.5 / 3.0 % / 0.002 against 9.8 / 2.8 % / 0.007, not as good
-in σt.)
+Planned for a single-scattering fit (``fit="single"``) the error of each is its Cramér–Rao
+std with the bias multiple scattering leaves on top, √(std(v)² + (β m(v))²), β from
+``RESIDUAL_BIAS``: 1 for σs (17–21 % low at m = 22–26 %, benchmarks/RESULTS.md, "Beyond
+single scattering") and 0.07 for σt (measured by the bulb's attenuation: within 0.2–1.6 %
+there); σs's std has a floor from the 0.5 % accuracy of the bulb's flux. m(v) comes from the
+caller (a Monte Carlo renderer: fit/ does not import one) at a few amounts, interpolated in
+log–log. Lowfat milk gets 0.86 ml (4–7 % multiple scattering), where the bulb's attenuation
+is 6–8 % and the glow on its image 3 %: rendered and fitted, σt came out 0 in one channel.
+
+Planned for the corrected fit (``fit="corrected"``, the default; `dilumen fit
+--multiple-scattering correct`) the error is the std that fit reports
+(``expected_std_corrected``): at every amount a correction is rendered at the truth (the
+caller's renderer, 128 paths per pixel at `dilumen plan`'s default), the photo is the
+corrected model there, and the corrected problem — in the regime the fit would take, the
+dominant one where the share passes 50 % (fit.multiple) — gives the photo's part of the
+covariance, the correction's Monte Carlo part scaled to the fit's own paths, both carried
+through the fixed point as the fit carries them. The bias on top is 0 (``RESIDUAL_BIAS``):
+on the benchmark the corrected fits' errors lie within their reported stds (15 of 15
+channels within 3 %, σs within the 90 % interval in 15 of 15) — up to ``CORRECTED_MS_MAX``,
+304 % (regular milk's B), the largest share the correction was shown at; beyond it the
+single-scattering fit's bias is charged, so the plan does not recommend what was not
+shown. Two things the Fisher information of the single-scattering model misses, and
+which had made the plan recommend too little (2.68 ml of lowfat milk before stop 29, which
+rendered and fitted came out 1.9 % / 1.9 %, against 0.8 % / 0.7 % at the published 16 ml):
+the correction's Monte Carlo noise, the larger part wherever the share is above a few per
+cent (lowfat milk at 2.7 ml: σs's std 0.5 % from the photo, 2.1 % with the correction's at
+1024 paths), and the corrections of 4096 paths where multiple scattering dominates, which
+make the std smaller there (0.7–1.7 % at 12–18 ml) than at 3–6 ml (2.0–2.8 %).
+The photo's part of the corrected fit is its Laplace covariance on a noiseless photo, and
+it is smaller than the corrected fit reports on Monte Carlo photographs (lowfat milk at
+16 ml: 0.1 % against 0.8–1.9 %), whose residuals, with the map's noise in them, scale
+that covariance up (fit.lsq's Birge factor); the plan's std there is mostly the Monte Carlo part
+(0.6 / 0.3 / 0.4 % in σs at 16 ml), against the measured errors' rms of 0.85 / 0.9 / 0.3 %
+over three correction seeds: up to 2.7× too small (G), a ranking of the amounts more than a
+promise.
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
 every pixel in some frame to between a quarter and all of the sensor's full well, so its
@@ -44,9 +51,6 @@ relative variance is about 1 / N, N the electrons collected in that frame (``ele
 by default 20 000: half the well of a typical 40 000-electron sensor), whatever its
 level. The bracket: from the exposure that just fills the well at the bulb to the one
 that fills it at the faintest glow worth fitting (the 5th percentile over the tank).
-
-m(v) comes from the caller (a Monte Carlo renderer: fit/ does not import one), at a few
-amounts, interpolated in log–log.
 """
 
 from __future__ import annotations
@@ -61,16 +65,19 @@ import numpy as np
 from model import Medium, Scene, prepare_render, render_components
 from model.bundle import Bundle
 
-from .lsq import _jacobian_physical, physical_std
+from .lsq import _jacobian_physical, _model_at, fit_least_squares, physical_std
+from .multiple import (MsSettings, RenderAllOrders, _start, corrected_problem, dominant_per_batch, dominant_settings,
+                       fixed_point_gain, mc_covariance, render_correction, through_fixed_point)
 from .problem import build_problem
 
-__all__ = ["PlanRow", "Plan", "expected_std", "plan_dilution", "MS_LIMIT", "RESIDUAL_BIAS", "CORRECTED_MS_MAX"]
+__all__ = ["PlanRow", "Plan", "CorrectedExpectation", "expected_std", "expected_std_corrected", "plan_dilution", "MS_LIMIT", "RESIDUAL_BIAS", "CORRECTED_MS_MAX"]
 
 MS_LIMIT = 0.05  # the share of multiple scattering above which the fit warns
 STOPS_PER_FRAME = 2.0
-# The bias of σs and of σt left per unit of the multiple-scattering share by each fit (module docstring)
-RESIDUAL_BIAS = {"single": (1.0, 0.07), "corrected": (0.2, 0.07)}
-CORRECTED_MS_MAX = 0.5  # the share up to which the correction was shown to hold
+# The bias of σs and of σt left per unit of the multiple-scattering share by each fit, on
+# top of its std (module docstring)
+RESIDUAL_BIAS = {"single": (1.0, 0.07), "corrected": (0.0, 0.0)}
+CORRECTED_MS_MAX = 3.0  # the largest share at which the correction was shown to hold (regular milk's B, 304 %)
 
 # (scene, medium) → (C,) share that multiple scattering adds to the glow
 MultipleShare = Callable[[Scene, Medium], np.ndarray]
@@ -85,6 +92,7 @@ class PlanRow:
     error: float  # expected relative error of σs and σt, worst channel (module docstring)
     frames: int  # exposures at 2-stop spacing that cover the photo's range
     dynamic_range: float  # bulb over faintest fitted glow
+    dominant: bool = False  # the corrected fit would take the regime of dominant multiple scattering
 
 
 @dataclass
@@ -112,42 +120,127 @@ def _photos(scene: Scene, geom, medium: Medium, electrons: float, radiance: floa
     return out
 
 
+def _truth_q(problem, medium: Medium) -> np.ndarray:
+    """q (C, 5) of ``medium`` with the problem's own log L and κ = 0."""
+    return np.stack([np.asarray(medium.sigma_a, float), np.asarray(medium.sigma_s, float),
+                     np.arctanh(np.asarray(medium.g, float)), problem.log_source, np.zeros(problem.n_channels)], axis=-1)
+
+
+def _relative(cov: np.ndarray, q: np.ndarray) -> dict:
+    phys = physical_std(cov, q)
+    return {"sigma_s": phys[:, 0] / q[:, 1], "sigma_t": phys[:, 1] / (q[:, 0] + q[:, 1]), "g": phys[:, 2]}
+
+
+def _dynamic_range(problem, photo: np.ndarray, sigma_t: np.ndarray) -> float:
+    """Bulb over the 5th percentile of the glow in the tank, worst channel."""
+    glow = photo - np.exp(-sigma_t[:, None] * problem.path[None]) * problem.reference
+    inside = problem.mask & ~problem.near_bulb[None]
+    faint = np.array([np.percentile(glow[i][inside[i]], 5) if inside[i].any() else np.nan
+                      for i in range(problem.n_channels)])
+    return float(np.nanmax(np.max(photo, axis=1) / np.maximum(faint, 1e-300)))
+
+
 def expected_std(scene: Scene, medium: Medium, electrons: float = 20000.0, geom=None) -> tuple[dict, float]:
     """The Cramér–Rao standard deviations of σs, σt (relative) and g (absolute), (C,) each,
-    for photos of ``medium`` with the HDR noise model above, and the photo's dynamic range
-    (bulb over the 5th percentile of the glow in the tank)."""
+    of the single-scattering fit of photos of ``medium`` with the HDR noise model above, and
+    the photo's dynamic range (bulb over the 5th percentile of the glow in the tank)."""
     geom = prepare_render(scene) if geom is None else geom
     ref, meas = _photos(scene, geom, medium, electrons)
     problem = build_problem(scene, meas, ref, geom=geom)
-    c = problem.n_channels
-    q = np.stack([np.asarray(medium.sigma_a), np.asarray(medium.sigma_s),
-                  np.arctanh(np.asarray(medium.g)), problem.log_source, np.zeros(c)], axis=-1)
+    q = _truth_q(problem, medium)
     w = np.where(problem.mask, 1.0 / np.sqrt(problem.var_measurement + problem.var_reference), 0.0)
     _, jac = _jacobian_physical(problem.geom, jnp.asarray(q), jnp.asarray(problem.measurement), jnp.asarray(w),
                                 tuple(jnp.asarray(a) for a in problem.reference_terms), jnp.asarray(problem.path),
                                 jnp.asarray(problem.log_source), jnp.asarray(problem.prior_std))
     jac = np.asarray(jac)
     cov = np.linalg.pinv(np.einsum("cpi,cpj->cij", jac, jac))
-    sigma_s, sigma_t = q[:, 1], q[:, 0] + q[:, 1]
-    phys = physical_std(cov, q)
-    std = {"sigma_s": phys[:, 0] / sigma_s, "sigma_t": phys[:, 1] / sigma_t, "g": phys[:, 2]}
-    glow = problem.measurement - np.exp(-sigma_t[:, None] * problem.path[None]) * problem.reference
-    inside = problem.mask & ~problem.near_bulb[None]
-    faint = np.array([np.percentile(glow[i][inside[i]], 5) if inside[i].any() else np.nan for i in range(c)])
-    top = np.max(problem.measurement, axis=1)
-    return std, float(np.nanmax(top / np.maximum(faint, 1e-300)))
+    return _relative(cov, q), _dynamic_range(problem, problem.measurement, q[:, 0] + q[:, 1])
 
 
-def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare, total_ml: float = 23000.0,
+@dataclass
+class CorrectedExpectation:
+    """What the corrected fit (fit.multiple) is expected to give for photos of one medium."""
+
+    std: dict  # "sigma_s", "sigma_t" (relative), "g" (absolute): (C,) each, data and Monte Carlo
+    data_std: dict  # the same from the photo's noise alone
+    multiple_scattering: np.ndarray  # (C,) the share multiple scattering adds to the glow
+    dominant: bool  # whether the fit would take the regime of dominant multiple scattering
+    dynamic_range: float
+    fit_spp: int  # paths per pixel of the fit's last correction that the Monte Carlo std assumes
+
+
+def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders,
+                           settings: MsSettings = MsSettings(), electrons: float = 20000.0, geom=None,
+                           spp: int = 128, seed: int = 0) -> CorrectedExpectation:
+    """The standard deviations the corrected fit (``fit.multiple.fit_with_ms_correction``
+    with ``settings``) reports at its fixed point, for photos of ``medium`` with all orders.
+
+    One correction of ``spp`` paths per pixel (8 batches, with the derivative tallies) is
+    rendered at the medium; the photo is the corrected model there (the glow with all
+    orders), noisy as the module docstring says; the corrected problem is fitted from the
+    truth (noiseless: it stays there) in the regime the fit would choose (its share above
+    ``settings.dominant_above``: ``dominant_settings``). Its Laplace covariance is the
+    photo's part; ``mc_covariance`` scaled from ``spp`` to the paths of the fit's last
+    correction (``settings.spp``, in the dominant regime the last of ``dominant_batches``) the
+    correction's; both through the fixed point (``through_fixed_point``), as the fit reports
+    them. The photo's part is that of the corrected model, whose glow grows faster than σs
+    where multiple scattering dominates and lets σs and σt move together (fit.multiple:
+    lowfat milk's R at 16 ml, σs's std 2 % against 0.3 % of the single-scattering model)."""
+    geom = prepare_render(scene) if geom is None else geom
+    ref, meas = _photos(scene, geom, medium, electrons)
+    problem = build_problem(scene, meas, ref, geom=geom)
+    q = _truth_q(problem, medium)
+    # the default model's slopes (the excess scaled with σs) and, beside, the tallies' in rings
+    look = dataclasses.replace(settings, spp=spp, batches=min(8, spp), derivatives=False)
+    correction = render_correction(problem, q, render, look, seed=seed)
+    share = np.nan_to_num(np.asarray(correction.share, float))
+    dominant = settings.dominant_above is not None and bool(np.any(share > settings.dominant_above))
+    this = dominant_settings(settings) if dominant else settings
+    fit_spp = settings.spp
+    if dominant:
+        if correction.tally_slopes is None:
+            raise ValueError("the plan where multiple scattering dominates needs a renderer that returns the "
+                             "derivative tallies (data_synthetic.montecarlo.render_glow_orders with tallies=True)")
+        correction = dataclasses.replace(correction, slopes=correction.tally_slopes)
+        fit_spp = settings.dominant_batches[-1] * dominant_per_batch(settings)
+    scale = spp / fit_spp  # the fit's map has this much less Monte Carlo variance
+    fixed = corrected_problem(problem, correction, this.weigh_noise, this.kappa_std, this.absorption_floor)
+    if fixed.var_model is not None:
+        fixed = dataclasses.replace(fixed, var_model=fixed.var_model * scale)
+    photo, _ = _model_at(fixed, q)
+    top = np.max(photo, axis=1, keepdims=True)
+    var = photo**2 / electrons + (1e-9 * top) ** 2
+    fixed = dataclasses.replace(fixed, measurement=np.where(fixed.mask, photo, 0.0),
+                                var_measurement=np.where(fixed.mask, var, np.inf))
+    lsq = fit_least_squares(fixed, theta0=_start(q), excess_noise=False)
+    cov_mc = mc_covariance(fixed, lsq, correction) * scale
+    gain = fixed_point_gain(fixed, lsq, correction)
+    cov = through_fixed_point(lsq.cov + cov_mc, gain)
+    return CorrectedExpectation(std=_relative(cov, lsq.q), data_std=_relative(through_fixed_point(lsq.cov, gain), lsq.q),
+                                multiple_scattering=share, dominant=dominant,
+                                dynamic_range=_dynamic_range(fixed, photo, q[:, 0] + q[:, 1]), fit_spp=int(fit_spp))
+
+
+def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None = None, total_ml: float = 23000.0,
                   electrons: float = 20000.0, sigma_t_range=(1e-4, 3e-2), n: int = 16, n_ms: int = 6,
-                  fit: str = "corrected", progress: Callable[[str], None] | None = None) -> Plan:
+                  fit: str = "corrected", progress: Callable[[str], None] | None = None,
+                  render: RenderAllOrders | None = None, settings: MsSettings = MsSettings(), spp: int = 128,
+                  seed: int = 0) -> Plan:
     """The plan for a material of natural coefficients ``natural`` (module docstring), for
     the ``fit`` the measurement will use: "corrected" or "single" (``RESIDUAL_BIAS``).
 
     The grid spans the tank's σt (largest channel) over ``sigma_t_range`` in ``n`` log
-    steps; multiple scattering is computed at ``n_ms`` of them and interpolated."""
+    steps. For "single", ``ms_share`` gives the multiple-scattering share at ``n_ms`` of them
+    (interpolated in log–log) and the stds are the single-scattering model's Cramér–Rao
+    bounds (``expected_std``). For "corrected", ``render`` renders a correction of ``spp``
+    paths per pixel at every amount, and the stds are those the corrected fit with
+    ``settings`` would report (``expected_std_corrected``)."""
     if fit not in RESIDUAL_BIAS:
         raise ValueError(f"fit: one of {', '.join(RESIDUAL_BIAS)}, got {fit!r}")
+    if fit == "corrected" and render is None:
+        raise ValueError("the plan for the corrected fit needs a renderer with all orders (render)")
+    if fit == "single" and ms_share is None:
+        raise ValueError("the plan for the single-scattering fit needs ms_share")
     geom = prepare_render(scene)
     sigma_t_nat = float(np.max(np.asarray(natural.sigma_a) + np.asarray(natural.sigma_s)))
     if not sigma_t_nat > 0:
@@ -160,30 +253,38 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare, total_
         cfrac = v / total_ml
         return dataclasses.replace(natural, sigma_a=natural.sigma_a * cfrac, sigma_s=natural.sigma_s * cfrac)
 
-    at = np.unique(np.linspace(0, len(volumes) - 1, min(n_ms, len(volumes))).round().astype(int))
-    shares = []
-    for i in at:
-        if progress is not None:
-            progress(f"multiple scattering at {volumes[i]:.3g} ml (Monte Carlo)")
-        shares.append(np.maximum(np.asarray(ms_share(scene, medium_at(volumes[i])), float), 1e-6))
-    shares = np.array(shares)  # (n_ms, C)
-    log_v = np.log(volumes)
+    if fit == "single":
+        at = np.unique(np.linspace(0, len(volumes) - 1, min(n_ms, len(volumes))).round().astype(int))
+        shares = []
+        for i in at:
+            if progress is not None:
+                progress(f"multiple scattering at {volumes[i]:.3g} ml (Monte Carlo)")
+            shares.append(np.maximum(np.asarray(ms_share(scene, medium_at(volumes[i])), float), 1e-6))
+        shares = np.array(shares)  # (n_ms, C)
+        log_v = np.log(volumes)
     rows = []
     for k, v in enumerate(volumes):
-        if progress is not None:
-            progress(f"Fisher information at {v:.3g} ml")
-        m = np.exp([np.interp(log_v[k], log_v[at], np.log(shares[:, c])) for c in range(shares.shape[1])])
-        std, dyn = expected_std(scene, medium_at(v), electrons, geom)
+        med = medium_at(v)
+        dominant = False
+        if fit == "single":
+            if progress is not None:
+                progress(f"Fisher information at {v:.3g} ml")
+            m = np.exp([np.interp(log_v[k], log_v[at], np.log(shares[:, c])) for c in range(shares.shape[1])])
+            std, dyn = expected_std(scene, med, electrons, geom)
+        else:
+            if progress is not None:
+                progress(f"correction and Fisher information at {v:.3g} ml (Monte Carlo)")
+            e = expected_std_corrected(scene, med, render, settings, electrons, geom, spp=spp, seed=seed + 10 * k)
+            std, dyn, m, dominant = e.std, e.dynamic_range, np.maximum(e.multiple_scattering, 1e-6), e.dominant
         # The worse of σs and σt (a dilute medium pins σt only through the bulb's small
         # attenuation), each with the bias multiple scattering leaves in this fit on top.
         bias_s, bias_t = RESIDUAL_BIAS[fit]
         if fit == "corrected" and np.any(m > CORRECTED_MS_MAX):
-            bias_s = RESIDUAL_BIAS["single"][0]
+            bias_s, bias_t = RESIDUAL_BIAS["single"]
         error = float(np.max(np.maximum(np.hypot(std["sigma_s"], bias_s * m), np.hypot(std["sigma_t"], bias_t * m))))
-        med = medium_at(v)
         frames = int(np.ceil(np.log2(max(dyn, 1.0)) / STOPS_PER_FRAME)) + 1
         rows.append(PlanRow(volume_ml=float(v), sigma_t=np.asarray(med.sigma_a) + np.asarray(med.sigma_s), std=std,
-                            multiple_scattering=m, error=error, frames=frames, dynamic_range=dyn))
+                            multiple_scattering=m, error=error, frames=frames, dynamic_range=dyn, dominant=dominant))
     best = min(rows, key=lambda r: r.error)
     ok = [r.volume_ml for r in rows if np.all(r.multiple_scattering <= MS_LIMIT)]
     return Plan(rows=rows, best=best, ms_limit_ml=max(ok) if ok else None, total_ml=total_ml, electrons=electrons,

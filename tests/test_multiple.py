@@ -218,14 +218,66 @@ def test_expected_std_is_the_scatter_of_fits_with_that_noise():
     assert np.all(std["g"] > 0) and dynamic > 10
 
 
-def test_plan_recommends_less_milk_than_published_and_rejects_bad_requests(tmp_path, capsys):
+def test_expected_std_of_the_corrected_fit_in_its_limits():
+    from fit.plan import expected_std, expected_std_corrected
+
+    scene = make_scene(**{"camera.resolution": [32, 32]})
+    c = scene.n_channels
+    medium = Medium.hg(np.full(c, 1e-5), np.array([2.0e-3, 2.4e-3, 2.8e-3]), np.array([0.9, 0.88, 0.85]))
+
+    def stand_in(amplitude, noise, tallies=True):
+        def render(scene, medium, radiance, spp, seed):
+            glow, _ = render_components(prepare_render(scene), medium, radiance)
+            single = np.asarray(glow, np.float64)
+            extra = _multiple(single, medium.sigma_s, amplitude)
+            extra = extra * (1 + noise * np.random.default_rng(seed).standard_normal(extra.shape))
+            if not tallies:
+                return single + extra, single
+            t = np.stack([2.0 * extra, 150.0 * extra, -0.5 * extra, 150.0 * single, -0.5 * single], axis=-1)
+            return single + extra, single, t
+        return render
+
+    # No multiple scattering: the corrected fit is the single-scattering one, and so are its
+    # stds: those of the single fit of the same noiseless photos, and within 20 % the
+    # Cramér–Rao bounds of ``expected_std``, which weighs the reference's noise unattenuated.
+    from fit.lsq import physical_std
+    from fit.plan import _photos
+
+    ref, meas = _photos(scene, prepare_render(scene), medium, 20000.0)
+    lsq = fit_least_squares(build_problem(scene, meas, ref), excess_noise=False)
+    phys = physical_std(lsq.cov, lsq.q)
+    fitted = {"sigma_s": phys[:, 0] / lsq.q[:, 1], "sigma_t": phys[:, 1] / (lsq.q[:, 0] + lsq.q[:, 1]), "g": phys[:, 2]}
+    single, _ = expected_std(scene, medium)
+    none = expected_std_corrected(scene, medium, stand_in(0.0, 0.0), MsSettings(size=32), spp=16)
+    assert not none.dominant and np.allclose(none.multiple_scattering, 0.0)
+    for key in ("sigma_s", "sigma_t", "g"):
+        np.testing.assert_allclose(none.std[key], fitted[key], rtol=0.02)
+        np.testing.assert_allclose(none.std[key], single[key], rtol=0.2)
+    # A noisy halo (16-22 %): the correction's Monte Carlo noise adds to the photo's, by a
+    # variance that falls as 1 / (the fit's paths).
+    few, many = (expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3), MsSettings(size=32, spp=spp),
+                                        spp=16) for spp in (256, 1024))
+    assert not few.dominant and np.all((few.multiple_scattering > 0.1) & (few.multiple_scattering < 0.3))
+    mc_var = [e.std["sigma_s"] ** 2 - e.data_std["sigma_s"] ** 2 for e in (few, many)]
+    assert np.all(mc_var[0] > 0) and np.all(np.abs(mc_var[0] / mc_var[1] / 4 - 1) < 0.15), mc_var
+    # Above the dominant threshold the fit's regime is planned for: its last corrections'
+    # paths (16 batches of a quarter of --ms-spp), and it needs the tallies' slopes.
+    dom = expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3),
+                                 MsSettings(size=32, spp=256, dominant_above=0.1), spp=16)
+    assert dom.dominant and dom.fit_spp == 16 * 64
+    with pytest.raises(ValueError, match="tallies"):
+        expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3, tallies=False),
+                               MsSettings(size=32, dominant_above=0.1), spp=16)
+
+
+def test_plan_for_either_fit_and_bad_requests(tmp_path, capsys):
     from fit.plan import CORRECTED_MS_MAX, RESIDUAL_BIAS
 
     setup = write_setup(tmp_path / "setup.toml", make_scene(**{"camera.resolution": [48, 48]}))
     plans = {}
     for fit in ("single", "corrected"):
-        rc, err = run_cli(capsys, "plan", "--setup", str(setup), "--material", "Lowfat Milk", "--fit", fit, "--out",
-                          str(tmp_path / f"plan_{fit}.json"))
+        rc, err = run_cli(capsys, "plan", "--setup", str(setup), "--material", "Lowfat Milk", "--fit", fit,
+                          "--ms-spp", "64", "--out", str(tmp_path / f"plan_{fit}.json"))
         assert rc == 0, err
         plans[fit] = json.loads((tmp_path / f"plan_{fit}.json").read_text())
         assert plans[fit]["fit"] == fit
@@ -233,35 +285,41 @@ def test_plan_recommends_less_milk_than_published_and_rejects_bad_requests(tmp_p
         best = plan["recommended"]
         errors = [r["expected_relative_error"] for r in plan["rows"]]
         assert best["expected_relative_error"] == min(errors)
-        assert errors[-1] > 3 * best["expected_relative_error"]
+        assert errors[0] > 3 * best["expected_relative_error"]  # too dilute: σt from a faint attenuation
         assert best["frames"] >= 3
-        # The published 16 ml in 23 l roughly doubles the glow by multiple scattering.
-        assert 0.05 < best["volume_ml"] < 8.0
     single, corrected = plans["single"]["recommended"], plans["corrected"]["recommended"]
+    # A single-scattering fit wants little multiple scattering, hence little milk (the
+    # published 16 ml in 23 l roughly doubles the glow by multiple scattering).
     assert all(v["multiple_scattering_fraction"] < 0.15 for v in single["channels"].values())
-    # Planned for the correction: more material, up to where the correction was shown to hold,
-    # and an error no larger (its bias per unit of multiple scattering is smaller, RESIDUAL_BIAS).
-    assert RESIDUAL_BIAS["corrected"][0] < RESIDUAL_BIAS["single"][0]
+    assert 0.05 < single["volume_ml"] < 8.0
+    # The corrected fit (measured on the benchmark within its std up to 304 % multiple
+    # scattering) gets more, near the published amount (17.9 ml at 64×64, 128 paths), within
+    # the shares where the correction was shown, and a smaller expected error.
     assert all(v["multiple_scattering_fraction"] <= CORRECTED_MS_MAX for v in corrected["channels"].values())
-    assert corrected["volume_ml"] >= single["volume_ml"]
-    assert corrected["expected_relative_error"] <= single["expected_relative_error"]
-    # Each row's error: the worse of σs's and σt's std, each with the fit's bias on top, worst channel.
+    assert 4.0 < corrected["volume_ml"] < 40.0 and corrected["volume_ml"] > 3 * single["volume_ml"]
+    assert corrected["expected_relative_error"] < single["expected_relative_error"]
+    assert corrected["dominant_multiple_scattering"]
+    # Each row's error: the worse of σs's and σt's std, each with the fit's bias on top,
+    # worst channel; the corrected fit is charged the single fit's bias beyond what was shown.
     for fit, plan in plans.items():
         for row in plan["rows"]:
             ms = np.array([v["multiple_scattering_fraction"] for v in row["channels"].values()])
-            beta_s, beta_t = RESIDUAL_BIAS[fit]
-            beta_s = beta_s if fit == "single" or np.all(ms <= CORRECTED_MS_MAX) else 1.0
+            beta_s, beta_t = RESIDUAL_BIAS["single" if fit == "single" or np.any(ms > CORRECTED_MS_MAX) else fit]
             want = max(max(np.hypot(v["std_sigma_s_relative"], beta_s * v["multiple_scattering_fraction"]),
                            np.hypot(v["std_sigma_t_relative"], beta_t * v["multiple_scattering_fraction"]))
                        for v in row["channels"].values())
             assert row["expected_relative_error"] == pytest.approx(want, rel=1e-9)
+            if fit == "corrected":  # the regime the fit would take (fit.multiple.MsSettings.dominant_above)
+                assert row["dominant_multiple_scattering"] == bool(np.any(ms > 0.5))
     for argv, word in [(["--material", "Lowfat Milk", "--guess", "0,0.1,0.9"], "one of"),
                        ([], "one of"),
                        (["--material", "Liquid Unobtainium"], "Unobtainium"),
                        (["--guess", "0,0.1"], "--guess"),
                        (["--guess", "0,0.1,1.5"], "--guess"),
                        (["--material", "Lowfat Milk", "--electrons", "-1"], "--electrons"),
-                       (["--material", "Lowfat Milk", "--fit", "both"], "--fit")]:
+                       (["--material", "Lowfat Milk", "--fit", "both"], "--fit"),
+                       (["--material", "Lowfat Milk", "--ms-spp", "4"], "--ms-spp"),
+                       (["--material", "Lowfat Milk", "--fit-ms-spp", "0"], "--fit-ms-spp")]:
         rc, err = run_cli(capsys, "plan", "--setup", str(setup), *argv)
         assert rc == 2 and word in err and len(err.splitlines()) == 1, (argv, err)
 
