@@ -23,6 +23,15 @@ reported beside the whole as the measure of what is left: −14.0 / −15.7 / �
 against −17.8 / −19.6 / −21.4 % with all 128 (stop 27: mitsuba 3.9.1, the box-mean model pixels;
 −19.1 / −19.2 / −19.7 % on our renderer's photograph, bench_multiple).
 
+Lowfat milk at its published 16 ml (stop 29; 97–180 % multiple scattering, the regime where
+it dominates, fit.multiple) shares the clear water's seeds with espresso (the same scene).
+Its 128 seeds took 20 minutes (7–10 s a seed). The single-scattering fit is 41–49 % low in
+σs on them, as on our renderer's photograph (43–51 %). The corrected fit (our renderer's
+map) gives σs −1.7 / −0.7 / −0.6 % and σt −1.2 / −0.2 / −0.3 %; at correction seed 5021,
+σs −0.7 / −1.0 / −0.3 %. So the correction where multiple scattering dominates is not an
+error shared by our two renderers. The quarter's single fit of R fell into the channel's
+unphysical minimum (σs +73 %, g −1.8): the heavy tail again.
+
 Run: ``python benchmarks/bench_mitsuba_fit.py [WORKDIR]`` (needs ``pip install mitsuba``).
 """
 
@@ -46,15 +55,15 @@ from model.imageio import write_exr  # noqa: E402
 from model.materials import find_material  # noqa: E402
 from model.scene import default_scene  # noqa: E402
 
-CASES = [("espresso", "Espresso", 8.0)]
+# (label, material, ml in 23 l, the correction's seeds (`dilumen fit --seed`): the first the
+# table's, the others show how far the correction's Monte Carlo noise alone moves σs on the
+# same photographs; two for lowfat milk, whose corrected fits take 6-9 minutes each)
+CASES = [("espresso", "Espresso", 8.0, (0, 5021, 6021, 7021)), ("lowfat milk", "Lowfat Milk", 16.0, (0, 5021))]
 RESOLUTION = (64, 64)
 SPP, SEEDS = 512, 128  # Mitsuba paths per pixel per seed, and seeds (module docstring)
 SEED0 = 5000
 RADIANCE = 1.0e6
 MS_SPP = 1024  # `dilumen fit`'s default
-# The correction's own seeds (`dilumen fit --seed`): the first is the table's, the others show
-# how far the correction's Monte Carlo noise alone moves σs on the same photographs.
-CORRECTION_SEEDS = (0, 5021, 6021, 7021)
 
 
 def _seed_stack(scene, medium, folder: Path, name: str) -> tuple[np.ndarray, float]:
@@ -115,6 +124,10 @@ def _errors(result: dict, truth: dict) -> list[dict]:
 
 
 def _fit(folder: Path, setup: Path, mode: str, photos: str, out: str, seed: int = 0) -> tuple[dict, float]:
+    done = folder / out / "fit.json"
+    if os.environ.get("DILUMEN_BENCH_REUSE") and done.exists():  # with a WORKDIR: report the fits already there
+        seconds = folder / f"{out}.seconds"
+        return json.loads(done.read_text()), float(seconds.read_text()) if seconds.exists() else float("nan")
     t0 = time.perf_counter()
     rc = dilumen(["fit", str(folder / f"measurement{photos}.exr"), "--variance",
                   str(folder / f"measurement{photos}_var.exr"), "--reference", str(folder / f"reference{photos}.exr"),
@@ -122,10 +135,12 @@ def _fit(folder: Path, setup: Path, mode: str, photos: str, out: str, seed: int 
                   "--multiple-scattering", mode, "--ms-spp", str(MS_SPP), "--seed", str(seed), "--out", str(folder / out)])
     if rc != 0:
         raise RuntimeError(f"dilumen fit exited {rc}")
-    return json.loads((folder / out / "fit.json").read_text()), time.perf_counter() - t0
+    seconds = time.perf_counter() - t0
+    (folder / f"{out}.seconds").write_text(f"{seconds:.1f}\n")
+    return json.loads(done.read_text()), seconds
 
 
-def _case(work: Path, label: str, material: str, volume: float) -> dict:
+def _case(work: Path, label: str, material: str, volume: float, seeds: tuple) -> dict:
     folder = work / ("mitsuba_" + label.replace(" ", "_"))
     folder.mkdir(parents=True, exist_ok=True)
     scene = default_scene(resolution=RESOLUTION)
@@ -133,15 +148,18 @@ def _case(work: Path, label: str, material: str, volume: float) -> dict:
     setup.write_text(scene_to_toml(scene))
     medium = find_material(material).medium(volume, 23000.0)
     t_render = _mitsuba_pair(scene, medium, folder)
-    out = {"label": label, "volume": volume, "t_render": t_render}
+    out = {"label": label, "volume": volume, "t_render": t_render, "seeds": seeds}
     truth = {ch: {"sigma_s": float(medium.sigma_s[i]), "sigma_t": float(medium.sigma_t[i]), "g": float(medium.g[i])}
              for i, ch in enumerate(scene.channels)}
     for mode in ("check", "correct"):
-        result, out[f"t_{mode}"] = _fit(folder, setup, mode, "", f"fit_{mode}")
+        result, out[f"t_{mode}"] = _fit(folder, setup, mode, "", f"fit_{mode}", seed=seeds[0] if mode == "correct" else 0)
         out[mode] = _errors(result, truth)
+        if mode == "correct":
+            out["dominant"] = any((d.get("multiple_scattering_correction") or {}).get("dominant_multiple_scattering")
+                                  for d in result["diagnostics"].values())
     out["check_q"] = _errors(_fit(folder, setup, "check", "_q", "fit_check_q")[0], truth)
     out["reseeded"] = [_errors(_fit(folder, setup, "correct", "", f"fit_correct_{s}", seed=s)[0], truth)
-                       for s in CORRECTION_SEEDS[1:]]
+                       for s in seeds[1:]]
     return out
 
 
@@ -157,22 +175,23 @@ def run(work: Path | None = None) -> str:
             cases = [_case(Path(tmp), *c) for c in CASES]
     else:
         cases = [_case(work, *c) for c in CASES]
-    lines = []
-    within = total = 0
+    lines, counts = [], []
     for c in cases:
+        within = total = 0
         for i, (ss, co, sq) in enumerate(zip(c["check"], c["correct"], c["check_q"])):
             others = [r[i] for r in c["reseeded"]]
             runs = [co] + others
             within += sum(bench_multiple._meets(r) for r in runs)
             total += len(runs)
-            reseeded = " / ".join(f"{r['sigma_s']:+.1%}" for r in others)
+            reseeded = " / ".join(f"{r['sigma_s']:+.1%}, {r['sigma_t']:+.1%}" for r in others)
             lines.append(f"| {c['label']} ({c['volume']:g} ml) | {ss['channel']} | "
                          f"{(co['ms'] or 0):.0%} | {ss['sigma_s']:+.1%} / {ss['sigma_t']:+.1%} / {ss['g']:+.3f} | "
                          f"{sq['sigma_s']:+.1%} | "
                          f"{co['sigma_s']:+.1%} ± {co['sigma_s_std']:.1%} / {co['sigma_t']:+.1%} ± "
                          f"{co['sigma_t_std']:.1%} / {co['g']:+.3f} ± {co['g_std']:.3f} | {co['iterations']}"
-                         f"{'' if co['converged'] else ' (not converged)'} | "
+                         f"{'' if co['converged'] else ' (not converged)'}{' (dominant)' if c['dominant'] else ''} | "
                          f"{reseeded} |")
+        counts.append(f"{c['label']} {within} of {total} (seeds {', '.join(str(s) for s in c['seeds'])})")
     times = ", ".join(f"{c['label']}: Mitsuba {c['t_render']:.0f} s"
                       f"{' (its seeds kept from an earlier run)' if c['t_render'] == 0 else ''}, single "
                       f"{c['t_check']:.0f} s, corrected {c['t_correct']:.0f} s" for c in cases)
@@ -181,20 +200,22 @@ def run(work: Path | None = None) -> str:
 Mitsuba 3 (scalar_rgb, volpath) renders the reference and the measurement
 ({RESOLUTION[0]}×{RESOLUTION[1]}, {SEEDS} seeds × {SPP} paths per pixel, the same seeds for both,
 variance from the seeds' spread); `dilumen fit` with the single-scattering model and with
-`--multiple-scattering correct` ({MS_SPP} paths per pixel of our renderer per correction).
+`--multiple-scattering correct` ({MS_SPP} paths per pixel of our renderer per correction; where
+multiple scattering dominates, "(dominant)", the corrections grow to 4× that, fit.multiple).
 Errors of σs / σt (relative) / g (absolute); MS the share the correction found; "σs, ¼" the
 single-scattering fit's σs on the mean of the first {SEEDS // 4} seeds alone, which shows
 how far Mitsuba's heavy-tailed pixels are from converged (module docstring); "other
-correction seeds" the corrected σs with `--seed` {", ".join(str(s) for s in CORRECTION_SEEDS[1:])}
-(the same photographs: the correction's Monte Carlo noise alone).
+correction seeds" the corrected σs, σt with the other `--seed`s of the case (the same
+photographs: the correction's Monte Carlo noise alone).
 
-| case | ch | MS | single scattering σs / σt / g | σs, ¼ | corrected σs / σt / g | corrections | other correction seeds, σs |
+| case | ch | MS | single scattering σs / σt / g | σs, ¼ | corrected σs / σt / g | corrections | other correction seeds, σs, σt |
 |---|---|---|---|---|---|---|---|
 {chr(10).join(lines)}
 
-Channel-runs within 3 % in σs and σt and 0.02 in g, over the {len(CORRECTION_SEEDS)} correction seeds: {within} of {total}.
+Channel-runs within 3 % in σs and σt and 0.02 in g: {"; ".join(counts)}.
 
-Times: {times}. Mitsuba's 2 × {SEEDS} renders take about 45 minutes here (9.5–11 s a seed).
+Times: {times}. Mitsuba renders 7–11 s a seed here (2 × {SEEDS} seeds a case; the clear
+water's are the same scene and seeds for every case).
 """
 
 

@@ -250,6 +250,7 @@ data_synthetic.montecarlo).
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -267,7 +268,7 @@ from .problem import FitProblem, ms_growth, to_theta
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance",
            "similarity_start", "fixed_point_gain", "through_fixed_point", "widen_draws", "unphysical_channels",
-           "borrowed_start", "dominant_settings"]
+           "borrowed_start", "dominant_settings", "dominant_per_batch"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths, and, for
@@ -344,6 +345,13 @@ def dominant_settings(settings: MsSettings) -> MsSettings:
     derivative tallies, κ = 0, σa ≥ 0, the narrow window."""
     return dataclasses.replace(settings, derivatives=True, slopes="rings", kappa_std=1e-6, absorption_floor=1e-3,
                                window=min(settings.window, 0.7), variance="rings", weigh_noise=True)
+
+
+def dominant_per_batch(settings: MsSettings) -> int:
+    """Paths per pixel of a batch where multiple scattering dominates (``dominant_batches``)."""
+    if settings.dominant_batch_spp is not None:
+        return settings.dominant_batch_spp
+    return max(settings.spp // settings.dominant_batches[0], 1)
 
 
 @dataclass
@@ -458,6 +466,21 @@ def _smoothed(img: np.ndarray, window: float, centre: tuple[float, float]) -> np
     return (1 - f) * blurred[j, rows, cols] + f * blurred[j + 1, rows, cols]
 
 
+def _render_batches(render: RenderAllOrders, scene: Scene, medium: Medium, radiance: np.ndarray, spp: int,
+                    seeds: list) -> list:
+    """``render`` at every seed, a few at a time: a Monte Carlo run ends on a tail of few
+    live paths, during which the cores idle, and overlapping runs fill it (8 batches of 128
+    paths of espresso at 64×64 on 2 cores: 21.5 s one after another, 16.9 s three at a
+    time; each run's image is the same bit for bit)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    workers = min(len(seeds), (os.cpu_count() or 1) + 1)
+    if workers <= 1:
+        return [render(scene, medium, radiance, spp, s) for s in seeds]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(lambda s: render(scene, medium, radiance, spp, s), seeds))
+
+
 def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrders,
                       settings: MsSettings = MsSettings(), seed: int | None = None) -> MsCorrection:
     """r₀(x) and the slopes of log r at the estimate q (C, 5), from ``settings.batches``
@@ -491,7 +514,7 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     medium = medium_at(q)
     radiance = np.exp(q[:, 3])
     spp = max(settings.spp // settings.batches, 1)
-    runs = [render(small, medium, radiance, spp, seed + b) for b in range(settings.batches)]
+    runs = _render_batches(render, small, medium, radiance, spp, [seed + b for b in range(settings.batches)])
     q_single = np.concatenate([q[:, :4], np.zeros((len(q), 1))], axis=1)  # κ = 0: the medium's own σt
     model, t = _model_at(dataclasses.replace(problem, ms_terms=None), q_single)
     ss = model - t * problem.reference  # (C, P) the model's single-scattered glow
@@ -1074,8 +1097,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     dominant = settings.dominant_above is not None and bool(np.any(share > settings.dominant_above))
     if dominant:
         settings = dominant_settings(settings)
-        per_batch = (settings.dominant_batch_spp if settings.dominant_batch_spp is not None
-                     else max(settings.spp // settings.dominant_batches[0], 1))
+        per_batch = dominant_per_batch(settings)
     # A channel whose single-scattering fit is unphysical (σa well below 0) starts from its
     # neighbours' albedo and g instead: from its own minimum, or the similarity start of it,
     # the iteration stayed there.
