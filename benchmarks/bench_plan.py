@@ -6,6 +6,13 @@ camera simulator, `dilumen measure`) at that amount and at the published 16 ml i
 fitted by `dilumen fit`, single scattering with the check and with the correction (at 16 ml
 from bench_multiple's work folder when it is there). The recommendation, fitted as it was
 planned for, should be at least as accurate as the published dilution's better fit.
+
+Since stop 29 the plan, planned for the corrected fit, recommends 17.9 ml, near the
+published 16 ml (before, 2.68 ml): the two are then within each other's noise, and one fit
+of each says little about which is better (at 17.9 ml σs −2.6 / −2.0 / −1.1 %, at 16 ml
+−0.8 / −0.6 / −0.4 %, with R's std 2.1 % at both). The photographs' own Monte Carlo noise
+(8192 paths per pixel) is most of the fits' residual: the reduced χ² with the camera's
+variances is 41–46.
 """
 
 from __future__ import annotations

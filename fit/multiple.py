@@ -214,6 +214,15 @@ weights from every fit's own residuals, and corrections of 4, 8, 16, 16, ... bat
   (the σs scaling, with the ring variance) within 3.0 %, espresso's B −0.4 %.
   At the correction seed 5021: regular milk σs −0.25/+0.22/−0.10 %, σt within 0.4 % (564 s,
   converged in 5); lowfat milk σs −1.2/−1.4/+0.05 %, σt within 1.44 % (452 s, not converged).
+- On Mitsuba 3's photograph of lowfat milk at 16 ml (RESULTS, "Fits of Mitsuba 3
+  photographs"; 128 seeds of 512 paths): σs −1.7/−0.7/−0.6 %, σt −1.2/−0.2/−0.3 %, g within
+  0.001 (323 s, the batches rendered three at a time, ``_render_batches``); at seed 5021 σs
+  −0.7/−1.0/−0.3 %. Not an error our two renderers share, then.
+- The time is the Monte Carlo's: 251 of 266 s in a run of 4, 8, 12, 12, 12 batches on the
+  bench's lowfat photo (5.2 s a batch of 256 paths per pixel at 64×64). That schedule gave
+  σs −1.6/−1.1/−0.1 % there in 316 s, regular milk −0.2/+0.3/−0.2 % in 196 s (3
+  corrections); without pooling (``pool_within`` 1) lowfat wandered by the 12-batch maps'
+  noise, R −9.8 %. The default stays 4, 8, 16: the accuracy is the pooled paths'.
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first

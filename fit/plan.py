@@ -43,7 +43,13 @@ it is smaller than the corrected fit reports on Monte Carlo photographs (lowfat 
 that covariance up (fit.lsq's Birge factor); the plan's std there is mostly the Monte Carlo part
 (0.6 / 0.3 / 0.4 % in σs at 16 ml), against the measured errors' rms of 0.85 / 0.9 / 0.3 %
 over three correction seeds: up to 2.7× too small (G), a ranking of the amounts more than a
-promise.
+promise. Lowfat milk gets 17.9 ml at 64×64 (225 % multiple scattering; the expected std
+1.3 / 1.6 %, the next amounts down 12.3 ml at 1.7 % and 8.4 ml at 2.1 %); rendered and fitted
+(8192 paths per pixel, the camera simulator), σs −2.6 / −2.0 / −1.1 % and σt within 2.7 % at a
+reported std of 2.1 % in R, against 0.8 / 0.7 % at the published 16 ml (R's std 2.1 % there
+too): within each other's noise, the plan's expected std smaller than the fits report (their
+photos carry their own Monte Carlo noise, which the plan's camera does not: the reduced χ²
+with the camera's variances is 41–46 in both corrected fits).
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
 every pixel in some frame to between a quarter and all of the sensor's full well, so its
