@@ -514,6 +514,8 @@ def cmd_plan(args) -> int:
         raise UsageError(f"--ms-spp: must be at least 8, got {args.ms_spp}")
     if args.fit_ms_spp < 8:
         raise UsageError(f"--fit-ms-spp: must be at least 8, got {args.fit_ms_spp}")
+    if args.ms_size < 8:
+        raise UsageError(f"--ms-size: must be at least 8 pixels, got {args.ms_size}")
 
     def share(sc, medium):
         ms = multiple_scattering_share(sc, medium, 1.0, spp=args.ms_spp, size=48, seed=args.seed)

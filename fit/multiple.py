@@ -209,8 +209,8 @@ weights from every fit's own residuals, and corrections of 4, 8, 16, 16, ... bat
 - The benchmark (RESULTS, "Beyond single scattering", `dilumen fit`'s default 1024 paths):
   15 of 15 channels within the targets, all with σs's and σt's std within 3 %: regular
   milk (197–304 %) σs −0.1/+0.4/−0.1 %, σt within 0.5 %, g within 0.002, converged in 4
-  corrections, 354 s; lowfat milk (98–183 %) σs −0.8/−0.6/−0.4 %, σt within 0.7 %, g within
-  0.002, 5 corrections (the fifth still moved), 411 s; apple juice, shampoo and espresso
+  corrections, 354 s (277 s with ``_render_batches``); lowfat milk (98–183 %) σs −0.8/−0.6/−0.4 %,
+  σt within 0.7 %, g within 0.002, 5 corrections (the fifth still moved), 411 s (330 s); apple juice, shampoo and espresso
   (the σs scaling, with the ring variance) within 3.0 %, espresso's B −0.4 %.
   At the correction seed 5021: regular milk σs −0.25/+0.22/−0.10 %, σt within 0.4 % (564 s,
   converged in 5); lowfat milk σs −1.2/−1.4/+0.05 %, σt within 1.44 % (452 s, not converged).
@@ -223,6 +223,12 @@ weights from every fit's own residuals, and corrections of 4, 8, 16, 16, ... bat
   σs −1.6/−1.1/−0.1 % there in 316 s, regular milk −0.2/+0.3/−0.2 % in 196 s (3
   corrections); without pooling (``pool_within`` 1) lowfat wandered by the 12-batch maps'
   noise, R −9.8 %. The default stays 4, 8, 16: the accuracy is the pooled paths'.
+- Lowfat milk's σs came out low in 17 of 18 channel-runs over six fits (mean −0.9 %, R
+  −2.6…−0.3 %, within R's std of 2 %). Not for want of corrections: allowed eight, the bench's
+  photo stopped after seven (moves within the Monte Carlo noise) at σs −1.6/0.0/−0.3 %, R's
+  iterates from the fifth on −1.3, −2.0, −2.3, −1.6 %, in 817 s. Open: the photographs' and the
+  maps' heavy tails far from the bulb (a mean of few paths lies below the true one there, as
+  on Mitsuba's photographs) are the suspects.
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first

@@ -319,7 +319,8 @@ def test_plan_for_either_fit_and_bad_requests(tmp_path, capsys):
                        (["--material", "Lowfat Milk", "--electrons", "-1"], "--electrons"),
                        (["--material", "Lowfat Milk", "--fit", "both"], "--fit"),
                        (["--material", "Lowfat Milk", "--ms-spp", "4"], "--ms-spp"),
-                       (["--material", "Lowfat Milk", "--fit-ms-spp", "0"], "--fit-ms-spp")]:
+                       (["--material", "Lowfat Milk", "--fit-ms-spp", "0"], "--fit-ms-spp"),
+                       (["--material", "Lowfat Milk", "--ms-size", "4"], "--ms-size")]:
         rc, err = run_cli(capsys, "plan", "--setup", str(setup), *argv)
         assert rc == 2 and word in err and len(err.splitlines()) == 1, (argv, err)
 
