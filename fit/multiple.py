@@ -223,6 +223,12 @@ weights from every fit's own residuals, and corrections of 4, 8, 16, 16, ... bat
   σs −1.6/−1.1/−0.1 % there in 316 s, regular milk −0.2/+0.3/−0.2 % in 196 s (3
   corrections); without pooling (``pool_within`` 1) lowfat wandered by the 12-batch maps'
   noise, R −9.8 %. The default stays 4, 8, 16: the accuracy is the pooled paths'.
+- The quick look sees the share at the single-scattering estimate, which is low where the
+  share is high (its σs is): espresso at 18.5 ml (`dilumen plan`'s recommendation, 58–64 %
+  at the truth) looked below 50 %, and fitted in the σs scaling came out σs +15/+23/+8 %
+  (± 8–13 %, gain 0.3–0.46). So a correction whose own share is above ``dominant_above``
+  switches the fit to this regime, and is rendered again in it (stop 29): σs −0.5/−2.3/−1.1 %,
+  σt within 0.9 %, g within 0.003, in 265 s (the single-scattering fit 34–36 % low).
 - Lowfat milk's σs came out low in 17 of 18 channel-runs over six fits (mean −0.9 %, R
   −2.6…−0.3 %, within R's std of 2 %). Not for want of corrections: allowed eight, the bench's
   photo stopped after seven (moves within the Monte Carlo noise) at σs −1.6/0.0/−0.3 %, R's
@@ -1065,7 +1071,9 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
 
     The first correction is rendered at the single-scattering estimate, or, where a quick
     look finds multiple scattering above ``settings.similarity_above``, at
-    ``similarity_start`` of it (module docstring).
+    ``similarity_start`` of it (module docstring). The fit takes ``dominant_settings``
+    where the quick look, or the share of a correction rendered with the derivative
+    tallies, exceeds ``settings.dominant_above`` (that correction is then rendered again).
 
     The estimate q at which a correction is rendered and the corrected fit F(q) that it
     gives agree at the fixed point: the iteration stops when σs, σt and g of F(q) lie
@@ -1140,6 +1148,19 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
             batches = settings.dominant_batches[min(it, len(settings.dominant_batches)) - 1]
             this = dataclasses.replace(settings, batches=batches, spp=batches * per_batch)
         new = render_correction(problem, at, render, this, seed=settings.seed + 1000 * it)
+        if (not dominant and settings.dominant_above is not None and new.tally_slopes is not None
+                and np.any(np.nan_to_num(new.share) > settings.dominant_above)):
+            # The quick look saw the share at the single-scattering estimate, which is low
+            # where multiple scattering is strong (espresso at 18.5 ml: below 50 % there, 58-64 %
+            # at the truth; fitted on in the σs scaling, σs came out 8-23 % high, ± 7-13 %):
+            # the correction's own share decides too, and this correction is rendered again
+            # in the regime for it (if the renderer gives the tallies that regime needs).
+            dominant = True
+            settings = dominant_settings(settings)
+            per_batch = dominant_per_batch(settings)
+            batches = settings.dominant_batches[min(it, len(settings.dominant_batches)) - 1]
+            this = dataclasses.replace(settings, batches=batches, spp=batches * per_batch)
+            new = render_correction(problem, at, render, this, seed=settings.seed + 1000 * it + 500)
         rendered.append((at, new))
         near = [i for i, (q_c, _) in enumerate(rendered[:-1])
                 if cov_total is not None and settings.pool_within > 0

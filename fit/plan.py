@@ -49,7 +49,11 @@ promise. Lowfat milk gets 17.9 ml at 64×64 (225 % multiple scattering; the expe
 reported std of 2.1 % in R, against 0.8 / 0.7 % at the published 16 ml (R's std 2.1 % there
 too): within each other's noise, the plan's expected std smaller than the fits report (their
 photos carry their own Monte Carlo noise, which the plan's camera does not: the reduced χ²
-with the camera's variances is 41–46 in both corrected fits).
+with the camera's variances is 41–46 in both corrected fits). Espresso gets 18.5 ml (58–64 %
+multiple scattering, against the published 8 ml at 22–25 %): rendered and fitted, σs −0.5 /
+−2.3 / −1.1 %, σt within 0.9 %, against +1.6 / +0.7 / −0.4 % at 8 ml — once the fit, too,
+takes the dominant regime there (fit.multiple: its quick look had not, and σs came out 8–23 %
+high).
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
 every pixel in some frame to between a quarter and all of the sensor's full well, so its

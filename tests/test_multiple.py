@@ -798,3 +798,33 @@ def test_where_multiple_scattering_dominates_the_fit_takes_the_tallies_slopes():
     assert np.all(np.abs(np.tanh(fitted.lsq.q[:, 2]) - g) < 0.01)
     assert np.all(np.abs(fitted.single.q[:, 1] / sigma_s - 1) > 0.3)
     assert correction_summary(fitted, problem.channels)["R"]["dominant_multiple_scattering"] is True
+
+
+def test_the_first_correction_can_switch_to_the_dominant_regime():
+    # The quick look sees the share at the single-scattering estimate, which is low where
+    # multiple scattering is strong (espresso at 18.5 ml). A stand-in whose quick look (16
+    # paths) finds no excess at all: the first correction's own share switches the fit to
+    # dominant_settings, and that correction is rendered again in that regime.
+    problem, medium = _ms_photos(resolution=32)
+    looks = []
+
+    def render(scene, medium, radiance, spp, seed):
+        glow, _ = render_components(prepare_render(scene), medium, radiance)
+        single = np.asarray(glow, np.float64)
+        extra = _multiple(single, medium.sigma_s) * (0.0 if spp <= 16 else 1.0)
+        looks.append(spp <= 16)
+        extra = extra * (1 + 0.05 * np.random.default_rng(seed).standard_normal(extra.shape))
+        tallies = np.stack([2.0 * extra, 150.0 * extra, -0.5 * extra, 150.0 * single, -0.5 * single], axis=-1)
+        return single + extra, single, tallies
+
+    settings = MsSettings(size=32, spp=128, batches=4, dominant_batches=(2, 4), dominant_batch_spp=32,
+                          dominant_above=0.1, max_iterations=3)
+    fitted = fit_with_ms_correction(problem, render, settings)
+    assert looks[0] and not any(looks[1:])  # one quick look, with nothing in it
+    assert fitted.dominant and fitted.derivatives and fitted.problem.kappa_std < 1e-3
+    np.testing.assert_allclose(fitted.correction.slopes[:, 0][fitted.correction.single_glow > 0], 1.0, rtol=1e-6)
+    # 4 batches of the first correction in the σs scaling, then 2 again in the dominant regime, 4, 4
+    assert len(looks) == 1 + 4 + sum([2, 4, 4][:fitted.iterations])
+    # without the tallies the regime cannot be taken, and the fit stays in the σs scaling
+    plain = fit_with_ms_correction(problem, lambda *a: render(*a)[:2], settings)
+    assert not plain.dominant and not plain.derivatives
