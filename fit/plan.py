@@ -193,9 +193,10 @@ def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders
     photo's part; ``mc_covariance`` scaled from ``spp`` to the paths of the fit's last
     correction (``settings.spp``, in the dominant regime the last of ``dominant_batches``) the
     correction's; both through the fixed point (``through_fixed_point``), as the fit reports
-    them. The photo's part is that of the corrected model, whose glow grows faster than σs
-    where multiple scattering dominates and lets σs and σt move together (fit.multiple:
-    lowfat milk's R at 16 ml, σs's std 2 % against 0.3 % of the single-scattering model)."""
+    them. The fit's regime is the one its corrections would choose at the truth (a
+    correction's own share above ``dominant_above`` switches it, fit.multiple). Lowfat milk at
+    16 ml (64×64): σs's std 0.09–0.14 % from the photo, 0.3–0.6 % with the Monte Carlo part;
+    the fits of Monte Carlo photographs report more (module docstring)."""
     geom = prepare_render(scene) if geom is None else geom
     ref, meas = _photos(scene, geom, medium, electrons)
     problem = build_problem(scene, meas, ref, geom=geom)
