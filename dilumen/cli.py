@@ -347,10 +347,8 @@ def cmd_fit(args) -> int:
     scene = load_setup(args.setup)
     if args.model_error < 0:
         raise UsageError(f"--model-error: must be at least 0, got {args.model_error}")
-    if args.ms_spp < 8:
-        raise UsageError(f"--ms-spp: must be at least 8, got {args.ms_spp}")
-    if args.ms_size < 8:
-        raise UsageError(f"--ms-size: must be at least 8 pixels, got {args.ms_size}")
+    _at_least("--ms-spp", args.ms_spp, 8)
+    _at_least("--ms-size", args.ms_size, 8, " pixels")
     if args.mcmc and (args.walkers < 8 or args.steps < 1):  # before the fit, not after it
         raise UsageError(f"--walkers must be at least 8 and --steps at least 1 (got {args.walkers}, {args.steps})")
     concentration = None
@@ -472,6 +470,12 @@ def _parse_add(text: str) -> tuple[str, float]:
     return name.strip(), ml
 
 
+def _at_least(option: str, value: int, least: int, unit: str = "") -> None:
+    """A usage error unless an integer option is at least ``least``."""
+    if value < least:
+        raise UsageError(f"{option}: must be at least {least}{unit}, got {value}")
+
+
 def cmd_plan(args) -> int:
     import json
 
@@ -510,12 +514,9 @@ def cmd_plan(args) -> int:
         natural = Medium.hg(np.full(c, sigma_a), np.full(c, sigma_s), np.full(c, g))
         label = f"guess {args.guess}"
 
-    if args.ms_spp < 8:
-        raise UsageError(f"--ms-spp: must be at least 8, got {args.ms_spp}")
-    if args.fit_ms_spp < 8:
-        raise UsageError(f"--fit-ms-spp: must be at least 8, got {args.fit_ms_spp}")
-    if args.ms_size < 8:
-        raise UsageError(f"--ms-size: must be at least 8 pixels, got {args.ms_size}")
+    _at_least("--ms-spp", args.ms_spp, 8)
+    _at_least("--fit-ms-spp", args.fit_ms_spp, 8)
+    _at_least("--ms-size", args.ms_size, 8, " pixels")
 
     def share(sc, medium):
         ms = multiple_scattering_share(sc, medium, 1.0, spp=args.ms_spp, size=48, seed=args.seed)

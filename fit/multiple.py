@@ -289,7 +289,7 @@ from .problem import FitProblem, ms_growth, to_theta
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance",
            "similarity_start", "fixed_point_gain", "through_fixed_point", "widen_draws", "unphysical_channels",
-           "borrowed_start", "dominant_settings", "dominant_per_batch"]
+           "borrowed_start", "dominant_settings", "dominant_correction"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths, and, for
@@ -368,11 +368,14 @@ def dominant_settings(settings: MsSettings) -> MsSettings:
                                window=min(settings.window, 0.7), variance="rings", weigh_noise=True)
 
 
-def dominant_per_batch(settings: MsSettings) -> int:
-    """Paths per pixel of a batch where multiple scattering dominates (``dominant_batches``)."""
-    if settings.dominant_batch_spp is not None:
-        return settings.dominant_batch_spp
-    return max(settings.spp // settings.dominant_batches[0], 1)
+def dominant_correction(settings: MsSettings, it: int) -> MsSettings:
+    """The settings of the ``it``-th correction (from 1) where multiple scattering dominates:
+    ``dominant_batches[it - 1]`` (the last repeated) batches of ``dominant_batch_spp`` paths
+    per pixel (None: ``spp`` over the first's batches)."""
+    per_batch = (settings.dominant_batch_spp if settings.dominant_batch_spp is not None
+                 else max(settings.spp // settings.dominant_batches[0], 1))
+    batches = settings.dominant_batches[min(it, len(settings.dominant_batches)) - 1]
+    return dataclasses.replace(settings, batches=batches, spp=batches * per_batch)
 
 
 @dataclass
@@ -1120,7 +1123,6 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     dominant = settings.dominant_above is not None and bool(np.any(share > settings.dominant_above))
     if dominant:
         settings = dominant_settings(settings)
-        per_batch = dominant_per_batch(settings)
     # A channel whose single-scattering fit is unphysical (σa well below 0) starts from its
     # neighbours' albedo and g instead: from its own minimum, or the similarity start of it,
     # the iteration stayed there.
@@ -1143,10 +1145,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # (with the same seeds every time it stayed, and the estimate wandered by 0.5-1.4
         # std). (A first correction of a quarter of the batches, to carry the estimate most
         # of the way cheaply, threw σt 20-35 % off on shampoo and espresso.)
-        this = settings
-        if dominant:
-            batches = settings.dominant_batches[min(it, len(settings.dominant_batches)) - 1]
-            this = dataclasses.replace(settings, batches=batches, spp=batches * per_batch)
+        this = dominant_correction(settings, it) if dominant else settings
         new = render_correction(problem, at, render, this, seed=settings.seed + 1000 * it)
         if (not dominant and settings.dominant_above is not None and new.tally_slopes is not None
                 and np.any(np.nan_to_num(new.share) > settings.dominant_above)):
@@ -1157,9 +1156,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
             # in the regime for it (if the renderer gives the tallies that regime needs).
             dominant = True
             settings = dominant_settings(settings)
-            per_batch = dominant_per_batch(settings)
-            batches = settings.dominant_batches[min(it, len(settings.dominant_batches)) - 1]
-            this = dataclasses.replace(settings, batches=batches, spp=batches * per_batch)
+            this = dominant_correction(settings, it)
             new = render_correction(problem, at, render, this, seed=settings.seed + 1000 * it + 500)
         rendered.append((at, new))
         near = [i for i, (q_c, _) in enumerate(rendered[:-1])

@@ -76,7 +76,7 @@ from model import Medium, Scene, prepare_render, render_components
 from model.bundle import Bundle
 
 from .lsq import _jacobian_physical, _model_at, fit_least_squares, physical_std
-from .multiple import (MsSettings, RenderAllOrders, _start, corrected_problem, dominant_per_batch, dominant_settings,
+from .multiple import (MsSettings, RenderAllOrders, _start, corrected_problem, dominant_correction, dominant_settings,
                        fixed_point_gain, mc_covariance, render_correction, through_fixed_point)
 from .problem import build_problem
 
@@ -136,6 +136,14 @@ def _truth_q(problem, medium: Medium) -> np.ndarray:
                      np.arctanh(np.asarray(medium.g, float)), problem.log_source, np.zeros(problem.n_channels)], axis=-1)
 
 
+def _planned_problem(scene: Scene, medium: Medium, electrons: float, geom=None):
+    """The single-scattering problem of the noise model's photos of ``medium`` and its q at the truth."""
+    geom = prepare_render(scene) if geom is None else geom
+    ref, meas = _photos(scene, geom, medium, electrons)
+    problem = build_problem(scene, meas, ref, geom=geom)
+    return problem, _truth_q(problem, medium)
+
+
 def _relative(cov: np.ndarray, q: np.ndarray) -> dict:
     phys = physical_std(cov, q)
     return {"sigma_s": phys[:, 0] / q[:, 1], "sigma_t": phys[:, 1] / (q[:, 0] + q[:, 1]), "g": phys[:, 2]}
@@ -154,10 +162,7 @@ def expected_std(scene: Scene, medium: Medium, electrons: float = 20000.0, geom=
     """The Cramér–Rao standard deviations of σs, σt (relative) and g (absolute), (C,) each,
     of the single-scattering fit of photos of ``medium`` with the HDR noise model above, and
     the photo's dynamic range (bulb over the 5th percentile of the glow in the tank)."""
-    geom = prepare_render(scene) if geom is None else geom
-    ref, meas = _photos(scene, geom, medium, electrons)
-    problem = build_problem(scene, meas, ref, geom=geom)
-    q = _truth_q(problem, medium)
+    problem, q = _planned_problem(scene, medium, electrons, geom)
     w = np.where(problem.mask, 1.0 / np.sqrt(problem.var_measurement + problem.var_reference), 0.0)
     _, jac = _jacobian_physical(problem.geom, jnp.asarray(q), jnp.asarray(problem.measurement), jnp.asarray(w),
                                 tuple(jnp.asarray(a) for a in problem.reference_terms), jnp.asarray(problem.path),
@@ -197,10 +202,7 @@ def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders
     correction's own share above ``dominant_above`` switches it, fit.multiple). Lowfat milk at
     16 ml (64×64): σs's std 0.09–0.14 % from the photo, 0.3–0.6 % with the Monte Carlo part;
     the fits of Monte Carlo photographs report more (module docstring)."""
-    geom = prepare_render(scene) if geom is None else geom
-    ref, meas = _photos(scene, geom, medium, electrons)
-    problem = build_problem(scene, meas, ref, geom=geom)
-    q = _truth_q(problem, medium)
+    problem, q = _planned_problem(scene, medium, electrons, geom)
     # the default model's slopes (the excess scaled with σs) and, beside, the tallies' in rings
     look = dataclasses.replace(settings, spp=spp, batches=min(8, spp), derivatives=False)
     correction = render_correction(problem, q, render, look, seed=seed)
@@ -213,7 +215,7 @@ def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders
             raise ValueError("the plan where multiple scattering dominates needs a renderer that returns the "
                              "derivative tallies (data_synthetic.montecarlo.render_glow_orders with tallies=True)")
         correction = dataclasses.replace(correction, slopes=correction.tally_slopes)
-        fit_spp = settings.dominant_batches[-1] * dominant_per_batch(settings)
+        fit_spp = dominant_correction(settings, len(settings.dominant_batches)).spp
     scale = spp / fit_spp  # the fit's map has this much less Monte Carlo variance
     fixed = corrected_problem(problem, correction, this.weigh_noise, this.kappa_std, this.absorption_floor)
     if fixed.var_model is not None:
