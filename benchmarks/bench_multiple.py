@@ -104,7 +104,9 @@ def _case(work: Path, label: str, material: str, volume: float, spp: int, seed: 
 
 
 def _meets(r: dict) -> bool:
-    return abs(r["sigma_s"]) <= 0.03 and abs(r["sigma_t"]) <= 0.03 and abs(r["g"]) <= 0.02
+    corr = r.get("correction")
+    converged = corr is None or (bool(corr.get("converged")) and corr.get("converged_at", 0) <= 5)
+    return abs(r["sigma_s"]) <= 0.03 and abs(r["sigma_t"]) <= 0.03 and abs(r["g"]) <= 0.02 and converged
 
 
 def _pinned(r: dict) -> bool:
@@ -117,9 +119,10 @@ def _text(cases: list[dict]) -> str:
     for c in cases:
         for ss, co in zip(c["check"], c["correct"]):
             corr = co["correction"] or {}
+            at = corr.get("converged_at")
             its = (f"{corr.get('iterations', '–')}"
-                   f"{'' if corr.get('converged') else ' (not converged)'}"
-                   f"{' (to the MC noise)' if corr.get('stopped_by') == 'moves_within_monte_carlo_noise' else ''}"
+                   f"{' (not converged)' if not corr.get('converged') else ''}"
+                   f"{f' (converged at {at})' if corr.get('converged') and at is not None else ''}"
                    f"{' (dominant)' if corr.get('dominant_multiple_scattering') else ''}")
             lines.append(
                 f"| {c['label']} ({c['volume']:g} ml) | {ss['channel']} | {ss['ms']:.0%} | "
@@ -156,8 +159,12 @@ multiple scattering above 50 % of the glow ("dominant": the milks), the correcti
 κ = 0 and σa ≥ 0 (`fit.multiple.dominant_settings`). Default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, the published
 dilutions. Errors of σs / σt (relative) / g (absolute), ± the reported std (data and the
 correction's Monte Carlo noise, carried to the iteration's fixed point); MS the share multiple scattering adds to the
-single-scattered glow in the truth's render. Targets of the corrected fit: σs and σt
-within 3 %, g within 0.02, ≤ 5 corrections, < 5 minutes.
+single-scattered glow in the truth's render. Corrections: how many were rendered, and the
+first whose move lay within the Monte Carlo noise of the pooled map's change (or below a
+tenth of a std): converged there, the iteration goes on only while the map's noise is more
+than half of the std of σs or σt (`fit.multiple.MC_STOP_SHARE`). Targets of the corrected fit: σs and
+σt within 3 %, g within 0.02, converged within 5 corrections ("meets" checks these),
+< 5 minutes (Times).
 
 | case | ch | MS | single scattering σs / σt / g | corrected σs / σt / g | corrections | meets |
 |---|---|---|---|---|---|---|

@@ -93,9 +93,18 @@ has seeds of its own, and the batches of all corrections rendered within ``pool_
 std of the latest estimate are pooled into its map, so that the map's noise falls as the iteration settles
 (the same seeds every time — common random numbers — left the estimate wandering by
 0.5–1.4 std: the tracer's discrete choices make the map a discontinuous function of the
-estimate). A move then holds the noise the newest correction adds; once a move lies within
-twice that noise for every parameter, the iteration has nothing left to do but average
-noise, and it stops (``stopped_by``: "moves_within_monte_carlo_noise").
+estimate). A move then holds the noise by which the new pool's map differs from the old
+one's (``_move_noise_factor``: exact for pools of batches of equal paths, nested or not).
+Once a move lies within that noise for every parameter, family-wise at 5 % (``move_threshold``:
+2.77 times it for nine parameters), the fixed point is reached
+to the noise the reported std carries: the iteration has converged (``converged_at``).
+That is the issue's test of a tenth of a std made possible under Monte Carlo noise: the
+move between two maps of fresh paths holds their noise, and where the correction's noise
+is most of the std (espresso, shampoo: 0.5-0.8 of it) that move cannot fall below a tenth
+of a std in five corrections. Converged, the iteration goes on only to average the map's
+noise down, and stops once that noise is below ``MC_STOP_SHARE`` of the std of σs and σt
+(``stopped_by``: "moves_within_monte_carlo_noise"; where multiple scattering dominates,
+not before the schedule's largest correction), or at ``max_iterations``.
 
 Where the setup is mirror-symmetric (``model.scene.image_symmetries``: the DESIGN.md
 setup has the 8 symmetries of the square, a bulb off the axis leaves one mirror or none),
@@ -438,6 +447,7 @@ class MsFit:
     moved: list = field(default_factory=list)  # per iteration: largest move of σs, σt, g in std
     mc_cov: np.ndarray | None = None  # (C, 5, 5) covariance of q due to the correction's Monte Carlo noise
     stopped_by: str = "max_iterations"  # moved_below_tol | moves_within_monte_carlo_noise | max_iterations
+    converged_at: int | None = None  # the first correction whose move lay below tol or within its MC noise
     pooled: int = 1  # corrections pooled into the last map
     derivatives: bool = False  # whether the excess's slopes came from derivative tallies (MsSettings)
     similarity: np.ndarray | None = None  # (C,) bool: channels started from ``similarity_start``
@@ -450,8 +460,9 @@ class MsFit:
 
     @property
     def converged(self) -> bool:
-        """Whether the iteration stopped by one of its rules before ``max_iterations``."""
-        return self.stopped_by != "max_iterations"
+        """Whether a move lay below ``MsSettings.tol`` or within its Monte Carlo noise (the
+        iteration may have gone on from there to average that noise)."""
+        return self.converged_at is not None
 
     @property
     def mc_std(self) -> np.ndarray:
@@ -886,6 +897,29 @@ def moved_by(q_new: np.ndarray, q_old: np.ndarray, cov: np.ndarray) -> float:
     return float(np.max(np.abs(_physical(q_new) - _physical(q_old)) / np.maximum(physical_std(cov, q_new), 1e-150)))
 
 
+MC_STOP_SHARE = 0.5  # converged, the iteration stops once the map's Monte Carlo std is below this share of σs's and σt's
+
+
+def move_threshold(n: int, level: float = 0.05) -> float:
+    """z such that n independent standard normal moves all lie within ±z with probability
+    1 − ``level`` (Šidák): the test of a move against its Monte Carlo noise is family-wise
+    over all channels and parameters (n = 9 for RGB: 2.77; twice the noise for each of
+    nine passes an iteration at its fixed point only 66 % of the time)."""
+    from scipy.special import ndtri
+
+    return float(ndtri(1.0 - 0.5 * (1.0 - (1.0 - level) ** (1.0 / n))))
+
+
+def _move_noise_factor(rendered: list, pool: list, pool_prev: list) -> float:
+    """Var(ē_new − ē_old) / Var(ē_new) of two pooled maps, each the mean of its corrections'
+    batches (of equal paths): σ²(1/k_old + 1/k_new − 2m/(k_old k_new)) over σ²/k_new, with
+    k batches in each and m in both; for pools that nest (m = k_old), k_new/k_old − 1."""
+    batches = [len(c.batch_ratio) for _, c in rendered]
+    k_new, k_old = sum(batches[i] for i in pool), sum(batches[i] for i in pool_prev)
+    shared = sum(batches[i] for i in set(pool) & set(pool_prev))
+    return k_new / k_old + 1.0 - 2.0 * shared / k_old
+
+
 def _start(q: np.ndarray) -> np.ndarray:
     """θ (log σt, logit ϖ, atanh g, log L) of an estimate, to start the next fit from."""
     sigma_t = np.maximum(q[:, 0] + q[:, 1], 1e-12)
@@ -1081,8 +1115,10 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     The estimate q at which a correction is rendered and the corrected fit F(q) that it
     gives agree at the fixed point: the iteration stops when σs, σt and g of F(q) lie
     within ``settings.tol`` standard deviations of q's (the fit's and the correction's
-    Monte Carlo noise together), or when, the map pooling earlier corrections, every move
-    lies within twice the noise the newest correction added (module docstring). The next
+    Monte Carlo noise together); it has converged too when, the map pooling earlier
+    corrections, every move lies within the noise by which the pooled map changed (family-wise at 5 %),
+    and then stops once the map's noise is below ``MC_STOP_SHARE`` of σs's and σt's std (module
+    docstring). The next
     q is F(q), or with ``settings.mixing`` F(q) mixed with the earlier iterates
     (``anderson_step``) in log σs, log σt and atanh g, in units of the fit's standard
     deviations.
@@ -1134,6 +1170,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         borrowed = np.zeros(len(at), bool)
     rendered = []  # (estimate it was rendered at, correction) of every iteration
     stopped_by = "max_iterations"
+    converged_at = None  # the first correction whose move lay below tol or within its Monte Carlo noise
     correction = fixed = lsq = first = None
     scale = cov_total = None
     pool_prev = []
@@ -1184,21 +1221,29 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         history.append(lsq.q)
         if moved[-1] < settings.tol:
             stopped_by = "moved_below_tol"
+            converged_at = it if converged_at is None else converged_at
             break
         # Once the map pools earlier corrections, a move may be nothing but the Monte Carlo
-        # noise the newest one added: then the iteration has nothing left to do but average
-        # noise (which the reported std carries). The move's own noise: for pools that nest,
-        # Cov(ē_old) − Cov(ē_new) = Cov(ē_new)(k_new / k_old − 1) with k batches each;
-        # otherwise about twice Cov(ē_new). Only a move below one std counts so.
-        if len(pool) >= 2 and pool_prev and moved[-1] <= 1.0:
-            k_new = sum(len(rendered[i][1].batch_ratio) for i in pool)
-            k_old = sum(len(rendered[i][1].batch_ratio) for i in pool_prev)
-            nested = set(pool_prev) <= set(pool)
-            noise = physical_std(cov_mc * ((k_new / k_old - 1.0) if nested else 2.0), lsq.q)
+        # noise by which the new pool's map differs from the old one's: then the fixed point
+        # is reached to that noise (which the reported std carries), and the iteration has
+        # converged (a gate on the largest move, below one std, had kept espresso and shampoo
+        # from it: where the correction's noise is most of the std, the move's noise alone
+        # is 0.5-0.8 std, and the largest of nine such moves ~2).
+        if len(pool) >= 2 and pool_prev and converged_at is None:
+            noise = physical_std(cov_mc * _move_noise_factor(rendered, pool, pool_prev), lsq.q)
             step = np.abs(_physical(lsq.q) - _physical(history[-2]))
-            if np.all(step <= 2.0 * noise):
-                stopped_by = "moves_within_monte_carlo_noise"
-                break
+            if np.all(step <= move_threshold(step.size) * noise):
+                converged_at = it
+        # Converged, it goes on only to average the map's noise down, and stops once that is
+        # less than MC_STOP_SHARE of the std of σs and of σt (with a pool of two, shampoo's σs
+        # had come out 4 % off, ± 2.3 %, the map's noise 0.8 of it); where multiple scattering
+        # dominates, not before the schedule's largest correction (the early, cheap maps only
+        # carry the estimate near the answer).
+        share_mc = physical_std(cov_mc, lsq.q)[:, :2] / physical_std(cov_total, lsq.q)[:, :2]
+        if (converged_at is not None and (not dominant or it >= len(settings.dominant_batches))
+                and np.all(share_mc <= MC_STOP_SHARE)):
+            stopped_by = "moves_within_monte_carlo_noise"
+            break
         pool_prev = pool
         if scale is None:  # std of the coordinates log σs, log σt, atanh g, fixed for the whole iteration
             std = physical_std(lsq.cov, lsq.q)
@@ -1216,6 +1261,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
                               cov_unscaled=through_fixed_point(lsq.cov_unscaled + cov_mc, gain))
     return MsFit(lsq=lsq, problem=fixed, single=single, correction=correction, iterations=len(moved),
                  history=history, moved=moved, mc_cov=through_fixed_point(cov_mc, gain), stopped_by=stopped_by,
+                 converged_at=converged_at,
                  pooled=len(pool), seconds=time.perf_counter() - start,
                  derivatives=settings.derivatives, similarity=similarity, borrowed=borrowed, gain=gain,
                  std_inflation=inflation,
@@ -1237,6 +1283,7 @@ def correction_summary(fit: MsFit, channels) -> dict:
         out[ch] = {"method": "monte carlo ratio with derivative tallies, iterated" if fit.derivatives
                    else "monte carlo ratio, iterated", "iterations": fit.iterations,
                    "converged": bool(fit.converged), "stopped_by": fit.stopped_by,
+                   "converged_at": None if fit.converged_at is None else int(fit.converged_at),
                    "corrections_pooled": int(fit.pooled), "symmetries": int(fit.correction.symmetries),
                    # where the quick look found multiple scattering dominating: tally slopes,
                    # κ = 0, σa ≥ 0 (dominant_settings)

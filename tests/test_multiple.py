@@ -11,12 +11,13 @@ concentrations, in benchmarks/bench_multiple.py.
 
 import dataclasses
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from fit import build_problem, fit_least_squares
-from fit.multiple import (MsCorrection, MsSettings, _smoothed, anderson_step, corrected_problem, fit_with_ms_correction,
+from fit.multiple import (MsCorrection, MsSettings, _move_noise_factor, _smoothed, move_threshold, anderson_step, corrected_problem, fit_with_ms_correction,
                           render_correction, correction_summary,
                           mc_covariance, pool_corrections)
 from model import Medium, prepare_render, render_components
@@ -137,9 +138,9 @@ def test_corrected_fit_recovers_the_truth_the_single_scattering_fit_misses(ms_ph
     assert fitted.converged and fitted.iterations <= 5
     if fitted.stopped_by == "moved_below_tol":
         assert fitted.moved[-1] < 0.1
-    else:  # the last move is the newest correction's Monte Carlo noise, averaged into a pool
-        # (a move counts so only below 1 std; measured 0.66 with κ free, 0.3-0.5 with κ fixed)
-        assert fitted.stopped_by == "moves_within_monte_carlo_noise" and fitted.moved[-1] < 1.0
+    else:  # a move within the Monte Carlo noise of the pooled map's change
+        # (measured 0.66 std with κ free, 0.3-0.5 with κ fixed)
+        assert fitted.converged_at >= 2 and fitted.moved[fitted.converged_at - 1] < 2.0
         assert fitted.pooled >= 2 and len(fitted.correction.batch_ratio) >= 8
     # The stand-in's 5 % noise per pixel reaches the estimates and is counted.
     assert np.all(fitted.mc_std[:, 1] > 0)
@@ -148,6 +149,26 @@ def test_corrected_fit_recovers_the_truth_the_single_scattering_fit_misses(ms_ph
     assert np.all(np.abs(mc_covariance(fitted.problem, fitted.lsq, agree)) < 1e-20)
     share = fitted.correction.share
     assert np.allclose(share, MS_AMPLITUDE * sigma_s, rtol=0.05)
+
+
+def test_the_noise_of_a_move_between_pooled_maps():
+    # Corrections of 4, 8, 16, 16 batches of independent unit-variance noise; pools as the
+    # iteration forms them (nested, sliding, disjoint). The factor must give
+    # Var(mean_new - mean_old) / Var(mean_new), measured over 20000 draws.
+    rng = np.random.default_rng(3)
+    sizes = [4, 8, 16, 16]
+    rendered = [(None, SimpleNamespace(batch_ratio=np.zeros(k))) for k in sizes]
+    draws = [rng.standard_normal((20000, k)) for k in sizes]
+    for pool_prev, pool in [([0], [0, 1]), ([1, 2], [1, 2, 3]), ([0, 1], [1, 2]), ([0, 1], [2, 3]), ([2], [3])]:
+        mean = [np.concatenate([draws[i] for i in p], axis=1).mean(axis=1) for p in (pool_prev, pool)]
+        measured = np.var(mean[1] - mean[0]) / np.var(mean[1])
+        assert _move_noise_factor(rendered, pool, pool_prev) == pytest.approx(measured, rel=0.04)
+    # nested pools: k_new / k_old - 1 (the first correction's 4 batches, then 12)
+    assert _move_noise_factor(rendered, [0, 1], [0]) == pytest.approx(2.0)
+    # the family-wise threshold: nine standard normal moves all within it 95 % of the time
+    z = move_threshold(9)
+    inside = np.all(np.abs(rng.standard_normal((40000, 9))) <= z, axis=1).mean()
+    assert inside == pytest.approx(0.95, abs=0.005) and move_threshold(1) == pytest.approx(1.95996, abs=1e-4)
 
 
 def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
@@ -172,7 +193,10 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
         assert corr["image_pixels"] == [24, 24]
         assert set(corr["single_scattering"]) == {"sigma_s", "sigma_t", "g"}
         assert corr["stopped_by"] in ("moved_below_tol", "moves_within_monte_carlo_noise", "max_iterations")
-        assert corr["converged"] == (corr["stopped_by"] != "max_iterations")
+        # converged: a move below tol or within its Monte Carlo noise, at or before the stop
+        assert corr["converged"] == (corr["converged_at"] is not None)
+        assert corr["stopped_by"] == "max_iterations" or corr["converged"]
+        assert corr["converged_at"] is None or 1 <= corr["converged_at"] <= corr["iterations"]
         # the renderer's tallies give the fixed point's gain, and the stds are the fixed point's
         assert corr["fixed_point_gain"] >= 0 and set(corr["std_inflation"]) == {"sigma_s", "sigma_t", "g"}
         assert all(v > 0 for v in corr["std_inflation"].values())
