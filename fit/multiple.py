@@ -104,7 +104,14 @@ is most of the std (espresso, shampoo: 0.5-0.8 of it) that move cannot fall belo
 of a std in five corrections. Converged, the iteration goes on only to average the map's
 noise down, and stops once that noise is below ``MC_STOP_SHARE`` of the std of σs and σt
 (``stopped_by``: "moves_within_monte_carlo_noise"; where multiple scattering dominates,
-not before the schedule's largest correction), or at ``max_iterations``.
+not before the schedule's largest correction), or at ``max_iterations``. (Lowfat milk at
+16 ml, stop 30: on Mitsuba's photograph it converged at the third correction, and stopped
+there, at 165 s, R's σs came out −3.7 % ± 1.5 %, against −1.7 % after five; on our
+renderer's it did not converge in five, its moves at the fourth 1.7–3.0 times their noise
+and all one way, a drift that ``fixed_point_gain``, 0 by construction where the model's
+slopes are the tallies', does not see. Tried against that drift, and worse: Anderson mixing
+of depth 2 diverged, R σs −10.6 %; pooling within 2 std, R jumped to −10.4 %; carrying
+maps of 32 pixels left σs −5…−10 %.)
 
 Where the setup is mirror-symmetric (``model.scene.image_symmetries``: the DESIGN.md
 setup has the 8 symmetries of the square, a bulb off the axis leaves one mirror or none),
