@@ -904,7 +904,8 @@ def moved_by(q_new: np.ndarray, q_old: np.ndarray, cov: np.ndarray) -> float:
     return float(np.max(np.abs(_physical(q_new) - _physical(q_old)) / np.maximum(physical_std(cov, q_new), 1e-150)))
 
 
-MC_STOP_SHARE = 0.5  # converged, the iteration stops once the map's Monte Carlo std is below this share of σs's and σt's
+# Converged, the iteration stops once the map's Monte Carlo std is below this share of σs's and σt's.
+MC_STOP_SHARE = 0.5
 
 
 def move_threshold(n: int, level: float = 0.05) -> float:

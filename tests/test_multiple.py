@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from fit import build_problem, fit_least_squares
-from fit.multiple import (MsCorrection, MsSettings, _move_noise_factor, _smoothed, move_threshold, anderson_step, corrected_problem, fit_with_ms_correction,
-                          render_correction, correction_summary,
-                          mc_covariance, pool_corrections)
+from fit.multiple import (MsCorrection, MsSettings, _move_noise_factor, _smoothed, anderson_step, corrected_problem,
+                          correction_summary, fit_with_ms_correction, mc_covariance, move_threshold, pool_corrections,
+                          render_correction)
 from model import Medium, prepare_render, render_components
 from model.bundle import Bundle
 from tests.conftest import make_scene, run_cli, write_setup
