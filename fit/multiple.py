@@ -259,6 +259,28 @@ step from the converged fit), and the covariance of the estimate from r̄, the m
 batches, is that of the δq_b over the number of batches. It is added to the Laplace
 covariance and reported as ``mc_std``.
 
+The linear response holds the fit's weights and takes one Gauss–Newton step; the fit does
+more (it re-weighs the pixels by the map's spread, and where multiple scattering dominates
+by its own residuals; the map's ring profile is a ratio of noisy sums), and its response
+to the map's noise was measured larger (stop 31): at lowfat milk's truth, four independent
+maps of 16 batches scattered σs by 2.2/1.7/0.6 % (R/G/B) against a linear-response std of
+1.5/0.8/0.5 %, and the two halves of each map, fitted apart, by 2.1/1.3/0.7 % (rms of half
+their difference) — which is why moves between pooled maps had exceeded their predicted
+noise 2-3 times (stop 30). So once a map pools two or more corrections, a delete-a-group
+jackknife of the whole fit (``jackknife_inflation``: its batches dealt into 4 groups, the fit
+repeated without each, 8-10 s where multiple scattering dominates) measures per channel the
+factor on the variance beyond the linear response, at least 1, and ``cov_mc`` is scaled by
+it. On those four maps it gave 1.0/1.4/5.7/1.5 (R), 1.1/1.0/1.7/3.6 (G), 2.8/1.0/1.0/1.0 (B):
+an rms std of 2.7/1.2/0.6 % against the spread's 2.2/1.7/0.6 % (three degrees of freedom each,
+noisy both). The same maps explain lowfat milk's drift (stop 30): it is not a gain of the
+iteration but the map's bias at few paths — the fit from a map rendered at the truth came
+out at R σs −5.1, −4.1, −9.1, −5.2 % (16 batches) and lower still from each half (by 0.6-2.8
+points), and the iterates' approach, R −8.3, −4.4, −2.3, −0.8 %, follows the pool's growth
+(16, 32, 48 batches), not the distance from the fixed point. (An Aitken extrapolation of the
+iterates, tried, changed R's fourth fit by 0.4 points: F hardly depends on where its map was
+rendered, as the tallies' slopes say.) The far excess riding on rare paths — the mean of few
+lies below the true one — is the suspect, as on Mitsuba's photographs.
+
 The estimate is the iteration's fixed point q̂ = F(q̂), F the fit to the map rendered at
 its argument, and a disturbance ε of F (the photo's noise, the map's) moves a fixed point
 by (I − G)⁻¹ ε, G = ∂F/∂q₀ (``fixed_point_gain``): the covariance of one fit, data's and
@@ -305,7 +327,7 @@ from .problem import FitProblem, ms_growth, to_theta
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance",
            "similarity_start", "fixed_point_gain", "through_fixed_point", "widen_draws", "unphysical_channels",
-           "borrowed_start", "dominant_settings", "dominant_correction"]
+           "borrowed_start", "dominant_settings", "dominant_correction", "jackknife_inflation"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths, and, for
@@ -327,6 +349,9 @@ class MsSettings:
     tol : the iteration stops when σs, σt and g move by less than this many std
     seed : first seed of the batches
     mixing : depth of the Anderson mixing of the iterates (0: the plain iteration)
+    jackknife : groups of batches of the delete-a-group jackknife that measures how much the
+        pooled map's noise reaches the fit beyond its linear response (``jackknife_inflation``;
+        0: the linear response alone)
     pool_within : the batches of every correction rendered within this many std (σs, σt, g)
         of the latest estimate are pooled into its map (0: the latest correction alone)
     weigh_noise : weigh the pixels by the correction's Monte Carlo noise too (``corrected_problem``)
@@ -362,6 +387,7 @@ class MsSettings:
     tol: float = 0.1
     seed: int = 0
     mixing: int = 0
+    jackknife: int = 4
     pool_within: float = 4.0
     weigh_noise: bool = True
     derivatives: bool = False
@@ -464,6 +490,7 @@ class MsFit:
     std_inflation: np.ndarray | None = None  # (C, 3) std of σs, σt, g at the fixed point / F's own
     cov_one_fit: np.ndarray | None = None  # (C, 5, 5) the last fit's own covariance (its map fixed; ``widen_draws``)
     dominant: bool = False  # fitted by ``dominant_settings`` (the quick look found multiple scattering dominating)
+    mc_inflation: np.ndarray | None = None  # (C,) ``jackknife_inflation`` of the last map (None: not measured)
 
     @property
     def converged(self) -> bool:
@@ -970,6 +997,43 @@ def mc_covariance(problem: FitProblem, lsq: LsqResult, correction: MsCorrection)
     return np.einsum("bci,bcj->cij", dev, dev) / max(b - 1, 1) / b
 
 
+def jackknife_inflation(lsq: LsqResult, correction: MsCorrection, cov_mc: np.ndarray,
+                        refit: Callable[[MsCorrection], LsqResult], groups: int = 4) -> np.ndarray:
+    """(C,) the factor by which the variance of σs, σt and g due to the map's Monte Carlo
+    noise exceeds ``cov_mc`` (the linear response, ``mc_covariance``), by the delete-a-group
+    jackknife of the whole corrected fit: the batches dealt into ``groups`` groups, the fit
+    repeated with the map of the batches outside each group (``refit``: map → fit),
+    v = (K − 1)/K Σ_k (q₋ₖ − q̄)² (Efron & Tibshirani 1993, §11.5); per channel the mean of
+    v / cov_mc over the three, at least 1 (K refits: with K = 4, three degrees of freedom
+    per parameter, so a noisy factor, but no longer a blind one).
+
+    Why: the linear response sees one Gauss–Newton step with the weights held, but the fit
+    also re-weighs its pixels by the map's spread (and, where multiple scattering dominates,
+    by its own residuals), and the map's ring profile is a ratio of noisy sums. At lowfat
+    milk's truth four independent maps of 16 batches scattered σs by 2.2/1.7/0.6 % against a
+    linear-response std of 1.5/0.8/0.5 %; the halves of each map, fitted apart, gave
+    2.1/1.3/0.7 % (rms of half their difference)."""
+    b = len(correction.batch_ratio)
+    if b < 2 * groups:
+        return np.ones(len(lsq.q))
+    estimates = []
+    for k in range(groups):
+        keep = np.arange(b) % groups != k
+        sub = dataclasses.replace(correction, batch_ratio=correction.batch_ratio[keep],
+                                  ratio=correction.batch_ratio[keep].mean(axis=0))
+        estimates.append(_physical(refit(sub).q))
+    est = np.stack(estimates)  # (K, C, 3)
+    v = (groups - 1) / groups * np.sum((est - est.mean(axis=0)) ** 2, axis=0)
+    linear = physical_std(cov_mc, lsq.q) ** 2
+    ratio = np.where(linear > 0, v / np.where(linear > 0, linear, 1.0), 1.0)
+    return np.maximum(np.mean(ratio, axis=-1), 1.0)
+
+
+def _inflated(cov: np.ndarray, factor: np.ndarray) -> np.ndarray:
+    """(C, 5, 5) ``cov`` with channel c's scaled by ``factor[c]``."""
+    return cov * np.asarray(factor)[:, None, None]
+
+
 def fixed_point_gain(problem: FitProblem, lsq: LsqResult, correction: MsCorrection) -> np.ndarray | None:
     """(C, 5, 5) G = ∂F/∂q₀: how the corrected fit F moves when the estimate q₀ its map
     was rendered at moves, from the derivative tallies (None without them).
@@ -1224,6 +1288,17 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # Moves within the correction's own Monte Carlo noise mean nothing: the test is in
         # units of the whole standard deviation.
         cov_mc = mc_covariance(fixed, lsq, correction)
+        inflation_mc = None
+        if settings.jackknife and len(pool) >= 2:
+            # The pooled map's noise reaches the fit beyond its linear response (weights,
+            # profile): measured by refits with groups of its batches left out.
+            def refit(sub, weights=None if dominant else first, start_at=lsq.q):
+                sub_problem = corrected_problem(problem, sub, settings.weigh_noise, settings.kappa_std,
+                                                settings.absorption_floor)
+                return fit_least_squares(sub_problem, theta0=_start(start_at), weights_of=weights)
+
+            inflation_mc = jackknife_inflation(lsq, correction, cov_mc, refit, settings.jackknife)
+            cov_mc = _inflated(cov_mc, inflation_mc)
         cov_total = lsq.cov + cov_mc
         moved.append(moved_by(lsq.q, at, cov_total))
         history.append(lsq.q)
@@ -1273,7 +1348,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
                  pooled=len(pool), seconds=time.perf_counter() - start,
                  derivatives=settings.derivatives, similarity=similarity, borrowed=borrowed, gain=gain,
                  std_inflation=inflation,
-                 cov_one_fit=cov_one_fit, dominant=dominant)
+                 cov_one_fit=cov_one_fit, dominant=dominant, mc_inflation=inflation_mc)
 
 
 def correction_summary(fit: MsFit, channels) -> dict:
@@ -1308,6 +1383,9 @@ def correction_summary(fit: MsFit, channels) -> dict:
                    "single_scattering": {"sigma_s": float(q0[c, 1]), "sigma_t": float(q0[c, 0] + q0[c, 1]),
                                          "g": float(np.tanh(q0[c, 2]))},
                    "seconds": float(fit.seconds)}
+        if fit.mc_inflation is not None:
+            # by how much the map's noise reaches σs, σt and g beyond the linear response, in variance
+            out[ch]["monte_carlo_jackknife_factor"] = float(fit.mc_inflation[c])
         if fit.gain is not None:
             # The largest |eigenvalue| of G: the iteration contracts by it per correction; near or
             # above 1 the fixed point is not pinned by the photograph (fixed_point_gain).

@@ -18,8 +18,8 @@ import pytest
 
 from fit import build_problem, fit_least_squares
 from fit.multiple import (MsCorrection, MsSettings, _move_noise_factor, _smoothed, anderson_step, corrected_problem,
-                          correction_summary, fit_with_ms_correction, mc_covariance, move_threshold, pool_corrections,
-                          render_correction)
+                          correction_summary, fit_with_ms_correction, jackknife_inflation, mc_covariance,
+                          move_threshold, pool_corrections, render_correction)
 from model import Medium, prepare_render, render_components
 from model.bundle import Bundle
 from tests.conftest import make_scene, run_cli, write_setup
@@ -171,6 +171,38 @@ def test_the_noise_of_a_move_between_pooled_maps():
     assert inside == pytest.approx(0.95, abs=0.005) and move_threshold(1) == pytest.approx(1.95996, abs=1e-4)
 
 
+def test_the_jackknife_measures_how_far_a_maps_noise_reaches_the_fit():
+    # A fit whose σs, σt and g follow the map's mean ratio linearly, k times as steeply as
+    # the linear response (cov_mc) says: the delete-a-group jackknife's factor is k² on
+    # average over maps (k = 2: 4), and 1 (the floor) for k = 1 at its median.
+    rng = np.random.default_rng(5)
+    n_batches, pixels = 16, 12
+    q0 = np.array([[1e-4, 0.01, np.arctanh(0.9), 0.0, 0.0]])
+    slope = np.array([0.001, 0.0, 0.05])  # of σs, σa, atanh g per unit of the mean ratio
+
+    def make(batch_ratio):
+        return MsCorrection(at=np.array([[0.01, 0.0101, 0.9]]), ratio=batch_ratio.mean(axis=0), batch_ratio=batch_ratio,
+                            slopes=np.zeros((1, 3, pixels)), share=np.ones(1), seconds=0.0,
+                            single_glow=np.ones((1, pixels)))
+
+    var_mean = 1.0 / pixels / n_batches  # of the mean ratio over pixels and batches, unit-variance noise
+    cov_mc = np.zeros((1, 5, 5))
+    cov_mc[0, 1, 1], cov_mc[0, 2, 2] = slope[0] ** 2 * var_mean, slope[2] ** 2 * var_mean
+    factors = {}
+    for k in (1.0, 2.0):
+        def refit(sub, k=k):
+            m = sub.ratio.mean()
+            q = q0 + k * m * np.array([[slope[1], slope[0], slope[2], 0.0, 0.0]])
+            return SimpleNamespace(q=q)
+
+        factors[k] = [jackknife_inflation(SimpleNamespace(q=q0), make(rng.standard_normal((n_batches, 1, pixels))),
+                                          cov_mc, refit, groups=4)[0] for _ in range(400)]
+    assert np.mean(factors[2.0]) == pytest.approx(4.0, rel=0.15)
+    assert min(factors[1.0]) >= 1.0 and np.median(factors[1.0]) <= 1.1
+    # too few batches for the groups: no measurement, the linear response stands
+    assert jackknife_inflation(SimpleNamespace(q=q0), make(np.zeros((6, 1, pixels))), cov_mc, refit, groups=4)[0] == 1.0
+
+
 def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
     scene = make_scene(**{"camera.resolution": [48, 48]})
     setup = write_setup(tmp_path / "setup.toml", scene)
@@ -189,6 +221,8 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
         corr = result["diagnostics"][ch]["multiple_scattering_correction"]
         assert 1 <= corr["iterations"] <= 5
         assert corr["monte_carlo_std"]["sigma_s"] > 0
+        # measured only once a map pools two or more corrections; a factor on the variance, at least 1
+        assert corr.get("monte_carlo_jackknife_factor", 1.0) >= 1.0
         assert corr["multiple_scattering_fraction"] > 0
         assert corr["image_pixels"] == [24, 24]
         assert set(corr["single_scattering"]) == {"sigma_s", "sigma_t", "g"}
