@@ -158,7 +158,9 @@ multiple scattering above 50 % of the glow ("dominant": the milks), the correcti
 16, 16, ... batches of 256 paths instead, with the excess's slopes from the derivative tallies,
 κ = 0 and σa ≥ 0 (`fit.multiple.dominant_settings`). Default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, the published
 dilutions. Errors of σs / σt (relative) / g (absolute), ± the reported std (data and the
-correction's Monte Carlo noise, carried to the iteration's fixed point); MS the share multiple scattering adds to the
+correction's Monte Carlo noise — its linear response, scaled once a map pools corrections by
+the factor a delete-a-group jackknife of the fit finds, `fit.multiple.jackknife_inflation` —
+carried to the iteration's fixed point); MS the share multiple scattering adds to the
 single-scattered glow in the truth's render. Corrections: how many were rendered, and the
 first whose move lay within the Monte Carlo noise of the pooled map's change (or below a
 tenth of a std): converged there, the iteration goes on only while the map's noise is more
