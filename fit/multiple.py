@@ -272,7 +272,9 @@ repeated without each, 8-10 s where multiple scattering dominates) measures per 
 factor on the variance beyond the linear response, at least 1, and ``cov_mc`` is scaled by
 it. On those four maps it gave 1.0/1.4/5.7/1.5 (R), 1.1/1.0/1.7/3.6 (G), 2.8/1.0/1.0/1.0 (B):
 an rms std of 2.7/1.2/0.6 % against the spread's 2.2/1.7/0.6 % (three degrees of freedom each,
-noisy both). The same maps explain lowfat milk's drift (stop 30): it is not a gain of the
+noisy both). With it, lowfat milk's bench photograph converged at the 4th correction (seed 421)
+and at the 5th (seed 5021), neither before, at unchanged estimates; the benchmark's coverage
+of g's 90 % interval went from 12 to 14 of 15 channels. The same maps explain lowfat milk's drift (stop 30): it is not a gain of the
 iteration but the map's bias at few paths — the fit from a map rendered at the truth came
 out at R σs −5.1, −4.1, −9.1, −5.2 % (16 batches) and lower still from each half (by 0.6-2.8
 points), and the iterates' approach, R −8.3, −4.4, −2.3, −0.8 %, follows the pool's growth
