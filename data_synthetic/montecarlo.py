@@ -150,7 +150,7 @@ class MCSettings:
     slots : number of path slots processed together (memory ∝ slots)
     iterations_per_call : loop iterations per jitted call (the progress bar's granularity)
     roulette_floor : smallest survival probability of Russian roulette
-    tallies : also tally the derivatives of every contribution (``_TALLIES``; ~20 % slower)
+    tallies : also tally the derivatives of every contribution (``_TALLIES``; 1.8-1.9× the time)
     guide : share of the new directions drawn toward the bulb instead of from the phase
         function (``_direction_pdf``; 0: phase sampling alone)
     """

@@ -382,7 +382,7 @@ def cmd_fit(args) -> int:
             from fit.multiple import MsSettings, correction_summary, fit_with_ms_correction
 
             settings = MsSettings(spp=args.ms_spp, size=args.ms_size, seed=args.seed)
-            # With the derivative tallies (~20 % more time): the fixed point's gain (fit.multiple)
+            # With the derivative tallies (1.8-1.9x the Monte Carlo time): the fixed point's gain (fit.multiple)
             render = functools.partial(render_glow_orders, tallies=True)
             fitted = fit_with_ms_correction(problem, render, settings, single=lsq,
                                             progress=lambda text: bar.update(task, description=text))

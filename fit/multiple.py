@@ -291,8 +291,9 @@ which that widens the std of σs, σt and g is reported (``std_inflation``) with
 |eigenvalue| (``fixed_point_gain``; fit.result warns above 0.5). G comes from the
 renderer's derivative tallies, which say how the map moves with q₀ (∂ log r = a_k
 ∂ log σs₀ − a_L ∂σt₀ + a_g ∂g₀, in rings), minus what the model's own slopes already
-follow, through the fit's linear response; `dilumen fit` renders with the tallies (~20 %
-more time). Checked against the corrected fits from maps rendered at the truth and at
+follow, through the fit's linear response; `dilumen fit` renders with the tallies (1.8-1.9×
+the Monte Carlo time: a batch of 256 paths per pixel at 64×64, warm, took 5.8 s with them
+and 3.0 s without on lowfat milk, 4.4 and 2.4 s on espresso; stop 31). Checked against the corrected fits from maps rendered at the truth and at
 0.9 σs with σt kept (the same seeds, the weights kept): F's σs moved by −1.3/−1.9/−1.2 %
 on espresso, −1.1/−2.0/−1.8 % predicted; by −11.6/−9.3/−8.9 % on regular milk, −12.6/−11.2/
 −11.4 % predicted, where G's largest eigenvalue is 0.86–1.18 — the neutral direction, and
