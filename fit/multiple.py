@@ -380,6 +380,10 @@ class MsSettings:
         ``dominant_batch_spp`` paths per pixel (None: ``spp`` over the first's batches, so the
         corrections grow from ``spp`` to 4×: 1024 → 4096 at `dilumen fit`'s default), so that
         cheap early maps carry the estimate near the answer and the pooled late ones measure it
+    tally_batches : batches of each correction rendered with the derivative tallies, which
+        take 1.8-1.9× the time (the slopes, ratios of ring sums, need fewer paths than the
+        ratio's map); the rest without (None: all, and ``DOMINANT_TALLY_BATCHES`` in
+        ``dominant_settings``)
     """
 
     spp: int = 256
@@ -403,14 +407,23 @@ class MsSettings:
     dominant_above: float | None = 0.5
     dominant_batches: tuple[int, ...] = (4, 8, 16)
     dominant_batch_spp: int | None = None
+    tally_batches: int | None = None
+
+
+DOMINANT_TALLY_BATCHES = 4  # batches of a correction with the derivative tallies where multiple scattering dominates
 
 
 def dominant_settings(settings: MsSettings) -> MsSettings:
     """The correction's settings where multiple scattering dominates the glow (module
     docstring, "Where multiple scattering dominates"): the excess's slopes from the
     derivative tallies, κ = 0, σa ≥ 0, the narrow window."""
+    # The tallies (1.8-1.9x a batch's time) in 4 batches of each correction: lowfat milk's bench
+    # photograph, 4, 8, 16, 16, 16 batches, came out as with them in all (σs −0.8/−1.2/−0.5 %,
+    # converged at the 4th), in 335 s against 373 s (stop 31).
+    tally = DOMINANT_TALLY_BATCHES if settings.tally_batches is None else settings.tally_batches
     return dataclasses.replace(settings, derivatives=True, slopes="rings", kappa_std=1e-6, absorption_floor=1e-3,
-                               window=min(settings.window, 0.7), variance="rings", weigh_noise=True)
+                               window=min(settings.window, 0.7), variance="rings", weigh_noise=True,
+                               tally_batches=tally)
 
 
 def dominant_correction(settings: MsSettings, it: int) -> MsSettings:
@@ -539,18 +552,23 @@ def _smoothed(img: np.ndarray, window: float, centre: tuple[float, float]) -> np
 
 
 def _render_batches(render: RenderAllOrders, scene: Scene, medium: Medium, radiance: np.ndarray, spp: int,
-                    seeds: list) -> list:
+                    seeds: list, plain: int = 0) -> list:
     """``render`` at every seed, a few at a time: a Monte Carlo run ends on a tail of few
     live paths, during which the cores idle, and overlapping runs fill it (8 batches of 128
     paths of espresso at 64×64 on 2 cores: 21.5 s one after another, 16.9 s three at a
-    time; each run's image is the same bit for bit)."""
+    time; each run's image is the same bit for bit). The last ``plain`` seeds are rendered
+    without the derivative tallies (``render(..., tallies=False)``)."""
     from concurrent.futures import ThreadPoolExecutor
+
+    def one(i):
+        extra = {"tallies": False} if i >= len(seeds) - plain else {}
+        return render(scene, medium, radiance, spp, seeds[i], **extra)
 
     workers = min(len(seeds), (os.cpu_count() or 1) + 1)
     if workers <= 1:
-        return [render(scene, medium, radiance, spp, s) for s in seeds]
+        return [one(i) for i in range(len(seeds))]
     with ThreadPoolExecutor(workers) as pool:
-        return list(pool.map(lambda s: render(scene, medium, radiance, spp, s), seeds))
+        return list(pool.map(one, range(len(seeds))))
 
 
 def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrders,
@@ -586,7 +604,8 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
     medium = medium_at(q)
     radiance = np.exp(q[:, 3])
     spp = max(settings.spp // settings.batches, 1)
-    runs = _render_batches(render, small, medium, radiance, spp, [seed + b for b in range(settings.batches)])
+    plain = 0 if settings.tally_batches is None else max(settings.batches - settings.tally_batches, 0)
+    runs = _render_batches(render, small, medium, radiance, spp, [seed + b for b in range(settings.batches)], plain)
     q_single = np.concatenate([q[:, :4], np.zeros((len(q), 1))], axis=1)  # κ = 0: the medium's own σt
     model, t = _model_at(dataclasses.replace(problem, ms_terms=None), q_single)
     ss = model - t * problem.reference  # (C, P) the model's single-scattered glow
@@ -644,10 +663,12 @@ def render_correction(problem: FitProblem, q: np.ndarray, render: RenderAllOrder
                          "(data_synthetic.montecarlo.render_glow_orders with tallies=True)")
     tally_slopes = None
     if len(runs[0]) >= 3:
-        m_raw = np.mean([r[0] - r[1] for r in runs], axis=0)  # M and the Monte Carlo S, all batches
-        s_raw = np.mean([r[1] for r in runs], axis=0)
+        # the slopes are ratios of the tallies to M and S of the same paths: the batches with tallies
+        tallied = [r for r in runs if len(r) >= 3]
+        m_raw = np.mean([r[0] - r[1] for r in tallied], axis=0)  # M and the Monte Carlo S
+        s_raw = np.mean([r[1] for r in tallied], axis=0)
         multiple, single = smooth(m_raw), smooth(s_raw)
-        tallies = np.mean([r[2] for r in runs], axis=0)  # (h, w, C, 5)
+        tallies = np.mean([r[2] for r in tallied], axis=0)  # (h, w, C, 5)
         sm = [smooth(tallies[..., i]) for i in range(tallies.shape[-1])]
         # image means, for where M is too faint to give its own
         m_sum, s_sum = np.sum(multiple, axis=(0, 1)), np.sum(single, axis=(0, 1))

@@ -473,6 +473,22 @@ def test_slopes_from_derivative_tallies_and_the_factor_they_give():
         inside = corr.single_glow > 1e-3 * corr.single_glow.max(axis=1, keepdims=True)
         for i, want in enumerate((2.5, 20.0, 2.0)):
             np.testing.assert_allclose(corr.slopes[:, i][inside], want, rtol=1e-6)
+    # Tallies in only some batches (``tally_batches``): the others are asked for none, and the
+    # slopes, ratios of the tallies to M and S, come from the tallied batches' own paths
+    # (here the plain batches' excess is twice as bright, which would move a_k if mixed in).
+    asked = []
+
+    def some_tallies(scene, medium, radiance, spp, seed, tallies=True):
+        asked.append(tallies)
+        full, single, t = with_tallies(scene, medium, radiance, spp, seed)
+        return (full, single, t) if tallies else (single + 2.0 * (full - single), single)
+
+    corr = render_correction(problem, q, some_tallies,
+                             MsSettings(batches=4, size=24, spp=32, derivatives=True, tally_batches=1))
+    assert sorted(asked) == [False, False, False, True]
+    inside = corr.single_glow > 1e-3 * corr.single_glow.max(axis=1, keepdims=True)
+    for i, want in enumerate((2.5, 20.0, 2.0)):
+        np.testing.assert_allclose(corr.slopes[:, i][inside], want, rtol=1e-6)
     with pytest.raises(ValueError, match="tallies"):  # a renderer without them cannot give the slopes
         render_correction(problem, q, _stand_in(0.0), MsSettings(batches=1, size=24, spp=8, derivatives=True))
     plain = render_correction(problem, q, with_tallies, MsSettings(batches=2, size=24, spp=16))
