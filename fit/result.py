@@ -143,7 +143,7 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                                 f"where it dominates (the renderer's derivative tallies for its slopes, kappa 0, "
                                 f"sigma_a >= 0; on Monte Carlo photos of milk at 91-304% sigma_s and sigma_t came out "
                                 f"within 1.5% over two correction seeds, and on Mitsuba 3's of lowfat milk within "
-                                f"1.7%, in 4.5-6.5 minutes per 64x64 image on 2 cores)")
+                                f"1.7%, in 3-5 minutes per 64x64 image on 2 cores)")
             elif ms is not None and ms > MS_CORRECTABLE:
                 warnings.append(f"{ch}: multiple scattering adds {100 * ms:.0f}% to the single-scattered glow: "
                                 f"the correction with sigma_s's scaling, shown at 20-25%, fails beyond "
