@@ -293,8 +293,8 @@ renderer's derivative tallies, which say how the map moves with q₀ (∂ log r 
 ∂ log σs₀ − a_L ∂σt₀ + a_g ∂g₀, in rings), minus what the model's own slopes already
 follow, through the fit's linear response; `dilumen fit` renders with the tallies (1.8-1.9×
 the Monte Carlo time: a batch of 256 paths per pixel at 64×64, warm, took 5.8 s with them
-and 3.0 s without on lowfat milk, 4.4 and 2.4 s on espresso; stop 31). Checked against the corrected fits from maps rendered at the truth and at
-0.9 σs with σt kept (the same seeds, the weights kept): F's σs moved by −1.3/−1.9/−1.2 %
+and 3.0 s without on lowfat milk, 4.4 and 2.4 s on espresso; stop 31). Checked against
+the corrected fits from maps rendered at the truth and at 0.9 σs with σt kept (the same seeds, the weights kept): F's σs moved by −1.3/−1.9/−1.2 %
 on espresso, −1.1/−2.0/−1.8 % predicted; by −11.6/−9.3/−8.9 % on regular milk, −12.6/−11.2/
 −11.4 % predicted, where G's largest eigenvalue is 0.86–1.18 — the neutral direction, and
 there the fixed point is not pinned by the photograph, which the std now says. On the
@@ -1265,6 +1265,21 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
     else:
         borrowed = np.zeros(len(at), bool)
     rendered = []  # (estimate it was rendered at, correction) of every iteration
+
+    def corrected_fit(correction: MsCorrection, q_start: np.ndarray) -> tuple[FitProblem, LsqResult]:
+        # The first corrected fit weighs the pixels by its own residuals; the later ones keep
+        # those weights, so that the iteration's map moves with the correction only (with
+        # weights re-estimated from every fit's residuals it jittered by ~0.5 std).
+        # Where multiple scattering dominates, every fit weighs the pixels by its own
+        # residuals: kept from an earlier fit (a cheaper map, an estimate further off), the
+        # weights left lowfat milk's R wandering along σs ≈ σt (−3.5 → +17 % at the fifth
+        # correction, and −1.0 → +19 % with the weights of the first 16-batch fit); with its
+        # own, R, G and B came within 0.6 % in σs and σt. (``settings``, ``dominant`` and
+        # ``first`` as they are when it is called.)
+        corrected = corrected_problem(problem, correction, settings.weigh_noise, settings.kappa_std,
+                                      settings.absorption_floor)
+        return corrected, fit_least_squares(corrected, theta0=_start(q_start), weights_of=None if dominant else first)
+
     stopped_by = "max_iterations"
     converged_at = None  # the first correction whose move lay below tol or within its Monte Carlo noise
     correction = fixed = lsq = first = None
@@ -1297,17 +1312,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
                 and moved_by(q_c, at, cov_total) <= settings.pool_within]
         pool = near + [len(rendered) - 1]
         correction = pool_corrections([rendered[i][1] for i in pool])
-        fixed = corrected_problem(problem, correction, settings.weigh_noise, settings.kappa_std,
-                                  settings.absorption_floor)
-        # The first corrected fit weighs the pixels by its own residuals; the later ones keep
-        # those weights, so that the iteration's map moves with the correction only (with
-        # weights re-estimated from every fit's residuals it jittered by ~0.5 std).
-        # Where multiple scattering dominates, every fit weighs the pixels by its own
-        # residuals: kept from an earlier fit (a cheaper map, an estimate further off), the
-        # weights left lowfat milk's R wandering along σs ≈ σt (−3.5 → +17 % at the fifth
-        # correction, and −1.0 → +19 % with the weights of the first 16-batch fit); with its
-        # own, R, G and B came within 0.6 % in σs and σt.
-        lsq = fit_least_squares(fixed, theta0=_start(at), weights_of=None if dominant else first)
+        fixed, lsq = corrected_fit(correction, at)
         first = lsq if first is None else first
         # Moves within the correction's own Monte Carlo noise mean nothing: the test is in
         # units of the whole standard deviation.
@@ -1316,12 +1321,8 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         if settings.jackknife and len(pool) >= 2:
             # The pooled map's noise reaches the fit beyond its linear response (weights,
             # profile): measured by refits with groups of its batches left out.
-            def refit(sub, weights=None if dominant else first, start_at=lsq.q):
-                sub_problem = corrected_problem(problem, sub, settings.weigh_noise, settings.kappa_std,
-                                                settings.absorption_floor)
-                return fit_least_squares(sub_problem, theta0=_start(start_at), weights_of=weights)
-
-            inflation_mc = jackknife_inflation(lsq, correction, cov_mc, refit, settings.jackknife)
+            inflation_mc = jackknife_inflation(lsq, correction, cov_mc,
+                                               lambda sub, q=lsq.q: corrected_fit(sub, q)[1], settings.jackknife)
             cov_mc = _inflated(cov_mc, inflation_mc)
         cov_total = lsq.cov + cov_mc
         moved.append(moved_by(lsq.q, at, cov_total))
