@@ -50,7 +50,7 @@ from model.render import restrict_to_pixels
 
 from .problem import FitProblem, glow_shape, predict_q, to_physical, to_theta
 
-__all__ = ["LsqResult", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q", "to_q", "physical_std",
+__all__ = ["LsqResult", "bulb_attenuation", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q", "to_q", "physical_std",
            "G_SCAN", "sample_pixels", "estimate_excess_noise", "stated_variance", "local_mean"]
 
 N_PARAMS = 5  # per channel: σa, σs, g, L and the glow's extinction ratio κ (fit.problem.predict_q)
@@ -168,6 +168,25 @@ def sample_pixels(problem: FitProblem) -> np.ndarray:
     return grid.ravel() | (np.asarray(problem.geom.bulb_coverage).ravel() > 0)
 
 
+def bulb_attenuation(problem: FitProblem) -> np.ndarray:
+    """σt (C,) in 1/mm from the bulb's attenuation, −log(Σ measurement / Σ reference) / L
+    over the bulb's core pixels (the water path L to its centre); NaN in a channel without
+    valid core pixels (a bulb under about two pixels across has none) or whose ratio is not
+    in (0, 1)."""
+    c = problem.n_channels
+    sigma_t = np.full(c, np.nan)
+    if not problem.bulb_core.any():
+        return sigma_t
+    centre_path = float(np.max(problem.path[problem.bulb_core]))
+    for ch in range(c):
+        core = problem.bulb_core & problem.mask[ch]
+        if core.any():
+            t = problem.measurement[ch][core].sum() / max(problem.reference[ch][core].sum(), 1e-300)
+            if 0 < t < 1:
+                sigma_t[ch] = max(-np.log(t) / centre_path, 1e-6)
+    return sigma_t
+
+
 def initial_guess(problem: FitProblem) -> np.ndarray:
     """θ₀ (C, 4) from the data: bulb attenuation for σt, a g scan for g and σs.
 
@@ -176,15 +195,7 @@ def initial_guess(problem: FitProblem) -> np.ndarray:
     c = problem.n_channels
     keep = sample_pixels(problem) & ~problem.near_bulb
     geom = restrict_to_pixels(problem.geom, keep)
-    centre_path = float(np.max(problem.path[problem.bulb_core])) if problem.bulb_core.any() else float(
-        np.median(problem.path))
-    sigma_t0 = np.full(c, 1e-4)
-    for ch in range(c):
-        core = problem.bulb_core & problem.mask[ch]
-        if core.any():
-            t = problem.measurement[ch][core].sum() / max(problem.reference[ch][core].sum(), 1e-300)
-            if 0 < t < 1:
-                sigma_t0[ch] = max(-np.log(t) / centre_path, 1e-6)
+    sigma_t0 = np.nan_to_num(bulb_attenuation(problem), nan=1e-4)
     shapes = np.asarray(_scan_g(geom, jnp.asarray(sigma_t0), jnp.asarray(G_SCAN)), np.float64)
     source = np.exp(problem.log_source)
     t = np.exp(-sigma_t0[:, None] * problem.path[None])  # (C, P)

@@ -82,9 +82,14 @@ that fit misplaces σs and g, and the iteration from it reached a second fixed p
 (lowfat milk B, σt −88 %); those start from σt and σs(1 − g) of the single fit with a high
 albedo (``similarity_start``). A channel whose single-scattering fit absorbs negatively
 (σa below 0 by 3 std and a tenth of σs, ``unphysical_channels``: lowfat milk R, σa −2.1 σt,
-g −0.88) starts from its own bulb's σt with the albedo and g of the nearest channel that
-does not (``borrowed_start``): from its own minimum it had stayed lost (σs −50 %, σt −37 %,
-g −1.85 off); from the neighbour's, σs −2.8 %, σt −2.1 %, g −0.007.
+g −0.88) starts from its own bulb's σt (``fit.lsq.bulb_attenuation``; where the bulb covers
+no pixel wholly, as at 64×64, the neighbour's σt too where multiple scattering dominates, and
+the initial guess's elsewhere) with the albedo and g of the nearest channel
+that does not (``borrowed_start``): from its own minimum it had stayed lost (σs −50 %, σt −37 %,
+g −1.85 off); from the neighbour's, σs −2.8 %, σt −2.1 %, g −0.007. (With the initial guess's
+σt, which without core pixels is 1.02 σs of its g scan, a second photograph of lowfat milk,
+seed 26, started R 150 % high and had not settled after five corrections; from G's σt, +10 %,
+it converged at the fifth, σs −2.7 / +0.2 / −0.5 %.)
 
 The iteration: fit; render the correction at the estimate; refit; until σs, σt and g
 move by less than ``tol`` of their standard deviations (the data's and the correction's
@@ -324,13 +329,14 @@ import numpy as np
 from model import Medium, Scene
 from model.scene import image_symmetries, with_resolution
 
-from .lsq import LsqResult, N_PRIORS, _jacobian_physical, _model_at, fit_least_squares, initial_guess, physical_std
+from .lsq import (LsqResult, N_PRIORS, _jacobian_physical, _model_at, bulb_attenuation, fit_least_squares,
+                  initial_guess, physical_std)
 from .problem import FitProblem, ms_growth, to_theta
 
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance",
            "similarity_start", "fixed_point_gain", "through_fixed_point", "widen_draws", "unphysical_channels",
-           "borrowed_start", "dominant_settings", "dominant_correction", "jackknife_inflation"]
+           "borrowed_start", "borrowed_sigma_t", "dominant_settings", "dominant_correction", "jackknife_inflation"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths, and, for
@@ -1180,20 +1186,35 @@ def unphysical_channels(single: LsqResult) -> np.ndarray:
     return (q[:, 0] < -UNPHYSICAL_STD * std_a) & (q[:, 0] < -0.1 * q[:, 1])
 
 
-def borrowed_start(q: np.ndarray, bad: np.ndarray, sigma_t: np.ndarray) -> np.ndarray:
-    """The start (C, 5) of channels ``bad``: their own σt (``sigma_t``, e.g. the bulb's
-    attenuation in ``fit.lsq.initial_guess``) with the albedo and g of the nearest channel
-    that is not bad (one material's albedo and g change slowly across the colour channels;
-    a start only, the fit moves them freely); the other channels keep q."""
+def borrowed_sigma_t(problem: FitProblem, dominant: bool) -> np.ndarray:
+    """σt (C,) for ``borrowed_start``: the bulb's attenuation (``fit.lsq.bulb_attenuation``);
+    without it, NaN (the neighbour's σt) where multiple scattering dominates (``dominant``:
+    the fit holds σa ≥ 0), else ``fit.lsq.initial_guess``'s (comments in
+    ``fit_with_ms_correction``)."""
+    sigma_t = bulb_attenuation(problem)
+    if dominant or np.all(np.isfinite(sigma_t)):
+        return sigma_t
+    return np.where(np.isfinite(sigma_t), sigma_t, np.exp(initial_guess(problem)[:, 0]))
+
+
+def borrowed_start(q: np.ndarray, bad: np.ndarray, sigma_t: np.ndarray | None = None) -> np.ndarray:
+    """The start (C, 5) of channels ``bad``: their own σt (``sigma_t``, the bulb's
+    attenuation, ``fit.lsq.bulb_attenuation``) or, where that is None or NaN, the nearest
+    good channel's σt, with the albedo and g of that channel (one material's σt, albedo and
+    g change slowly across the colour channels — lowfat milk's σt by 15 % from R to G —; a
+    start only, the fit moves them freely); the other channels keep q."""
     bad = np.asarray(bad, bool)
     good = np.flatnonzero(~bad)
     out = np.array(q, float)
     if not good.size:
         return out
+    own = np.full(len(q), np.nan) if sigma_t is None else np.asarray(sigma_t, float)
     for c in np.flatnonzero(bad):
         k = good[np.argmin(np.abs(good - c))]
-        albedo = q[k, 1] / max(q[k, 0] + q[k, 1], 1e-300)
-        out[c] = [sigma_t[c] * (1.0 - albedo), sigma_t[c] * albedo, q[k, 2], q[c, 3], 0.0]
+        total = q[k, 0] + q[k, 1]
+        albedo = q[k, 1] / max(total, 1e-300)
+        st = own[c] if np.isfinite(own[c]) else total
+        out[c] = [st * (1.0 - albedo), st * albedo, q[k, 2], q[c, 3], 0.0]
     return out
 
 
@@ -1257,10 +1278,17 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         settings = dominant_settings(settings)
     # A channel whose single-scattering fit is unphysical (σa well below 0) starts from its
     # neighbours' albedo and g instead: from its own minimum, or the similarity start of it,
-    # the iteration stayed there.
+    # the iteration stayed there. Its σt is the bulb's attenuation where the bulb has core
+    # pixels. Without (a bulb under ~2 pixels across), where multiple scattering dominates
+    # and the fit holds σa ≥ 0, the neighbour's: ``initial_guess``'s σt, 1.02 σs of its g
+    # scan there, put lowfat milk's R 150 % high at 64×64, and from there the iteration came
+    # down by a third a correction (+150, +102, +67, +46, +13 %) and had not settled after
+    # five. Elsewhere, σa free, ``initial_guess``'s: from above the iteration leaves the basin
+    # of the unphysical minimum (the stand-in of the tests: from 3.7× σt within 1 % in three
+    # corrections), from the neighbour's σt (+20 %) it went back into it (σt −16 %, σa < 0).
     borrowed = unphysical_channels(single)
     if borrowed.any() and not borrowed.all():
-        at = borrowed_start(at, borrowed, np.exp(initial_guess(problem)[:, 0]))
+        at = borrowed_start(at, borrowed, borrowed_sigma_t(problem, dominant))
         history.append(at)
     else:
         borrowed = np.zeros(len(at), bool)

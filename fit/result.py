@@ -156,7 +156,8 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                 warnings.append(f"{ch}: the single-scattering fit absorbs negatively (sigma_t {single['sigma_t']:.3g} "
                                 f"below sigma_s {single['sigma_s']:.3g} 1/mm, g {single['g']:.2f}): a minimum of "
                                 f"the wrong model, so the correction started this channel from the albedo and g "
-                                f"of its neighbour (fit.multiple.borrowed_start)")
+                                f"(and, without the bulb's attenuation, sigma_t) of its neighbour "
+                                f"(fit.multiple.borrowed_start)")
             gain = corr.get("fixed_point_gain")
             if gain is not None and gain > GAIN_WARN:
                 infl = corr["std_inflation"]

@@ -355,3 +355,27 @@ def test_build_problem_leaves_its_bundles_unchanged():
     again = build_problem(scene, meas, ref, geom=geom)
     assert np.all(first.var_reference[:, far.ravel()] == 0.0)
     np.testing.assert_array_equal(first.var_reference, again.var_reference)
+
+
+def test_bulb_attenuation_is_beer_lambert_through_the_bulbs_core():
+    """fit.lsq.bulb_attenuation: −log T / L over the bulb's core pixels; in a medium that only
+    absorbs the bulb's light is attenuated by exp(−σa L) exactly, and a bulb that covers no
+    pixel wholly gives NaN (the fit then needs other handles on σt)."""
+    from fit import build_problem
+    from fit.lsq import bulb_attenuation
+    from fit.plan import _photos
+
+    sigma_a = np.array([1e-3, 2e-3, 4e-3])
+    medium = Medium.hg(sigma_a, np.zeros(3), np.full(3, 0.9))
+    for size, has_core in ((128, True), (64, False)):
+        scene = make_scene(**{"camera.resolution": [size, size]})
+        geom = prepare_render(scene)
+        ref, meas = _photos(scene, geom, medium, 20000.0)
+        problem = build_problem(scene, meas, ref, geom=geom)
+        assert bool(problem.bulb_core.any()) == has_core
+        got = bulb_attenuation(problem)
+        if has_core:
+            # the core pixels' paths differ from the centre's by ~1e-5
+            np.testing.assert_allclose(got, sigma_a, rtol=1e-4)
+        else:
+            assert np.all(np.isnan(got))
