@@ -485,7 +485,7 @@ def cmd_plan(args) -> int:
     from fit.plan import MS_LIMIT, plan_dilution
     from model import Medium, load_setup
     from model.imageio import atomic_path
-    from model.materials import find_material
+    from model.materials import PUBLISHED_TOTAL_ML, find_material
 
     if (args.material is None) == (args.guess is None):
         raise UsageError("plan: give one of --material NAME and --guess SIGMA_A,SIGMA_S,G")
@@ -502,6 +502,8 @@ def cmd_plan(args) -> int:
                              f"{scene.n_channels}")
         natural = Medium.hg(material.sigma_a, material.sigma_s, material.g)
         label = material.name
+        # the published concentration in this tank's liquid
+        published_ml = material.volume_ml * args.total_ml / PUBLISHED_TOTAL_ML
     else:
         try:
             sigma_a, sigma_s, g = (float(v) for v in args.guess.split(","))
@@ -513,10 +515,17 @@ def cmd_plan(args) -> int:
         c = scene.n_channels
         natural = Medium.hg(np.full(c, sigma_a), np.full(c, sigma_s), np.full(c, g))
         label = f"guess {args.guess}"
+        published_ml = None
 
     _at_least("--ms-spp", args.ms_spp, 8)
     _at_least("--fit-ms-spp", args.fit_ms_spp, 8)
     _at_least("--ms-size", args.ms_size, 8, " pixels")
+    if args.photo_spp is not None:
+        _at_least("--photo-spp", args.photo_spp, 1)
+        if args.fit != "corrected":
+            raise UsageError("--photo-spp: the render noise of synthetic photographs is planned for --fit corrected")
+    if not (math.isfinite(args.model_error) and args.model_error >= 0):
+        raise UsageError(f"--model-error: must be at least 0, got {args.model_error}")
 
     def share(sc, medium):
         ms = multiple_scattering_share(sc, medium, 1.0, spp=args.ms_spp, size=48, seed=args.seed)
@@ -536,16 +545,18 @@ def cmd_plan(args) -> int:
         task = bar.add_task("planning", total=None)
         plan = plan_dilution(scene, natural, share, total_ml=args.total_ml, electrons=args.electrons, fit=args.fit,
                              progress=lambda text: bar.update(task, description=text), render=render,
-                             settings=settings, spp=args.ms_spp, seed=args.seed)
+                             settings=settings, spp=args.ms_spp, seed=args.seed, photo_spp=args.photo_spp,
+                             model_error=args.model_error, published_ml=published_ml)
     channels = scene.channels
     fit_text = ("dilumen fit --multiple-scattering correct" if args.fit == "corrected"
                 else "a single-scattering fit")
-    print(f"{label} in {args.total_ml:g} ml, {args.electrons:g} electrons per pixel in its best frame, "
-          f"planned for {fit_text}")
+    print(f"{label} in {args.total_ml:g} ml, {args.electrons:g} electrons per pixel in its best frame"
+          + (f", Monte Carlo photographs of {args.photo_spp} paths per pixel" if args.photo_spp else "")
+          + f", planned for {fit_text}")
     print(f"{'ml':>10} {'sigma_t max':>12} {'MS share':>9} {'std sigma_s':>12} {'std sigma_t':>12} {'std g':>8} "
           f"{'error':>7} {'frames':>6}" + ("  regime" if args.fit == "corrected" else ""))
     for r in plan.rows:
-        mark = "  <- recommended" if r is plan.best else ""
+        mark = ("  <- recommended" if r is plan.best else "") + ("  <- published" if r is plan.published else "")
         print(f"{r.volume_ml:10.4g} {np.max(r.sigma_t):12.3g} {100 * np.max(r.multiple_scattering):8.1f}% "
               f"{100 * np.max(r.std['sigma_s']):11.2f}% {100 * np.max(r.std['sigma_t']):11.2f}% "
               f"{np.max(r.std['g']):8.4f} {100 * r.error:6.2f}% {r.frames:6d}"
@@ -554,14 +565,22 @@ def cmd_plan(args) -> int:
     print(f"recommended: {b.volume_ml:.3g} ml (expected std of sigma_s {100 * np.max(b.std['sigma_s']):.2f}%, of "
           f"sigma_t {100 * np.max(b.std['sigma_t']):.2f}%, of g {np.max(b.std['g']):.4f}; multiple scattering "
           f"{100 * np.max(b.multiple_scattering):.1f}%)")
+    if plan.published is not None:
+        u = plan.published
+        print(f"published: {u.volume_ml:.3g} ml (expected std of sigma_s {100 * np.max(u.std['sigma_s']):.2f}%, of "
+              f"sigma_t {100 * np.max(u.std['sigma_t']):.2f}%; multiple scattering "
+              f"{100 * np.max(u.multiple_scattering):.1f}%)")
     print(f"exposures: {b.frames} frames 2 stops apart, the shortest just filling the well at the bulb, the "
           f"longest {b.dynamic_range:.3g}x longer")
     if plan.ms_limit_ml is not None:
         print(f"multiple scattering stays below {100 * MS_LIMIT:.0f}% up to {plan.ms_limit_ml:.3g} ml")
     if out is not None:
         doc = {"software": f"dilumen {__version__}", "material": label, "total_ml": args.total_ml,
-               "electrons": args.electrons, "channels": list(channels), "fit": plan.fit,
-               "recommended": _plan_row(b, channels), "ms_limit_ml": plan.ms_limit_ml,
+               "electrons": args.electrons, "photo_spp": args.photo_spp, "model_error": args.model_error,
+               "channels": list(channels), "fit": plan.fit,
+               "recommended": _plan_row(b, channels),
+               "published": None if plan.published is None else _plan_row(plan.published, channels),
+               "ms_limit_ml": plan.ms_limit_ml,
                "rows": [_plan_row(r, channels) for r in plan.rows]}
         with atomic_path(out) as tmp:
             tmp.write_text(json.dumps(doc, indent=2) + "\n")
@@ -814,6 +833,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fit", choices=("corrected", "single"), default="corrected",
                    help="the fit the measurement will use: corrected (--multiple-scattering correct, the default) "
                         "or single (single scattering), which leaves the bias of multiple scattering in")
+    p.add_argument("--photo-spp", type=int, help="plan for synthetic photographs rendered with this many Monte "
+                   "Carlo paths per pixel (dilumen synth --spp): their render noise joins the camera's")
+    p.add_argument("--model-error", type=float, default=0.01,
+                   help="relative model-error floor of the fit planned for (dilumen fit --model-error; default 0.01)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="write the plan as JSON")
     p.set_defaults(func=cmd_plan)

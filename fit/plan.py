@@ -37,23 +37,33 @@ the correction's Monte Carlo noise, the larger part wherever the share is above 
 cent (lowfat milk at 2.7 ml: σs's std 0.5 % from the photo, 2.1 % with the correction's at
 1024 paths), and the corrections of 4096 paths where multiple scattering dominates, which
 make the std smaller there (0.7–1.7 % at 12–18 ml) than at 3–6 ml (2.0–2.8 %).
-The photo's part of the corrected fit is its Laplace covariance on a noiseless photo, and
-it is smaller than the corrected fit reports on Monte Carlo photographs (lowfat milk at
-16 ml: 0.1 % against 0.8–1.9 %), whose residuals, with the map's noise in them, scale
-that covariance up (fit.lsq's Birge factor); the plan's std there is mostly the Monte Carlo part
-(0.6 / 0.3 / 0.4 % in σs at 16 ml), against the measured errors' rms of 0.85 / 0.9 / 0.3 %
-over three correction seeds: up to 2.7× too small (G), a ranking of the amounts more than a
-promise. Lowfat milk gets 17.9 ml at 64×64 (225 % multiple scattering; the expected std
-1.3 / 1.6 %, the next amounts down 12.3 ml at 1.7 % and 8.4 ml at 2.1 %); rendered and fitted
-(8192 paths per pixel, the camera simulator), σs −2.6 / −2.0 / −1.1 % and σt within 2.7 % at a
-reported std of 2.1 % in R, against 0.8 / 0.7 % at the published 16 ml (R's std 2.1 % there
-too): within each other's noise, the plan's expected std smaller than the fits report (their
-photos carry their own Monte Carlo noise, which the plan's camera does not: the reduced χ²
-with the camera's variances is 41–46 in both corrected fits). Espresso gets 18.5 ml (58–64 %
-multiple scattering, against the published 8 ml at 22–25 %): rendered and fitted, σs −0.5 /
-−2.3 / −1.1 %, σt within 0.9 %, against +1.6 / +0.7 / −0.4 % at 8 ml — once the fit, too,
-takes the dominant regime there (fit.multiple: its quick look had not, and σs came out 8–23 %
-high).
+The photo's part of the corrected fit is its Laplace covariance on a noiseless photo, with
+the fit's 1 % model-error floor (`dilumen fit --model-error`, ``model_error``) in its
+weights as in the fit's. The published amount of a material joins the grid
+(``published_ml``), so the plan says how the two compare.
+
+Photographs from a renderer (``photo_spp``, `dilumen plan --photo-spp`): a Monte Carlo
+photograph carries its render's noise besides the camera's, and where multiple scattering
+is strong that is most of its noise — at 8192 paths per pixel and 64×64, a pixel's variance
+about the tank's mirror images is 3× the camera's at 2.7 ml of lowfat milk, 6× for espresso
+at 8 ml, 40× at 18.5 ml and 45–150× for lowfat milk at 16–18 ml — and it grows with the
+amount. The corrected fit of such photos reports it (its weights from its residuals where
+multiple scattering dominates: lowfat milk at 16 ml, σs's std 1.9 / 1.4 / 0.9 %, against
+0.1 % from the camera alone), and so must a plan that is checked on them:
+``render_noise`` adds the variance of a render of that many paths (the spread of a few runs
+at every amount, per ring about the bulb's image) to the photo's. Planned so, lowfat milk
+gets the published 16 ml itself (expected std 1.1 / 1.0 %) and espresso 27.1 ml (111 %
+multiple scattering, the dominant regime; expected 0.8 / 0.5 %, against 1.8 / 1.1 % at the
+published 8 ml). Rendered and fitted (two photographs of each amount, benchmarks/RESULTS.md,
+"`dilumen plan` against the published dilution"), espresso at 27.1 ml gave an rms error of
+σs / σt 1.6 / 0.7 % (mean reported std 1.5 / 1.0 %) against 2.0 / 1.2 % (2.0 / 1.0 %) at
+8 ml, and of g 0.0023 against 0.0012, which the plan does not weigh (it expected 0.0014
+against 0.0011); lowfat milk at 16 ml 1.3 / 1.3 %. Planned for a camera alone (the 1 %
+floor in), the same amounts: lowfat milk 16 ml, espresso 27.1 ml (before the floor, 17.9
+and 18.5 ml). The plan's std comes from one correction of 128 paths per pixel at each
+amount and is itself noisy (neighbouring amounts differ by up to 2×), and it is smaller
+than the fits report (lowfat milk at 16 ml 1.1 / 1.0 % against 1.5 / 1.6 % on average, R's
+σs 1.9–3.1 %): a ranking more than a promise.
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
 every pixel in some frame to between a quarter and all of the sensor's full well, so its
@@ -75,12 +85,14 @@ import numpy as np
 from model import Medium, Scene, prepare_render, render_components
 from model.bundle import Bundle
 
-from .lsq import _jacobian_physical, _model_at, fit_least_squares, physical_std
-from .multiple import (MsSettings, RenderAllOrders, _start, corrected_problem, dominant_correction, dominant_settings,
-                       fixed_point_gain, mc_covariance, render_correction, through_fixed_point)
+from .lsq import _jacobian_physical, _model_at, fit_least_squares, physical_std, stated_variance
+from .multiple import (MsSettings, RenderAllOrders, _render_batches, _ring_means, _start, corrected_problem,
+                       dominant_correction, dominant_settings, fixed_point_gain, mc_covariance, render_correction,
+                       through_fixed_point)
 from .problem import build_problem
 
-__all__ = ["PlanRow", "Plan", "CorrectedExpectation", "expected_std", "expected_std_corrected", "plan_dilution", "MS_LIMIT", "RESIDUAL_BIAS", "CORRECTED_MS_MAX"]
+__all__ = ["PlanRow", "Plan", "CorrectedExpectation", "expected_std", "expected_std_corrected", "plan_dilution",
+           "render_noise", "MS_LIMIT", "RESIDUAL_BIAS", "CORRECTED_MS_MAX"]
 
 MS_LIMIT = 0.05  # the share of multiple scattering above which the fit warns
 STOPS_PER_FRAME = 2.0
@@ -113,6 +125,8 @@ class Plan:
     total_ml: float
     electrons: float
     fit: str  # the fit it plans for: a key of RESIDUAL_BIAS
+    published: PlanRow | None = None  # the row of the published amount, when given
+    photo_spp: int | None = None  # paths per pixel of the synthetic photographs planned for (None: a camera)
 
 
 def _photos(scene: Scene, geom, medium: Medium, electrons: float, radiance: float = 1.0):
@@ -136,12 +150,39 @@ def _truth_q(problem, medium: Medium) -> np.ndarray:
                      np.arctanh(np.asarray(medium.g, float)), problem.log_source, np.zeros(problem.n_channels)], axis=-1)
 
 
-def _planned_problem(scene: Scene, medium: Medium, electrons: float, geom=None):
-    """The single-scattering problem of the noise model's photos of ``medium`` and its q at the truth."""
+def _planned_problem(scene: Scene, medium: Medium, electrons: float, geom=None, model_error: float = 0.0):
+    """The single-scattering problem of the noise model's photos of ``medium`` and its q at
+    the truth, with the fit's relative model-error floor (`dilumen fit --model-error`)."""
     geom = prepare_render(scene) if geom is None else geom
     ref, meas = _photos(scene, geom, medium, electrons)
-    problem = build_problem(scene, meas, ref, geom=geom)
+    problem = build_problem(scene, meas, ref, geom=geom, model_error=model_error)
     return problem, _truth_q(problem, medium)
+
+
+def render_noise(scene: Scene, medium: Medium, render: RenderAllOrders, glow: np.ndarray, photo_spp: int,
+                 spp: int = 128, batches: int = 8, seed: int = 0, rings: np.ndarray | None = None) -> np.ndarray:
+    """(C, P) variance per pixel that a Monte Carlo render of ``photo_spp`` paths per pixel
+    adds to a photograph whose glow is ``glow`` (C, P): synthetic photographs (`dilumen
+    synth`), whose render noise, not the camera's, is most of their noise where multiple
+    scattering is strong (module docstring).
+
+    ``batches`` runs of ``spp / batches`` paths of ``medium`` with all orders (``render``,
+    without the derivative tallies) give each pixel's variance over runs, scaled to
+    ``photo_spp``; its relative variance, Var(M) / M̄², is taken per ring about the bulb's
+    image (``rings`` (P,): the ring means of Var and of M̄, as ``MsCorrection.model_variance``
+    does) or, without, per pixel, and carried to ``glow``."""
+    c = medium.n_channels
+    per_batch = max(1, spp // batches)
+    runs = _render_batches(render, scene, medium, np.ones(c), per_batch, [seed + b for b in range(batches)],
+                           plain=batches)
+    m = np.stack([np.moveaxis(np.asarray(r[0], np.float64), -1, 0).reshape(c, -1) for r in runs])  # (B, C, P)
+    var = np.var(m, axis=0, ddof=1) * per_batch / photo_spp
+    mean = np.mean(m, axis=0)
+    if rings is not None:
+        use = np.ones_like(mean, bool)
+        var, mean = _ring_means(var, rings, use), _ring_means(mean, rings, use)
+    rel = np.divide(var, mean**2, out=np.zeros_like(var), where=mean > 0)
+    return glow**2 * rel
 
 
 def _relative(cov: np.ndarray, q: np.ndarray) -> dict:
@@ -158,12 +199,15 @@ def _dynamic_range(problem, photo: np.ndarray, sigma_t: np.ndarray) -> float:
     return float(np.nanmax(np.max(photo, axis=1) / np.maximum(faint, 1e-300)))
 
 
-def expected_std(scene: Scene, medium: Medium, electrons: float = 20000.0, geom=None) -> tuple[dict, float]:
+def expected_std(scene: Scene, medium: Medium, electrons: float = 20000.0, geom=None,
+                 model_error: float = 0.01) -> tuple[dict, float]:
     """The Cramér–Rao standard deviations of σs, σt (relative) and g (absolute), (C,) each,
     of the single-scattering fit of photos of ``medium`` with the HDR noise model above, and
     the photo's dynamic range (bulb over the 5th percentile of the glow in the tank)."""
-    problem, q = _planned_problem(scene, medium, electrons, geom)
-    w = np.where(problem.mask, 1.0 / np.sqrt(problem.var_measurement + problem.var_reference), 0.0)
+    problem, q = _planned_problem(scene, medium, electrons, geom, model_error)
+    transmittance = np.exp(-(q[:, 0] + q[:, 1])[:, None] * problem.path[None])
+    var = stated_variance(problem, problem.measurement, transmittance)
+    w = np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
     _, jac = _jacobian_physical(problem.geom, jnp.asarray(q), jnp.asarray(problem.measurement), jnp.asarray(w),
                                 tuple(jnp.asarray(a) for a in problem.reference_terms), jnp.asarray(problem.path),
                                 jnp.asarray(problem.log_source), jnp.asarray(problem.prior_std))
@@ -186,7 +230,8 @@ class CorrectedExpectation:
 
 def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders,
                            settings: MsSettings = MsSettings(), electrons: float = 20000.0, geom=None,
-                           spp: int = 128, seed: int = 0) -> CorrectedExpectation:
+                           spp: int = 128, seed: int = 0, photo_spp: int | None = None,
+                           model_error: float = 0.01) -> CorrectedExpectation:
     """The standard deviations the corrected fit (``fit.multiple.fit_with_ms_correction``
     with ``settings``) reports at its fixed point, for photos of ``medium`` with all orders.
 
@@ -201,8 +246,10 @@ def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders
     them. The fit's regime is the one its corrections would choose at the truth (a
     correction's own share above ``dominant_above`` switches it, fit.multiple). Lowfat milk at
     16 ml (64×64): σs's std 0.09–0.14 % from the photo, 0.3–0.6 % with the Monte Carlo part;
-    the fits of Monte Carlo photographs report more (module docstring)."""
-    problem, q = _planned_problem(scene, medium, electrons, geom)
+    the fits of Monte Carlo photographs report more (module docstring). ``photo_spp``: the
+    photo is a Monte Carlo render of that many paths per pixel, whose noise
+    (``render_noise``) joins the camera's; ``model_error`` the fit's relative floor."""
+    problem, q = _planned_problem(scene, medium, electrons, geom, model_error)
     # the default model's slopes (the excess scaled with σs) and, beside, the tallies' in rings
     look = dataclasses.replace(settings, spp=spp, batches=min(8, spp), derivatives=False)
     correction = render_correction(problem, q, render, look, seed=seed)
@@ -223,6 +270,10 @@ def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders
     photo, _ = _model_at(fixed, q)
     top = np.max(photo, axis=1, keepdims=True)
     var = photo**2 / electrons + (1e-9 * top) ** 2
+    if photo_spp is not None:
+        glow = photo - np.exp(-(q[:, 0] + q[:, 1])[:, None] * fixed.path[None]) * fixed.reference
+        var = var + render_noise(scene, medium, render, np.maximum(glow, 0.0), photo_spp, spp=spp, seed=seed + 7919,
+                                 rings=correction.rings)
     fixed = dataclasses.replace(fixed, measurement=np.where(fixed.mask, photo, 0.0),
                                 var_measurement=np.where(fixed.mask, var, np.inf))
     lsq = fit_least_squares(fixed, theta0=_start(q), excess_noise=False)
@@ -238,7 +289,8 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
                   electrons: float = 20000.0, sigma_t_range=(1e-4, 3e-2), n: int = 16, n_ms: int = 6,
                   fit: str = "corrected", progress: Callable[[str], None] | None = None,
                   render: RenderAllOrders | None = None, settings: MsSettings = MsSettings(), spp: int = 128,
-                  seed: int = 0) -> Plan:
+                  seed: int = 0, photo_spp: int | None = None, model_error: float = 0.01,
+                  published_ml: float | None = None) -> Plan:
     """The plan for a material of natural coefficients ``natural`` (module docstring), for
     the ``fit`` the measurement will use: "corrected" or "single" (``RESIDUAL_BIAS``).
 
@@ -247,13 +299,19 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
     (interpolated in log–log) and the stds are the single-scattering model's Cramér–Rao
     bounds (``expected_std``). For "corrected", ``render`` renders a correction of ``spp``
     paths per pixel at every amount, and the stds are those the corrected fit with
-    ``settings`` would report (``expected_std_corrected``)."""
+    ``settings`` would report (``expected_std_corrected``), with the render noise of
+    photographs of ``photo_spp`` paths per pixel (synthetic ones; None: a camera's alone)
+    and the fit's model-error floor ``model_error``. ``published_ml``, the amount a
+    publication used, joins the grid, so that the plan says how it compares
+    (``Plan.published``)."""
     if fit not in RESIDUAL_BIAS:
         raise ValueError(f"fit: one of {', '.join(RESIDUAL_BIAS)}, got {fit!r}")
     if fit == "corrected" and render is None:
         raise ValueError("the plan for the corrected fit needs a renderer with all orders (render)")
     if fit == "single" and ms_share is None:
         raise ValueError("the plan for the single-scattering fit needs ms_share")
+    if fit == "single" and photo_spp is not None:
+        raise ValueError("photo_spp: the render noise of the photographs is planned for the corrected fit only")
     geom = prepare_render(scene)
     sigma_t_nat = float(np.max(np.asarray(natural.sigma_a) + np.asarray(natural.sigma_s)))
     if not sigma_t_nat > 0:
@@ -261,6 +319,8 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
     targets = np.geomspace(*sigma_t_range, n)
     volumes = targets / sigma_t_nat * total_ml
     volumes = volumes[volumes < total_ml]
+    if published_ml is not None:
+        volumes = np.unique(np.append(volumes, float(published_ml)))
 
     def medium_at(v):
         cfrac = v / total_ml
@@ -283,11 +343,12 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
             if progress is not None:
                 progress(f"Fisher information at {v:.3g} ml")
             m = np.exp([np.interp(log_v[k], log_v[at], np.log(shares[:, c])) for c in range(shares.shape[1])])
-            std, dyn = expected_std(scene, med, electrons, geom)
+            std, dyn = expected_std(scene, med, electrons, geom, model_error)
         else:
             if progress is not None:
                 progress(f"correction and Fisher information at {v:.3g} ml (Monte Carlo)")
-            e = expected_std_corrected(scene, med, render, settings, electrons, geom, spp=spp, seed=seed + 10 * k)
+            e = expected_std_corrected(scene, med, render, settings, electrons, geom, spp=spp, seed=seed + 10 * k,
+                                       photo_spp=photo_spp, model_error=model_error)
             std, dyn, m, dominant = e.std, e.dynamic_range, np.maximum(e.multiple_scattering, 1e-6), e.dominant
         # The worse of σs and σt (a dilute medium pins σt only through the bulb's small
         # attenuation), each with the bias multiple scattering leaves in this fit on top.
@@ -300,5 +361,6 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
                             multiple_scattering=m, error=error, frames=frames, dynamic_range=dyn, dominant=dominant))
     best = min(rows, key=lambda r: r.error)
     ok = [r.volume_ml for r in rows if np.all(r.multiple_scattering <= MS_LIMIT)]
+    published = next((r for r in rows if published_ml is not None and r.volume_ml == float(published_ml)), None)
     return Plan(rows=rows, best=best, ms_limit_ml=max(ok) if ok else None, total_ml=total_ml, electrons=electrons,
-                fit=fit)
+                fit=fit, published=published, photo_spp=photo_spp)

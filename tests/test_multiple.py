@@ -265,15 +265,23 @@ def test_expected_std_is_the_scatter_of_fits_with_that_noise():
     geom = prepare_render(scene)
     medium = Medium.hg([1e-4, 2e-4, 3e-4], [1.5e-3, 2e-3, 2.5e-3], [0.9, 0.85, 0.8])
     electrons = 5000.0
-    std, dynamic = expected_std(scene, medium, electrons, geom)
     ref, meas = _photos(scene, geom, medium, electrons)
     rng = np.random.default_rng(1)
     noisy = [Bundle(radiance=b.radiance + rng.standard_normal(b.radiance.shape) * np.sqrt(b.variance),
                     variance=b.variance, channels=b.channels) for b in (ref, meas)]
-    lsq = fit_least_squares(build_problem(scene, noisy[1], noisy[0], geom=geom), excess_noise=False)
-    fit_std = np.sqrt(lsq.cov_unscaled[:, 1, 1]) / np.asarray(medium.sigma_s)
-    assert np.allclose(std["sigma_s"], fit_std, rtol=0.15), (std["sigma_s"], fit_std)
-    assert np.all(std["g"] > 0) and dynamic > 10
+    # with and without the fit's model-error floor (`dilumen fit --model-error`), which the
+    # plan weighs as the fit does
+    stds = []
+    for model_error in (0.0, 0.01):
+        std, dynamic = expected_std(scene, medium, electrons, geom, model_error=model_error)
+        lsq = fit_least_squares(build_problem(scene, noisy[1], noisy[0], geom=geom, model_error=model_error),
+                                excess_noise=False)
+        fit_std = np.sqrt(lsq.cov_unscaled[:, 1, 1]) / np.asarray(medium.sigma_s)
+        assert np.allclose(std["sigma_s"], fit_std, rtol=0.15), (model_error, std["sigma_s"], fit_std)
+        assert np.all(std["g"] > 0) and dynamic > 10
+        stds.append(std["sigma_s"])
+    # the floor is on the glow alone, a small part of most pixels here (the std 2-5 % larger)
+    assert np.all(stds[1] > 1.01 * stds[0])
 
 
 def test_expected_std_of_the_corrected_fit_in_its_limits():
@@ -283,8 +291,8 @@ def test_expected_std_of_the_corrected_fit_in_its_limits():
     c = scene.n_channels
     medium = Medium.hg(np.full(c, 1e-5), np.array([2.0e-3, 2.4e-3, 2.8e-3]), np.array([0.9, 0.88, 0.85]))
 
-    def stand_in(amplitude, noise, tallies=True):
-        def render(scene, medium, radiance, spp, seed):
+    def stand_in(amplitude, noise, with_tallies=True):
+        def render(scene, medium, radiance, spp, seed, tallies=with_tallies):
             glow, _ = render_components(prepare_render(scene), medium, radiance)
             single = np.asarray(glow, np.float64)
             extra = _multiple(single, medium.sigma_s, amplitude)
@@ -297,12 +305,12 @@ def test_expected_std_of_the_corrected_fit_in_its_limits():
 
     # No multiple scattering: the corrected fit is the single-scattering one, and so are its
     # stds: those of the single fit of the same noiseless photos, and within 20 % the
-    # Cramér–Rao bounds of ``expected_std``, which weighs the reference's noise unattenuated.
+    # Cramér–Rao bounds of ``expected_std``.
     from fit.lsq import physical_std
     from fit.plan import _photos
 
     ref, meas = _photos(scene, prepare_render(scene), medium, 20000.0)
-    lsq = fit_least_squares(build_problem(scene, meas, ref), excess_noise=False)
+    lsq = fit_least_squares(build_problem(scene, meas, ref, model_error=0.01), excess_noise=False)
     phys = physical_std(lsq.cov, lsq.q)
     fitted = {"sigma_s": phys[:, 0] / lsq.q[:, 1], "sigma_t": phys[:, 1] / (lsq.q[:, 0] + lsq.q[:, 1]), "g": phys[:, 2]}
     single, _ = expected_std(scene, medium)
@@ -323,9 +331,49 @@ def test_expected_std_of_the_corrected_fit_in_its_limits():
     dom = expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3),
                                  MsSettings(size=32, spp=256, dominant_above=0.1), spp=16)
     assert dom.dominant and dom.fit_spp == 16 * 64
+    # Synthetic photographs of few paths per pixel (photo_spp) carry their render's noise,
+    # which the plan adds to the camera's: the photo's part of the std grows, and goes
+    # back to the camera's alone as the paths grow without bound.
+    noisy_photo, clean_photo = (expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3),
+                                                       MsSettings(size=32, spp=256), spp=16, photo_spp=n)
+                                for n in (64, 10**9))
+    assert np.all(noisy_photo.data_std["sigma_s"] > 1.2 * few.data_std["sigma_s"])
+    np.testing.assert_allclose(clean_photo.data_std["sigma_s"], few.data_std["sigma_s"], rtol=0.01)
     with pytest.raises(ValueError, match="tallies"):
-        expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3, tallies=False),
+        expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3, with_tallies=False),
                                MsSettings(size=32, dominant_above=0.1), spp=16)
+
+
+def test_render_noise_of_monte_carlo_photographs():
+    """fit.plan.render_noise against the spread of renders of that many paths per pixel."""
+    from fit.plan import render_noise
+
+    scene = make_scene(**{"camera.resolution": [12, 16]})
+    c = scene.n_channels
+    medium = Medium.hg(np.zeros(c), np.full(c, 1e-3), np.full(c, 0.9))
+    yy, xx = np.mgrid[0:12, 0:16]
+    base = np.exp(-((yy - 6.0) ** 2 + (xx - 8.0) ** 2) / 40.0)[..., None] * np.array([1.0, 2.0, 3.0])  # (H, W, C)
+    per_path = np.array([1.0, 2.0, 4.0])  # relative std of one path's contribution
+
+    def stand_in(scene, medium, radiance, spp, seed, tallies=True):
+        noise = np.random.default_rng(seed).standard_normal(base.shape) * per_path / np.sqrt(spp)
+        return base * (1 + noise), base
+
+    glow = 2.0 * np.moveaxis(base, -1, 0).reshape(c, -1)  # (C, P) the photo's glow
+    photo_spp = 4096
+    photos = np.stack([stand_in(scene, medium, None, photo_spp, 1000 + k)[0] for k in range(400)])
+    spread = (2.0 * np.moveaxis(photos, -1, 1).reshape(400, c, -1)).var(axis=0, ddof=1)  # (C, P)
+    want = glow**2 * per_path[:, None] ** 2 / photo_spp
+    np.testing.assert_allclose(spread, want, rtol=0.3)  # 400 draws: the truth's scatter is ~7 %
+    per_pixel = render_noise(scene, medium, stand_in, glow, photo_spp, spp=640, batches=64, seed=3)
+    # 63 degrees of freedom a pixel: ~18 % each, the image's mean within a few per cent
+    assert np.median(np.abs(per_pixel / want - 1)) < 0.25
+    np.testing.assert_allclose(per_pixel.mean(axis=1) / want.mean(axis=1), 1.0, atol=0.05)
+    # per ring about the bulb's image: relative variances pooled over the ring's pixels
+    rings = np.floor(np.hypot(yy - 6.0, xx - 8.0)).astype(int).ravel()
+    ringed = render_noise(scene, medium, stand_in, glow, photo_spp, spp=640, batches=64, seed=3, rings=rings)
+    assert np.median(np.abs(ringed / want - 1)) < np.median(np.abs(per_pixel / want - 1))
+    np.testing.assert_allclose(ringed / want, 1.0, atol=0.45)
 
 
 def test_plan_for_either_fit_and_bad_requests(tmp_path, capsys):
@@ -343,6 +391,10 @@ def test_plan_for_either_fit_and_bad_requests(tmp_path, capsys):
         best = plan["recommended"]
         errors = [r["expected_relative_error"] for r in plan["rows"]]
         assert best["expected_relative_error"] == min(errors)
+        # the published amount (16 ml in 23 l) is planned too, as one of the rows
+        assert plan["published"]["volume_ml"] == 16.0 and plan["published"] in plan["rows"]
+        assert best["expected_relative_error"] <= plan["published"]["expected_relative_error"]
+        assert plan["photo_spp"] is None and plan["model_error"] == 0.01
         assert errors[0] > 3 * best["expected_relative_error"]  # too dilute: σt from a faint attenuation
         assert best["frames"] >= 3
     single, corrected = plans["single"]["recommended"], plans["corrected"]["recommended"]
@@ -378,7 +430,10 @@ def test_plan_for_either_fit_and_bad_requests(tmp_path, capsys):
                        (["--material", "Lowfat Milk", "--fit", "both"], "--fit"),
                        (["--material", "Lowfat Milk", "--ms-spp", "4"], "--ms-spp"),
                        (["--material", "Lowfat Milk", "--fit-ms-spp", "0"], "--fit-ms-spp"),
-                       (["--material", "Lowfat Milk", "--ms-size", "4"], "--ms-size")]:
+                       (["--material", "Lowfat Milk", "--ms-size", "4"], "--ms-size"),
+                       (["--material", "Lowfat Milk", "--photo-spp", "0"], "--photo-spp"),
+                       (["--material", "Lowfat Milk", "--fit", "single", "--photo-spp", "64"], "--photo-spp"),
+                       (["--material", "Lowfat Milk", "--model-error", "-0.1"], "--model-error")]:
         rc, err = run_cli(capsys, "plan", "--setup", str(setup), *argv)
         assert rc == 2 and word in err and len(err.splitlines()) == 1, (argv, err)
 
@@ -734,6 +789,12 @@ def test_unphysical_channel_starts_from_its_neighbours():
     assert start[0, 2] == q[1, 2] and start[0, 4] == 0.0
     assert np.array_equal(start[1:], q[1:])
     assert np.array_equal(borrowed_start(q, np.ones(3, bool), sigma_t), q)  # nothing to borrow from
+    # without the channel's own σt (a bulb without core pixels: NaN), the neighbour's
+    for own in (None, np.array([np.nan, 8.0e-3, 9.0e-3])):
+        start = borrowed_start(q, bad, own)
+        assert start[0, 0] + start[0, 1] == pytest.approx(q[1, 0] + q[1, 1])
+        assert start[0, 1] / (start[0, 0] + start[0, 1]) == pytest.approx(albedo_g)
+        assert start[0, 2] == q[1, 2] and np.array_equal(start[1:], q[1:])
 
 
 def test_the_correction_starts_an_unphysical_channel_from_its_neighbour():
@@ -755,6 +816,16 @@ def test_the_correction_starts_an_unphysical_channel_from_its_neighbour():
     assert fitted.borrowed.tolist() == [True] + [False] * (problem.n_channels - 1)
     start = fitted.history[1]
     assert start[0, 2] == lost[1, 2]  # g of the neighbour
+    # σt: the channel's own bulb's attenuation; without core pixels (24×24 here), the
+    # initial guess's where σa is free, the neighbour's (NaN) where multiple scattering
+    # dominates and the fit holds σa ≥ 0
+    from fit.lsq import bulb_attenuation, initial_guess
+    from fit.multiple import borrowed_sigma_t
+
+    assert np.all(np.isnan(bulb_attenuation(problem)))
+    np.testing.assert_array_equal(borrowed_sigma_t(problem, False), np.exp(initial_guess(problem)[:, 0]))
+    assert np.all(np.isnan(borrowed_sigma_t(problem, True)))
+    assert start[0, 0] + start[0, 1] == pytest.approx(np.exp(initial_guess(problem)[0, 0]))
     assert start[0, 1] / (start[0, 0] + start[0, 1]) == pytest.approx(lost[1, 1] / (lost[1, 0] + lost[1, 1]))
     np.testing.assert_array_equal(start[1:], lost[1:])
     phys = np.stack([fitted.lsq.q[:, 1], fitted.lsq.q[:, 0] + fitted.lsq.q[:, 1], np.tanh(fitted.lsq.q[:, 2])], -1)
