@@ -1,22 +1,25 @@
 """`dilumen plan`'s recommendation, rendered and fitted, against the published dilution (issue 7).
 
-For lowfat milk in the default tank (bench_multiple's resolution): `dilumen plan` (planned
-for the corrected fit, its default) picks an amount; Monte Carlo photographs (all orders,
-camera simulator, `dilumen measure`) at that amount and at the published 16 ml in 23 l are
-fitted by `dilumen fit`, single scattering with the check and with the correction (at 16 ml
-from bench_multiple's work folder when it is there). The recommendation, fitted as it was
-planned for, should be at least as accurate as the published dilution's better fit.
+For lowfat milk and espresso in the default tank (bench_multiple's resolution): `dilumen
+plan --photo-spp N`, planned for the corrected fit and for this benchmark's photographs —
+Monte Carlo renders of N paths per pixel, whose render noise `dilumen plan` adds to the
+camera's (fit.plan.render_noise) — picks an amount; photographs at that amount and at the
+published one (all orders, the camera simulator, `dilumen measure`), each in REPLICATES
+independent renders, are fitted by `dilumen fit`, single scattering and corrected (at the
+published amount the first replicate is bench_multiple's case, reused when it is there).
+The recommendation should be at least as accurate as the published dilution: the rms of
+its errors over channels and replicates, and the std its fits report, no larger.
 
-Since stop 29 the plan, planned for the corrected fit, recommends 17.9 ml, near the
-published 16 ml (before, 2.68 ml): the two are then within each other's noise, and one fit
-of each says little about which is better (at 17.9 ml σs −2.6 / −2.0 / −1.1 %, at 16 ml
-−0.8 / −0.6 / −0.4 %, with R's std 2.1 % at both). The photographs' own Monte Carlo noise
-(8192 paths per pixel) is most of the fits' residual: the reduced χ² with the camera's
-variances is 41–46. Espresso (stop 29): the plan gives 18.5 ml (58–64 % multiple
-scattering, the dominant regime; published 8 ml at 22–25 %), where the corrected fit came
-out within 2.3 % in σs and 0.9 % in σt (265 s), against 1.6 % and 1.4 % at 8 ml. Its first
-corrected fit, before a correction's own share could switch the regime (fit.multiple), had
-given σs 8–23 % high: this check found that.
+Why the photographs' render noise is planned for: it, not the camera's, is most of their
+noise where multiple scattering is strong — at 8192 paths per pixel a pixel's variance
+about its tank's mirror images is 3× the camera's at 2.7 ml of lowfat milk, 6× for espresso
+at 8 ml, 40× at 18.5 ml and 45–150× for lowfat milk at 16–18 ml (B to R) — and it grows
+with the amount. Planned for a camera alone (`dilumen plan` without --photo-spp), the plan
+recommends the same amounts here (16 ml of lowfat milk, 27.1 ml of espresso; before the fit's
+1 % model-error floor was planned for, 17.9 and 18.5 ml); a fit of this benchmark's
+photographs of an amount where they are much noisier than a camera's would measure the
+renderer, not the plan. The plan minimises the worse of σs's and σt's error; g it reports
+and does not weigh.
 """
 
 from __future__ import annotations
@@ -27,45 +30,70 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_multiple  # noqa: E402
 from dilumen.cli import main as dilumen  # noqa: E402
 
 # (material, bench_multiple's label and seed of its published dilution, the planned case's
-# folder prefix, the plan's JSON): bench_multiple's photographs and fits of the published
-# dilutions are reused when they are there
-CASES = [("Lowfat Milk", "lowfat milk", 25, "planned milk", "plan.json"),
-         ("Espresso", "espresso", 221, "planned espresso", "plan_espresso.json")]
+# folder prefix, the plans' JSON for this benchmark's photographs and for a camera)
+CASES = [("Lowfat Milk", "lowfat milk", 25, "planned milk", "plan_photos.json", "plan.json"),
+         ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json")]
+REPLICATES = 2
+PLANNED_SEED = 41
 NAMES = {"sigma_s": "σs", "sigma_t": "σt", "g": "g"}
 
 
-def _worst(rows: list[dict]) -> dict:
-    return {k: max(abs(r[k]) for r in rows) for k in NAMES}
-
-
-def _fmt(w: dict, key: str | None = None) -> str:
-    if key is not None:
-        return f"{w[key]:.3f}" if key == "g" else f"{w[key]:.1%}"
-    return f"{w['sigma_s']:.1%} / {w['sigma_t']:.1%} / {w['g']:.3f}"
-
-
-def _material(work: Path, setup: Path, material: str, label: str, seed: int, prefix: str, plan_name: str,
-              reuse: bool) -> dict:
-    plan_path = work / plan_name
-    if not (reuse and plan_path.exists()):
-        if dilumen(["plan", "--setup", str(setup), "--material", material, "--out", str(plan_path)]) != 0:
+def _plan(work: Path, setup: Path, material: str, name: str, reuse: bool, photo_spp: int | None) -> dict:
+    path = work / name
+    if not (reuse and path.exists()):
+        argv = ["plan", "--setup", str(setup), "--material", material, "--out", str(path)]
+        if dilumen(argv + (["--photo-spp", str(photo_spp)] if photo_spp else [])) != 0:
             raise RuntimeError("dilumen plan failed")
-    plan = json.loads(plan_path.read_text())
-    best = plan["recommended"]
-    volume = round(best["volume_ml"], 3)
+    return json.loads(path.read_text())
+
+
+def _replicates(work: Path, label: str, material: str, volume: float, spp: int, seed: int, reuse: bool) -> list:
+    """REPLICATES cases of one amount: independent photographs (render and camera seeds) and
+    corrections (the fit's --seed), the first in the folder ``label``."""
+    return [bench_multiple._case(work, label if k == 0 else f"{label} seed {seed + k}", material, volume, spp,
+                                 seed=seed + k, reuse_fits=reuse) for k in range(REPLICATES)]
+
+
+def _summary(cases: list, mode: str) -> dict:
+    """rms of the errors over channels and replicates, mean reported std, and how many lie
+    within their 90 % intervals (±1.645 std)."""
+    rows = [r for c in cases for r in c[mode]]
+    out = {"n": len(rows)}
+    for k in NAMES:
+        err = np.array([r[k] for r in rows])
+        std = np.array([r[f"{k}_std"] for r in rows])
+        out[k] = float(np.sqrt(np.mean(err**2)))
+        out[f"{k}_std"] = float(np.mean(std))
+        out[f"{k}_in90"] = int(np.sum(np.abs(err) <= 1.645 * std))
+    return out
+
+
+def _fmt(s: dict, key: str) -> str:
+    return f"{s[key]:.4f}" if key.startswith("g") else f"{s[key]:.1%}"
+
+
+def _material(work: Path, setup: Path, material: str, label: str, seed: int, prefix: str, photos_plan: str,
+              camera_plan: str, reuse: bool) -> dict:
     published_ml, spp = next((ml, n) for lab, mat, ml, n in bench_multiple.CASES if mat == material)
+    plan = _plan(work, setup, material, photos_plan, reuse, spp)
+    camera = _plan(work, setup, material, camera_plan, reuse, None)
+    volume = round(plan["recommended"]["volume_ml"], 3)
+    published = _replicates(work, label, material, published_ml, spp, seed, reuse=True)
+    same = abs(volume - published_ml) < 1e-6
     # the amount in the folder's name: a work folder reused after the plan changed must not
     # hand the photos of another amount to this one
-    planned = bench_multiple._case(work, f"{prefix} {volume:g} ml", material, volume, spp, seed=41, reuse_fits=reuse)
-    published = bench_multiple._case(work, label, material, published_ml, spp, seed=seed, reuse_fits=True)
-    return {"material": material, "plan": plan, "volume": volume, "published_ml": published_ml, "spp": spp,
-            "planned": planned, "published": published}
+    planned = published if same else _replicates(work, f"{prefix} {volume:g} ml", material, volume, spp,
+                                                 PLANNED_SEED, reuse)
+    return {"material": material, "plan": plan, "camera": camera, "volume": volume, "published_ml": published_ml,
+            "spp": spp, "same": same, "planned": planned, "published": published}
 
 
 def run(work: Path | None = None) -> str:
@@ -88,38 +116,58 @@ def run(work: Path | None = None) -> str:
     cases = [_material(work, setup, *c, reuse=reuse) for c in CASES]
     if tmp is not None:
         tmp.cleanup()
-    rows, verdicts = [], []
+    rows, verdicts, cameras = [], [], []
     for c in cases:
-        plan, best = c["plan"], c["plan"]["recommended"]
-        exp = best["channels"]
-        w = {"plan single": _worst(c["planned"]["check"]), "plan corrected": _worst(c["planned"]["correct"]),
-             "published single": _worst(c["published"]["check"]),
-             "published corrected": _worst(c["published"]["correct"])}
-        w_plan = w["plan corrected"] if plan["fit"] == "corrected" else w["plan single"]
-        w_best = {k: min(w["published single"][k], w["published corrected"][k]) for k in NAMES}
-        better = [NAMES[k] for k in NAMES if w_plan[k] <= w_best[k]]
-        worse = [f"{NAMES[k]} ({_fmt(w_plan, k)} against {_fmt(w_best, k)})" for k in NAMES if NAMES[k] not in better]
-        ms = max(v["multiple_scattering_fraction"] for v in exp.values())
-        rows.append(f"| {c['material']} | {c['volume']:g} ml (plan: expected std "
-                    f"{100 * max(v['std_sigma_s_relative'] for v in exp.values()):.2f} / "
-                    f"{100 * max(v['std_sigma_t_relative'] for v in exp.values()):.2f} %, MS {ms:.0%}, "
-                    f"{best['frames']} frames) | {_fmt(w['plan single'])} | {_fmt(w['plan corrected'])} | "
-                    f"{c['published_ml']:g} ml | {_fmt(w['published single'])} | {_fmt(w['published corrected'])} |")
-        verdicts.append(f"{c['material']}: at least as accurate in {' and '.join(better) or 'nothing'}"
-                        + (f"; **not** in {', '.join(worse)}" if worse else ""))
+        best, pub = c["plan"]["recommended"], c["plan"]["published"]
+        for what, amount, reps, row in (("recommended", c["volume"], c["planned"], best),
+                                        ("published", c["published_ml"], c["published"], pub)):
+            if what == "published" and c["same"]:
+                continue
+            single, corrected = _summary(reps, "check"), _summary(reps, "correct")
+            expected = "/".join(f"{100 * max(v[f'std_{k}_relative'] for v in row['channels'].values()):.2f}"
+                                for k in ("sigma_s", "sigma_t"))
+            ms = max(v["multiple_scattering_fraction"] for v in row["channels"].values())
+            label = "recommended = published" if c["same"] else what
+            rows.append(f"| {c['material']} | {label} {amount:g} ml | {expected} % ({ms:.0%}) | "
+                        f"{' / '.join(_fmt(single, k) for k in NAMES)} | "
+                        f"{' / '.join(_fmt(corrected, k) for k in NAMES)} | "
+                        f"{' / '.join(_fmt(corrected, k + '_std') for k in NAMES)} | "
+                        f"{' / '.join(str(corrected[k + '_in90']) for k in NAMES)} of {corrected['n']} |")
+        cam = c["camera"]["recommended"]
+        cameras.append(f"{c['material']} {cam['volume_ml']:.3g} ml (expected std "
+                       f"{100 * max(v['std_sigma_s_relative'] for v in cam['channels'].values()):.2f} %)")
+        if c["same"]:
+            verdicts.append(f"{c['material']}: the plan recommends the published amount itself")
+            continue
+        p, q = _summary(c["planned"], "correct"), _summary(c["published"], "correct")
+        better = [NAMES[k] for k in NAMES if p[k] <= q[k]]
+        worse = [f"{NAMES[k]} ({_fmt(p, k)} against {_fmt(q, k)})" for k in NAMES if p[k] > q[k]]
+        stds = [NAMES[k] for k in NAMES if p[f"{k}_std"] <= q[f"{k}_std"]]
+        verdicts.append(f"{c['material']}: rms error at least as small in {', '.join(better) or 'nothing'}"
+                        + (f", **not** in {', '.join(worse)}" if worse else "")
+                        + f"; reported std at least as small in {', '.join(stds) or 'nothing'}")
+    spp = cases[0]["spp"]
     return f"""## `dilumen plan` against the published dilution (issue 7)
 
-`dilumen plan --material M` (planned for the {cases[0]['plan']['fit']} fit) on the default tank at
-{bench_multiple.RESOLUTION[0]}×{bench_multiple.RESOLUTION[1]}; the recommended and the published amounts rendered with all
-orders ({cases[0]['spp']} paths per pixel), taken by the camera simulator, merged and fitted by `dilumen fit`
-with the single-scattering model and with the correction. Worst channel's |error| of σs / σt / g:
+`dilumen plan --material M --photo-spp {spp}` (planned for the corrected fit and for this
+benchmark's photographs: Monte Carlo renders of {spp} paths per pixel, whose render noise
+the plan adds to the camera's, `fit.plan.render_noise`) on the default tank at
+{bench_multiple.RESOLUTION[0]}×{bench_multiple.RESOLUTION[1]}; the recommended and the published amounts rendered with all orders,
+{REPLICATES} independent photographs of each (render and camera seeds, and the corrections' seeds), taken by
+the camera simulator, merged and fitted by `dilumen fit`. Plan: its expected std of σs / σt,
+worst channel (its multiple-scattering share). Fits: rms over channels and photographs of the
+errors of σs / σt (relative) / g (absolute); the corrected fits' mean reported std and how many
+errors lie within ±1.645 reported std.
 
-| material | recommended | single | corrected | published | single | corrected |
+| material | amount | plan: std (MS) | single: rms | corrected: rms | corrected: mean std | within 90 % |
 |---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 
-The recommendation, fitted as it was planned for, against the published dilution's better fit:
 {"; ".join(verdicts)}.
+
+Planned for a camera alone (without --photo-spp), the plan recommends {", ".join(cameras)}:
+there a camera's photographs are as clean as at the published amount, this benchmark's are
+not (their render noise grows with multiple scattering: module docstring).
 """
 
 
