@@ -6,8 +6,9 @@ from the Fisher information of the model (the fit's own Jacobian, fit.lsq), grow
 glow weakens; in a dilute medium σt rests on the bulb's small attenuation and its std is
 the first to grow. Too much and multiple scattering, which single scattering does not
 hold, adds to the glow a share m(v) that grows with the amount v. The plan minimises the
-expected relative error of σs and σt, worst channel, over a logarithmic grid of amounts,
-and reports where m crosses 5 % (the fit's warning) and the exposure bracket.
+expected relative error of σs, σt and 1 − g (g's std over 1 − g: a forward medium's g
+pins its reduced scattering σs(1 − g) to that accuracy), worst channel, over a logarithmic
+grid of amounts, and reports where m crosses 5 % (the fit's warning) and the exposure bracket.
 
 Planned for a single-scattering fit (``fit="single"``) the error of each is its Cramér–Rao
 std with the bias multiple scattering leaves on top, √(std(v)² + (β m(v))²), β from
@@ -52,18 +53,19 @@ multiple scattering dominates: lowfat milk at 16 ml, σs's std 1.9 / 1.4 / 0.9 %
 0.1 % from the camera alone), and so must a plan that is checked on them:
 ``render_noise`` adds the variance of a render of that many paths (the spread of a few runs
 at every amount, per ring about the bulb's image) to the photo's. Planned so, lowfat milk
-gets the published 16 ml itself (expected std 1.1 / 1.0 %) and espresso 27.1 ml (111 %
-multiple scattering, the dominant regime; expected 0.8 / 0.5 %, against 1.8 / 1.1 % at the
-published 8 ml). Rendered and fitted (two photographs of each amount, benchmarks/RESULTS.md,
-"`dilumen plan` against the published dilution"), espresso at 27.1 ml gave an rms error of
-σs / σt 1.6 / 0.7 % (mean reported std 1.5 / 1.0 %) against 2.0 / 1.2 % (2.0 / 1.0 %) at
-8 ml, and of g 0.0023 against 0.0012, which the plan does not weigh (it expected 0.0014
-against 0.0011); lowfat milk at 16 ml 1.3 / 1.3 %. Planned for a camera alone (the 1 %
-floor in), the same amounts: lowfat milk 16 ml, espresso 27.1 ml (before the floor, 17.9
-and 18.5 ml). The plan's std comes from one correction of 128 paths per pixel at each
-amount and is itself noisy (neighbouring amounts differ by up to 2×), and it is smaller
-than the fits report (lowfat milk at 16 ml 1.1 / 1.0 % against 1.5 / 1.6 % on average, R's
-σs 1.9–3.1 %): a ranking more than a promise.
+gets the published 16 ml itself (expected std 1.1 / 1.0 %) and espresso 18.5 ml (57–64 %
+multiple scattering, the dominant regime; expected σs / σt 0.8 / 0.6 %, against 1.8 / 1.1 %
+at the published 8 ml). Rendered and fitted (three photographs of each amount,
+benchmarks/RESULTS.md, "`dilumen plan` against the published dilution"), espresso at 18.5 ml
+gave an rms error of σs / σt / g 1.6 % / 1.6 % / 0.0011 (mean reported std 1.5 / 1.3 % /
+0.0013) against 1.7 % / 1.1 % / 0.0012 (1.9 / 1.1 % / 0.0011) at 8 ml: σt not as small, its
+std larger than planned (R's 1.4–2.8 %, where σa ≥ 0 ties σt to σs); lowfat milk at 16 ml
+1.5 / 1.6 % (R's σs −0.8, −2.7, −3.4 %). Weighing σs and σt alone, the plan had chosen
+27.1 ml of espresso, where two photographs gave 1.6 / 0.7 % but g 0.0023 against 0.0012.
+Planned for a camera alone, lowfat milk gets 16 ml and espresso 27.1 ml. The plan's std
+comes from one correction of 128 paths per pixel at each amount and is itself noisy
+(neighbouring amounts differ by up to 2×), and it is smaller than the fits report (lowfat
+milk at 16 ml 1.1 / 1.0 % against 1.5 / 1.5 % on average): a ranking more than a promise.
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
 every pixel in some frame to between a quarter and all of the sensor's full well, so its
@@ -111,7 +113,7 @@ class PlanRow:
     sigma_t: np.ndarray  # (C,) in the tank, 1/mm
     std: dict  # "sigma_s", "sigma_t", "g": (C,) expected std (relative for σs, σt; absolute for g)
     multiple_scattering: np.ndarray  # (C,)
-    error: float  # expected relative error of σs and σt, worst channel (module docstring)
+    error: float  # expected relative error of σs, σt and 1 − g, worst channel (module docstring)
     frames: int  # exposures at 2-stop spacing that cover the photo's range
     dynamic_range: float  # bulb over faintest fitted glow
     dominant: bool = False  # the corrected fit would take the regime of dominant multiple scattering
@@ -314,6 +316,7 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
         raise ValueError("photo_spp: the render noise of the photographs is planned for the corrected fit only")
     geom = prepare_render(scene)
     sigma_t_nat = float(np.max(np.asarray(natural.sigma_a) + np.asarray(natural.sigma_s)))
+    one_minus_g = np.maximum(1.0 - np.abs(np.asarray(natural.g, float)), 1e-3)
     if not sigma_t_nat > 0:
         raise ValueError("the material neither absorbs nor scatters")
     targets = np.geomspace(*sigma_t_range, n)
@@ -350,12 +353,15 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
             e = expected_std_corrected(scene, med, render, settings, electrons, geom, spp=spp, seed=seed + 10 * k,
                                        photo_spp=photo_spp, model_error=model_error)
             std, dyn, m, dominant = e.std, e.dynamic_range, np.maximum(e.multiple_scattering, 1e-6), e.dominant
-        # The worse of σs and σt (a dilute medium pins σt only through the bulb's small
+        # The worst of σs, σt and g (a dilute medium pins σt only through the bulb's small
         # attenuation), each with the bias multiple scattering leaves in this fit on top.
         bias_s, bias_t = RESIDUAL_BIAS[fit]
         if fit == "corrected" and np.any(m > CORRECTED_MS_MAX):
             bias_s, bias_t = RESIDUAL_BIAS["single"]
-        error = float(np.max(np.maximum(np.hypot(std["sigma_s"], bias_s * m), np.hypot(std["sigma_t"], bias_t * m))))
+        # g on the scale of 1 − g (a strongly forward medium's g pins its reduced scattering
+        # σs(1 − g) only to the relative accuracy of 1 − g)
+        error = float(np.max(np.maximum.reduce([np.hypot(std["sigma_s"], bias_s * m),
+                                                np.hypot(std["sigma_t"], bias_t * m), std["g"] / one_minus_g])))
         frames = int(np.ceil(np.log2(max(dyn, 1.0)) / STOPS_PER_FRAME)) + 1
         rows.append(PlanRow(volume_ml=float(v), sigma_t=np.asarray(med.sigma_a) + np.asarray(med.sigma_s), std=std,
                             multiple_scattering=m, error=error, frames=frames, dynamic_range=dyn, dominant=dominant))

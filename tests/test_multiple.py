@@ -409,15 +409,20 @@ def test_plan_for_either_fit_and_bad_requests(tmp_path, capsys):
     assert 4.0 < corrected["volume_ml"] < 40.0 and corrected["volume_ml"] > 3 * single["volume_ml"]
     assert corrected["expected_relative_error"] < single["expected_relative_error"]
     assert corrected["dominant_multiple_scattering"]
-    # Each row's error: the worse of σs's and σt's std, each with the fit's bias on top,
-    # worst channel; the corrected fit is charged the single fit's bias beyond what was shown.
+    # Each row's error: the worst of σs's and σt's std, each with the fit's bias on top, and
+    # g's relative to 1 − g, worst channel; the corrected fit is charged the single fit's
+    # bias beyond what was shown.
+    from model.materials import find_material
+
+    one_minus_g = 1 - np.asarray(find_material("Lowfat Milk").g)
     for fit, plan in plans.items():
         for row in plan["rows"]:
             ms = np.array([v["multiple_scattering_fraction"] for v in row["channels"].values()])
             beta_s, beta_t = RESIDUAL_BIAS["single" if fit == "single" or np.any(ms > CORRECTED_MS_MAX) else fit]
             want = max(max(np.hypot(v["std_sigma_s_relative"], beta_s * v["multiple_scattering_fraction"]),
-                           np.hypot(v["std_sigma_t_relative"], beta_t * v["multiple_scattering_fraction"]))
-                       for v in row["channels"].values())
+                           np.hypot(v["std_sigma_t_relative"], beta_t * v["multiple_scattering_fraction"]),
+                           v["std_g"] / one_minus_g[i])
+                       for i, v in enumerate(row["channels"].values()))
             assert row["expected_relative_error"] == pytest.approx(want, rel=1e-9)
             if fit == "corrected":  # the regime the fit would take (fit.multiple.MsSettings.dominant_above)
                 assert row["dominant_multiple_scattering"] == bool(np.any(ms > 0.5))
