@@ -15,11 +15,12 @@ noise where multiple scattering is strong — at 8192 paths per pixel a pixel's 
 about its tank's mirror images is 3× the camera's at 2.7 ml of lowfat milk, 6× for espresso
 at 8 ml, 40× at 18.5 ml and 45–150× for lowfat milk at 16–18 ml (B to R) — and it grows
 with the amount. Planned for a camera alone (`dilumen plan` without --photo-spp), the plan
-recommends the same amounts here (16 ml of lowfat milk, 27.1 ml of espresso; before the fit's
-1 % model-error floor was planned for, 17.9 and 18.5 ml); a fit of this benchmark's
-photographs of an amount where they are much noisier than a camera's would measure the
-renderer, not the plan. The plan minimises the worse of σs's and σt's error; g it reports
-and does not weigh.
+recommends 16 ml of lowfat milk here too, and 27.1 ml of espresso; a fit of this
+benchmark's photographs of an amount where they are much noisier than a camera's would
+measure the renderer, not the plan. The plan minimises the worst of σs's, σt's and 1 − g's
+relative error (fit.plan); weighing σs and σt alone it had recommended 27.1 ml of espresso
+for these photographs too, where two photographs gave an rms error of σs / σt 1.6 / 0.7 %
+against 2.0 / 1.2 % at 8 ml, but of g 0.0023 against 0.0012.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from dilumen.cli import main as dilumen  # noqa: E402
 # folder prefix, the plans' JSON for this benchmark's photographs and for a camera)
 CASES = [("Lowfat Milk", "lowfat milk", 25, "planned milk", "plan_photos.json", "plan.json"),
          ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json")]
-REPLICATES = 2
+REPLICATES = 3
 PLANNED_SEED = 41
 NAMES = {"sigma_s": "σs", "sigma_t": "σt", "g": "g"}
 
@@ -73,6 +74,10 @@ def _summary(cases: list, mode: str) -> dict:
         out[k] = float(np.sqrt(np.mean(err**2)))
         out[f"{k}_std"] = float(np.mean(std))
         out[f"{k}_in90"] = int(np.sum(np.abs(err) <= 1.645 * std))
+    # photographs whose correction converged within 5 corrections (bench_multiple's target)
+    done = [(c[mode][0]["correction"] or {}) for c in cases]
+    out["converged"] = sum(bool(d.get("converged", True)) and (d.get("converged_at") or 0) <= 5 for d in done)
+    out["photos"] = len(cases)
     return out
 
 
@@ -132,7 +137,8 @@ def run(work: Path | None = None) -> str:
                         f"{' / '.join(_fmt(single, k) for k in NAMES)} | "
                         f"{' / '.join(_fmt(corrected, k) for k in NAMES)} | "
                         f"{' / '.join(_fmt(corrected, k + '_std') for k in NAMES)} | "
-                        f"{' / '.join(str(corrected[k + '_in90']) for k in NAMES)} of {corrected['n']} |")
+                        f"{' / '.join(str(corrected[k + '_in90']) for k in NAMES)} of {corrected['n']} | "
+                        f"{corrected['converged']} of {corrected['photos']} |")
         cam = c["camera"]["recommended"]
         cameras.append(f"{c['material']} {cam['volume_ml']:.3g} ml (expected std "
                        f"{100 * max(v['std_sigma_s_relative'] for v in cam['channels'].values()):.2f} %)")
@@ -157,10 +163,11 @@ the plan adds to the camera's, `fit.plan.render_noise`) on the default tank at
 the camera simulator, merged and fitted by `dilumen fit`. Plan: its expected std of σs / σt,
 worst channel (its multiple-scattering share). Fits: rms over channels and photographs of the
 errors of σs / σt (relative) / g (absolute); the corrected fits' mean reported std and how many
-errors lie within ±1.645 reported std.
+errors lie within ±1.645 reported std; converged: the corrected fits that converged within 5
+corrections.
 
-| material | amount | plan: std (MS) | single: rms | corrected: rms | corrected: mean std | within 90 % |
-|---|---|---|---|---|---|---|
+| material | amount | plan: std (MS) | single: rms | corrected: rms | corrected: mean std | within 90 % | converged |
+|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 
 {"; ".join(verdicts)}.
