@@ -50,8 +50,8 @@ from model.render import restrict_to_pixels
 
 from .problem import FitProblem, glow_shape, predict_q, to_physical, to_theta
 
-__all__ = ["LsqResult", "bulb_attenuation", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q", "to_q", "physical_std",
-           "G_SCAN", "sample_pixels", "estimate_excess_noise", "stated_variance", "local_mean"]
+__all__ = ["LsqResult", "bulb_attenuation", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q",
+           "to_q", "physical_std", "G_SCAN", "sample_pixels", "estimate_excess_noise", "stated_variance", "local_mean"]
 
 N_PARAMS = 5  # per channel: σa, σs, g, L and the glow's extinction ratio κ (fit.problem.predict_q)
 N_PRIORS = 3  # residual rows after the pixels: the priors on log L and on κ, the floor σa ≥ 0
@@ -188,7 +188,9 @@ def bulb_attenuation(problem: FitProblem) -> np.ndarray:
 
 
 def initial_guess(problem: FitProblem) -> np.ndarray:
-    """θ₀ (C, 4) from the data: bulb attenuation for σt, a g scan for g and σs.
+    """θ₀ (C, 4) from the data: bulb attenuation for σt (``bulb_attenuation``; where the bulb
+    has no core pixels, 1.02 σs of the scan, which multiple scattering can put far too high),
+    a g scan for g and σs.
 
     The scan (13 mean cosines per channel) renders only the ``sample_pixels`` away from the
     bulb, the only ones it weighs."""
