@@ -91,7 +91,7 @@ from .lsq import _jacobian_physical, _model_at, fit_least_squares, physical_std,
 from .multiple import (MsSettings, RenderAllOrders, _render_batches, _ring_means, _start, corrected_problem,
                        dominant_correction, dominant_settings, fixed_point_gain, mc_covariance, render_correction,
                        through_fixed_point)
-from .problem import build_problem
+from .problem import _flat, build_problem
 
 __all__ = ["PlanRow", "Plan", "CorrectedExpectation", "expected_std", "expected_std_corrected", "plan_dilution",
            "render_noise", "MS_LIMIT", "RESIDUAL_BIAS", "CORRECTED_MS_MAX"]
@@ -177,7 +177,7 @@ def render_noise(scene: Scene, medium: Medium, render: RenderAllOrders, glow: np
     per_batch = max(1, spp // batches)
     runs = _render_batches(render, scene, medium, np.ones(c), per_batch, [seed + b for b in range(batches)],
                            plain=batches)
-    m = np.stack([np.moveaxis(np.asarray(r[0], np.float64), -1, 0).reshape(c, -1) for r in runs])  # (B, C, P)
+    m = np.stack([_flat(r[0]) for r in runs])  # (B, C, P)
     var = np.var(m, axis=0, ddof=1) * per_batch / photo_spp
     mean = np.mean(m, axis=0)
     if rings is not None:
@@ -192,9 +192,14 @@ def _relative(cov: np.ndarray, q: np.ndarray) -> dict:
     return {"sigma_s": phys[:, 0] / q[:, 1], "sigma_t": phys[:, 1] / (q[:, 0] + q[:, 1]), "g": phys[:, 2]}
 
 
+def _transmittance(problem, sigma_t: np.ndarray) -> np.ndarray:
+    """(C, P) exp(−σt L) along every pixel's water path L: the bulb's share of the photo."""
+    return np.exp(-np.asarray(sigma_t)[:, None] * problem.path[None])
+
+
 def _dynamic_range(problem, photo: np.ndarray, sigma_t: np.ndarray) -> float:
     """Bulb over the 5th percentile of the glow in the tank, worst channel."""
-    glow = photo - np.exp(-sigma_t[:, None] * problem.path[None]) * problem.reference
+    glow = photo - _transmittance(problem, sigma_t) * problem.reference
     inside = problem.mask & ~problem.near_bulb[None]
     faint = np.array([np.percentile(glow[i][inside[i]], 5) if inside[i].any() else np.nan
                       for i in range(problem.n_channels)])
@@ -207,8 +212,7 @@ def expected_std(scene: Scene, medium: Medium, electrons: float = 20000.0, geom=
     of the single-scattering fit of photos of ``medium`` with the HDR noise model above, and
     the photo's dynamic range (bulb over the 5th percentile of the glow in the tank)."""
     problem, q = _planned_problem(scene, medium, electrons, geom, model_error)
-    transmittance = np.exp(-(q[:, 0] + q[:, 1])[:, None] * problem.path[None])
-    var = stated_variance(problem, problem.measurement, transmittance)
+    var = stated_variance(problem, problem.measurement, _transmittance(problem, q[:, 0] + q[:, 1]))
     w = np.where(problem.mask, 1.0 / np.sqrt(var), 0.0)
     _, jac = _jacobian_physical(problem.geom, jnp.asarray(q), jnp.asarray(problem.measurement), jnp.asarray(w),
                                 tuple(jnp.asarray(a) for a in problem.reference_terms), jnp.asarray(problem.path),
@@ -273,7 +277,7 @@ def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders
     top = np.max(photo, axis=1, keepdims=True)
     var = photo**2 / electrons + (1e-9 * top) ** 2
     if photo_spp is not None:
-        glow = photo - np.exp(-(q[:, 0] + q[:, 1])[:, None] * fixed.path[None]) * fixed.reference
+        glow = photo - _transmittance(fixed, q[:, 0] + q[:, 1]) * fixed.reference
         var = var + render_noise(scene, medium, render, np.maximum(glow, 0.0), photo_spp, spp=spp, seed=seed + 7919,
                                  rings=correction.rings)
     fixed = dataclasses.replace(fixed, measurement=np.where(fixed.mask, photo, 0.0),
