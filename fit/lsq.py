@@ -130,8 +130,18 @@ def stated_variance(problem: FitProblem, model: np.ndarray, transmittance: np.nd
     return var_m + transmittance**2 * problem.var_reference + (problem.model_error * glow) ** 2 + var_model
 
 
+def _neighbour_mean(values: np.ndarray, use: np.ndarray, shape: tuple[int, int], window: int) -> np.ndarray:
+    """(C, P) at every pixel the mean of ``values`` over the ``use`` pixels of its ``window`` ×
+    ``window`` neighbourhood, whether it is one of them or not."""
+    h, w = shape
+    c = values.shape[0]
+    out = _local_mean(jnp.asarray(np.where(use, values, 0.0).reshape(c, h, w)), jnp.ones((c, h, w)),
+                      jnp.asarray(use.reshape(c, h, w)), window, 1.0)
+    return np.asarray(out).reshape(c, -1)
+
+
 def estimate_excess_noise(problem: FitProblem, residual: np.ndarray, variance: np.ndarray, model: np.ndarray,
-                          window: int = 9) -> np.ndarray:
+                          window: int = 9, glow: np.ndarray | None = None) -> np.ndarray:
     """Noise the stated variances do not hold, from the residuals of a fit: (C, P).
 
     The local mean of r² − var_stated over a ``window`` × ``window`` neighbourhood of
@@ -144,7 +154,22 @@ def estimate_excess_noise(problem: FitProblem, residual: np.ndarray, variance: n
     so that it is never hidden.
     """
     y = residual**2 - variance
-    return np.where(problem.mask, np.maximum(local_mean(y, model, problem.mask, problem.shape, window), 0.0), 0.0)
+    excess = np.maximum(local_mean(y, model, problem.mask, problem.shape, window), 0.0)
+    if glow is not None:
+        # The bulb's pixels: the light it sends through the water carries the camera's noise
+        # alone (the stated variance holds it); what else they show is the glow's in front of
+        # it, at the relative excess of the glow around them. Their own residuals are not
+        # noise but σt's evidence: estimated from them, the excess had taken espresso's
+        # R-channel bulb pixels, 3-5 % below the model at the 5th correction, for noise
+        # and weighed them out, and σt slid 4.4 % low with σs (18.5 ml, 64×64).
+        bulb = np.asarray(problem.geom.bulb_coverage).ravel() > 0
+        if bulb.any():
+            glow = np.maximum(glow, 0.0)
+            near = problem.mask & ~bulb[None]
+            rel = _neighbour_mean(y, near, problem.shape, window) / np.maximum(
+                _neighbour_mean(glow**2, near, problem.shape, window), 1e-300)
+            excess = np.where(bulb[None], np.maximum(rel, 0.0) * glow**2, excess)
+    return np.where(problem.mask, excess, 0.0)
 
 
 @eqx.filter_jit
@@ -404,8 +429,8 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
             noisy = chi2_stated > EXCESS_CHI2
             if not noisy.any() and not np.any(excess > 0):
                 break  # the stated variances hold: a further pass would repeat the last one
-            excess = np.where(noisy[:, None], estimate_excess_noise(problem, problem.measurement - model, var, model),
-                              0.0)
+            excess = np.where(noisy[:, None], estimate_excess_noise(problem, problem.measurement - model, var, model,
+                                                                    glow=model - t * problem.reference), 0.0)
         var = var + excess
         if k == 0 and passes > 1:
             # A robust first pass: a 5 % relative floor and loose tolerances, so that noise

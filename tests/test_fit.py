@@ -379,3 +379,40 @@ def test_bulb_attenuation_is_beer_lambert_through_the_bulbs_core():
             np.testing.assert_allclose(got, sigma_a, rtol=1e-4)
         else:
             assert np.all(np.isnan(got))
+
+
+def test_excess_noise_of_the_bulbs_pixels_is_the_glows():
+    """fit.lsq.estimate_excess_noise: the noise the residuals show beyond the stated variance
+    is the glow's (a Monte Carlo photo's render noise, speckle), so the bulb's partly covered
+    pixels get the relative excess of the glow around them times their own glow, not their
+    own residuals — those are σt's evidence (the light the bulb sends through the water has
+    the camera's noise alone). Estimated from them, a 5 % misfit at the bulb, which a wrong
+    σt leaves, was taken for noise and weighed out (espresso at 18.5 ml: σt 4.4 % low)."""
+    from fit import build_problem
+    from fit.lsq import _model_at, estimate_excess_noise, stated_variance
+    from fit.plan import _photos, _truth_q
+
+    scene = make_scene(**{"camera.resolution": [64, 64]})
+    geom = prepare_render(scene)
+    medium = Medium.hg(np.full(3, 4e-3), np.full(3, 6e-3), np.full(3, 0.9))
+    ref, meas = _photos(scene, geom, medium, 20000.0)
+    problem = build_problem(scene, meas, ref, geom=geom)
+    model, t = _model_at(problem, _truth_q(problem, medium))
+    glow = model - t * problem.reference
+    var = stated_variance(problem, model, t)
+    bulb = np.asarray(problem.geom.bulb_coverage).ravel() > 0
+    assert 0 < bulb.sum() < 16 and not problem.bulb_core.any()  # a bulb of partly covered pixels only
+    excess = 0.0025  # the glow's relative excess variance: 5 % noise per pixel beyond the stated
+    signs = np.where(np.random.default_rng(1).random(model.shape) < 0.5, -1.0, 1.0)
+    residual = signs * np.sqrt(var + excess * glow**2)
+    residual[:, bulb] = -0.05 * model[:, bulb]  # a misfit at the bulb, not noise
+    got = estimate_excess_noise(problem, residual, var, model, glow=glow)
+    on_bulb = problem.mask & bulb[None]
+    np.testing.assert_allclose(got[on_bulb] / glow[on_bulb] ** 2, excess, rtol=0.02)
+    # without the glow the bulb's misfit is read as its noise (the estimate before), and
+    # elsewhere the two agree: the glow's pixels keep their neighbours' excess
+    old = estimate_excess_noise(problem, residual, var, model)
+    assert np.all(old[on_bulb] > 4 * got[on_bulb])
+    np.testing.assert_array_equal(got[:, ~bulb], old[:, ~bulb])
+    far = problem.mask & ~bulb[None] & (glow > 0)
+    assert np.median(got[far] / glow[far] ** 2) == pytest.approx(excess, rel=0.3)
