@@ -152,16 +152,21 @@ def estimate_excess_noise(problem: FitProblem, residual: np.ndarray, variance: n
     turbulence. Smooth structure the model misses shows as excess too and is downweighted
     where it is — the fit reports the χ² with the stated variances beside it, and warns,
     so that it is never hidden.
+
+    With ``glow`` (C, P), the model's glow (model − T · reference), the pixels the bulb
+    covers, wholly or in part, get instead the relative excess of the glow around them,
+    Σ(r² − var) / Σ glow² over the ``window``'s pixels off the bulb, times their own glow².
+    Their own residuals are not noise but the evidence on σt: the bulb's light through the
+    water is the reference photo attenuated, with the camera's noise alone, which the
+    stated variance holds. (Pixels of like level, the bulb's neighbours were each other: at
+    64×64 espresso's four bulb pixels, 3-5 % below the model in R at a σt 4.4 % low, had
+    their misfit taken for noise, 7 % of their level, and σs and σt slid together; with the
+    glow's excess they pinned σt within 0.4 %.)
     """
     y = residual**2 - variance
     excess = np.maximum(local_mean(y, model, problem.mask, problem.shape, window), 0.0)
     if glow is not None:
-        # The bulb's pixels: the light it sends through the water carries the camera's noise
-        # alone (the stated variance holds it); what else they show is the glow's in front of
-        # it, at the relative excess of the glow around them. Their own residuals are not
-        # noise but σt's evidence: estimated from them, the excess had taken espresso's
-        # R-channel bulb pixels, 3-5 % below the model at the 5th correction, for noise
-        # and weighed them out, and σt slid 4.4 % low with σs (18.5 ml, 64×64).
+        # The bulb's pixels: the glow's relative excess around them (docstring).
         bulb = np.asarray(problem.geom.bulb_coverage).ravel() > 0
         if bulb.any():
             glow = np.maximum(glow, 0.0)
