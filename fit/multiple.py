@@ -256,6 +256,16 @@ weights from every fit's own residuals, and corrections of 4, 8, 16, 16, ... bat
   iterates from the fifth on −1.3, −2.0, −2.3, −1.6 %, in 817 s. Open: the photographs' and the
   maps' heavy tails far from the bulb (a mean of few paths lies below the true one there, as
   on Mitsuba's photographs) are the suspects.
+- Found (stop 33): the bulb's pixels. Here every fit weighs its pixels by its own residuals
+  (``fit.lsq.estimate_excess_noise``), and at 64×64 the bulb's four partly covered pixels,
+  of like level, were each other's neighbours: the misfit an estimate off in σt leaves there
+  was read as their noise and weighed them out, so σs and σt slid together along the valley
+  that the bulb closes. Espresso at 18.5 ml (seed 42; R's bulb pixels 3-5 % below the model,
+  their excess std 7 % of their level against the camera's 1 %): R −4.4 % in σs and σt
+  after five corrections, iterates −8.1, −7.7, −6.5, −4.4 % — the approach from below. Those
+  pixels now get the glow's relative excess around them: R −0.9 / −0.4 %, iterates −3.3,
+  −1.8, −0.3, −0.9 %, converged at the fifth, σs's std 1.2 % (2.5 %); lowfat milk's bench
+  photograph σs +0.0 / −0.4 / −0.4 % (−0.8 / −1.2 / −0.5 % before), seed 27's R −2.6 % (−3.4 %).
 
 Monte Carlo noise of the correction reaches the estimates and is reported: the paths
 are rendered as ``batches`` independent seeds; each batch's own ratio r_b, to first
