@@ -4,8 +4,8 @@ For lowfat milk and espresso in the default tank (bench_multiple's resolution): 
 plan --photo-spp N`, planned for the corrected fit and for this benchmark's photographs —
 Monte Carlo renders of N paths per pixel, whose render noise `dilumen plan` adds to the
 camera's (fit.plan.render_noise) — picks an amount; photographs at that amount and at the
-published one (all orders, the camera simulator, `dilumen measure`), each in REPLICATES
-independent renders, are fitted by `dilumen fit`, single scattering and corrected (at the
+published one (all orders, the camera simulator, `dilumen measure`), each in 3 (lowfat milk)
+or 5 (espresso) independent renders, are fitted by `dilumen fit`, single scattering and corrected (at the
 published amount the first replicate is bench_multiple's case, reused when it is there).
 The recommendation should be at least as accurate as the published dilution: the rms of
 its errors over channels and replicates, and the std its fits report, no larger.
@@ -39,10 +39,11 @@ import bench_multiple  # noqa: E402
 from dilumen.cli import main as dilumen  # noqa: E402
 
 # (material, bench_multiple's label and seed of its published dilution, the planned case's
-# folder prefix, the plans' JSON for this benchmark's photographs and for a camera)
-CASES = [("Lowfat Milk", "lowfat milk", 25, "planned milk", "plan_photos.json", "plan.json"),
-         ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json")]
-REPLICATES = 3
+# folder prefix, the plans' JSON for this benchmark's photographs and for a camera, photographs
+# of each amount: espresso's recommendation is not the published amount, and with three each
+# their rms errors, of 9 values, differed by less than their own sampling error, ±24 %)
+CASES = [("Lowfat Milk", "lowfat milk", 25, "planned milk", "plan_photos.json", "plan.json", 3),
+         ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json", 5)]
 PLANNED_SEED = 41
 NAMES = {"sigma_s": "σs", "sigma_t": "σt", "g": "g"}
 
@@ -56,11 +57,12 @@ def _plan(work: Path, setup: Path, material: str, name: str, reuse: bool, photo_
     return json.loads(path.read_text())
 
 
-def _replicates(work: Path, label: str, material: str, volume: float, spp: int, seed: int, reuse: bool) -> list:
-    """REPLICATES cases of one amount: independent photographs (render and camera seeds) and
+def _replicates(work: Path, label: str, material: str, volume: float, spp: int, seed: int, reuse: bool,
+                n: int) -> list:
+    """``n`` cases of one amount: independent photographs (render and camera seeds) and
     corrections (the fit's --seed), the first in the folder ``label``."""
     return [bench_multiple._case(work, label if k == 0 else f"{label} seed {seed + k}", material, volume, spp,
-                                 seed=seed + k, reuse_fits=reuse) for k in range(REPLICATES)]
+                                 seed=seed + k, reuse_fits=reuse) for k in range(n)]
 
 
 def _summary(cases: list, mode: str) -> dict:
@@ -86,17 +88,17 @@ def _fmt(s: dict, key: str) -> str:
 
 
 def _material(work: Path, setup: Path, material: str, label: str, seed: int, prefix: str, photos_plan: str,
-              camera_plan: str, reuse: bool) -> dict:
+              camera_plan: str, replicates: int, reuse: bool) -> dict:
     published_ml, spp = next((ml, n) for lab, mat, ml, n in bench_multiple.CASES if mat == material)
     plan = _plan(work, setup, material, photos_plan, reuse, spp)
     camera = _plan(work, setup, material, camera_plan, reuse, None)
     volume = round(plan["recommended"]["volume_ml"], 3)
-    published = _replicates(work, label, material, published_ml, spp, seed, reuse=True)
+    published = _replicates(work, label, material, published_ml, spp, seed, reuse=True, n=replicates)
     same = abs(volume - published_ml) < 1e-6
     # the amount in the folder's name: a work folder reused after the plan changed must not
     # hand the photos of another amount to this one
     planned = published if same else _replicates(work, f"{prefix} {volume:g} ml", material, volume, spp,
-                                                 PLANNED_SEED, reuse)
+                                                 PLANNED_SEED, reuse, replicates)
     return {"material": material, "plan": plan, "camera": camera, "volume": volume, "published_ml": published_ml,
             "spp": spp, "same": same, "planned": planned, "published": published}
 
@@ -159,7 +161,7 @@ def run(work: Path | None = None) -> str:
 benchmark's photographs: Monte Carlo renders of {spp} paths per pixel, whose render noise
 the plan adds to the camera's, `fit.plan.render_noise`) on the default tank at
 {bench_multiple.RESOLUTION[0]}×{bench_multiple.RESOLUTION[1]}; the recommended and the published amounts rendered with all
-orders, {REPLICATES} independent photographs of each (render and camera seeds, and the corrections'
+orders, 3 (lowfat milk) or 5 (espresso) independent photographs of each (render and camera seeds, and the corrections'
 seeds), taken by the camera simulator, merged and fitted by `dilumen fit`. Plan: its expected std of σs / σt,
 worst channel (its multiple-scattering share). Fits: rms over channels and photographs of the
 errors of σs / σt (relative) / g (absolute); the corrected fits' mean reported std and how many

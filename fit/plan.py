@@ -55,17 +55,23 @@ multiple scattering dominates: lowfat milk at 16 ml, σs's std 1.9 / 1.4 / 0.9 %
 at every amount, per ring about the bulb's image) to the photo's. Planned so, lowfat milk
 gets the published 16 ml itself (expected std 1.1 / 1.0 %) and espresso 18.5 ml (57–64 %
 multiple scattering, the dominant regime; expected σs / σt 0.8 / 0.6 %, against 1.8 / 1.1 %
-at the published 8 ml). Rendered and fitted (three photographs of each amount,
+at the published 8 ml). Rendered and fitted (five photographs of each amount,
 benchmarks/RESULTS.md, "`dilumen plan` against the published dilution"), espresso at 18.5 ml
-gave an rms error of σs / σt / g 1.6 % / 1.6 % / 0.0011 (mean reported std 1.5 / 1.3 % /
-0.0013) against 1.7 % / 1.1 % / 0.0012 (1.9 / 1.1 % / 0.0011) at 8 ml: σt not as small, its
-std larger than planned (R's 1.4–2.8 %, where σa ≥ 0 ties σt to σs); lowfat milk at 16 ml
-1.5 / 1.6 % (R's σs −0.8, −2.7, −3.4 %). Weighing σs and σt alone, the plan had chosen
-27.1 ml of espresso, where two photographs gave 1.6 / 0.7 % but g 0.0023 against 0.0012.
-Planned for a camera alone, lowfat milk gets 16 ml and espresso 27.1 ml. The plan's std
-comes from one correction of 128 paths per pixel at each amount and is itself noisy
-(neighbouring amounts differ by up to 2×), and it is smaller than the fits report (lowfat
-milk at 16 ml 1.1 / 1.0 % against 1.5 / 1.5 % on average): a ranking more than a promise.
+gives an rms error of σs / σt / g 1.0 % / 0.6 % / 0.0015 (mean reported std 1.0 / 0.6 % /
+0.0012) against 2.0 % / 0.9 % / 0.0011 (1.9 / 1.0 % / 0.0011) at 8 ml: more accurate in σs
+and σt and in the plan's own measure (1.5 % against 2.0 %), not in g alone; lowfat milk at
+16 ml 1.0 / 1.1 % (three photographs; R's σs +0.0, −1.4, −2.6 %). (Before stop 33 the fit
+weighed the bulb's pixels out where multiple scattering dominates, fit.lsq.estimate_excess_noise,
+and reported 1.5 / 1.3 % at 18.5 ml, twice the plan's std, with R −4.4 % on one photograph.)
+Weighing σs and σt alone, the plan had chosen 27.1 ml of espresso, where two photographs
+gave 1.6 / 0.7 % but g 0.0023 against 0.0012. Planned for a camera alone, lowfat milk gets
+16 ml and espresso 27.1 ml. The plan's std comes from one correction of 128 paths per pixel
+at each amount and is itself noisy (neighbouring amounts differ by up to 2×), and
+``render_noise``'s 128 paths miss the heavy tail of a render far from the bulb: on a
+photograph of espresso at 18.5 ml the residuals' variance 15–32 pixels out was 4–13× the
+plan's render noise in R and B, against 0.5–2.7× with 2048 paths, which raised R's expected σs std from
+0.72 to 1.10 % (the others' by less than 15 %); the far rings weigh little, so the default
+stays (40–100 s more per amount at 2048).
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
 every pixel in some frame to between a quarter and all of the sensor's full well, so its
