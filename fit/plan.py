@@ -27,8 +27,9 @@ corrected model there, and the corrected problem — in the regime the fit would
 dominant one where the share passes 50 % (fit.multiple) — gives the photo's part of the
 covariance, the correction's Monte Carlo part scaled to the fit's own paths, both carried
 through the fixed point as the fit carries them. The bias on top is 0 (``RESIDUAL_BIAS``):
-on the benchmark the corrected fits' errors lie within their reported stds (15 of 15
-channels within 3 %, σs within the 90 % interval in 15 of 15) — up to ``CORRECTED_MS_MAX``,
+on the benchmark the corrected fits' errors lie within their reported stds (14 of 15
+channels within 3 %, the 15th, apple juice's G σt, 3.1 % low at 2.0 std; σs within the 90 %
+interval in 14 of 15) — up to ``CORRECTED_MS_MAX``,
 304 % (regular milk's B), the largest share the correction was shown at; beyond it the
 single-scattering fit's bias is charged, so the plan does not recommend what was not
 shown. Two things the Fisher information of the single-scattering model misses, and
