@@ -161,8 +161,8 @@ def run(work: Path | None = None) -> str:
 benchmark's photographs: Monte Carlo renders of {spp} paths per pixel, whose render noise
 the plan adds to the camera's, `fit.plan.render_noise`) on the default tank at
 {bench_multiple.RESOLUTION[0]}×{bench_multiple.RESOLUTION[1]}; the recommended and the published amounts rendered with all
-orders, 3 (lowfat milk) or 5 (espresso) independent photographs of each (render and camera seeds, and the corrections'
-seeds), taken by the camera simulator, merged and fitted by `dilumen fit`. Plan: its expected std of σs / σt,
+orders, {" or ".join(f"{c[-1]} ({c[0].lower()})" for c in CASES)} independent photographs of each (render and camera
+seeds, and the corrections' seeds), taken by the camera simulator, merged and fitted by `dilumen fit`. Plan: its expected std of σs / σt,
 worst channel (its multiple-scattering share). Fits: rms over channels and photographs of the
 errors of σs / σt (relative) / g (absolute); the corrected fits' mean reported std and how many
 errors lie within ±1.645 reported std; converged: the corrected fits that converged within 5

@@ -83,12 +83,20 @@ def local_mean(values: np.ndarray, guide: np.ndarray, mask: np.ndarray, shape: t
     """Mean of ``values`` (C, P) over each pixel's ``window`` × ``window`` neighbours that take
     part (``mask``) and whose ``guide`` level lies within a factor ``ratio`` of its own
     (a bilateral box filter): smooth within the glow, never across the bulb's edge."""
+    return np.where(mask, _window_mean(values, guide, mask, shape, window, ratio), values)
+
+
+def _window_mean(values: np.ndarray, guide: np.ndarray, use: np.ndarray, shape: tuple[int, int], window: int,
+                 ratio: float) -> np.ndarray:
+    """(C, P) at every pixel, whether it is one of them or not, the mean of ``values`` over
+    the ``use`` pixels of its ``window`` × ``window`` neighbourhood whose ``guide`` level lies
+    within a factor ``ratio`` of its own (``local_mean``)."""
     h, w = shape
     c = values.shape[0]
-    out = _local_mean(jnp.asarray(np.where(mask, values, 0.0).reshape(c, h, w)),
-                      jnp.asarray(np.abs(guide).reshape(c, h, w)), jnp.asarray(mask.reshape(c, h, w)), window,
+    out = _local_mean(jnp.asarray(np.where(use, values, 0.0).reshape(c, h, w)),
+                      jnp.asarray(np.abs(guide).reshape(c, h, w)), jnp.asarray(use.reshape(c, h, w)), window,
                       float(np.log(ratio)))
-    return np.where(mask, np.asarray(out).reshape(c, -1), values)
+    return np.asarray(out).reshape(c, -1)
 
 
 @partial(jax.jit, static_argnums=(3,))
@@ -130,16 +138,6 @@ def stated_variance(problem: FitProblem, model: np.ndarray, transmittance: np.nd
     return var_m + transmittance**2 * problem.var_reference + (problem.model_error * glow) ** 2 + var_model
 
 
-def _neighbour_mean(values: np.ndarray, use: np.ndarray, shape: tuple[int, int], window: int) -> np.ndarray:
-    """(C, P) at every pixel the mean of ``values`` over the ``use`` pixels of its ``window`` ×
-    ``window`` neighbourhood, whether it is one of them or not."""
-    h, w = shape
-    c = values.shape[0]
-    out = _local_mean(jnp.asarray(np.where(use, values, 0.0).reshape(c, h, w)), jnp.ones((c, h, w)),
-                      jnp.asarray(use.reshape(c, h, w)), window, 1.0)
-    return np.asarray(out).reshape(c, -1)
-
-
 def estimate_excess_noise(problem: FitProblem, residual: np.ndarray, variance: np.ndarray, model: np.ndarray,
                           window: int = 9, glow: np.ndarray | None = None) -> np.ndarray:
     """Noise the stated variances do not hold, from the residuals of a fit: (C, P).
@@ -171,8 +169,9 @@ def estimate_excess_noise(problem: FitProblem, residual: np.ndarray, variance: n
         if bulb.any():
             glow = np.maximum(glow, 0.0)
             near = problem.mask & ~bulb[None]
-            rel = _neighbour_mean(y, near, problem.shape, window) / np.maximum(
-                _neighbour_mean(glow**2, near, problem.shape, window), 1e-300)
+            level = np.ones_like(glow)  # every neighbour off the bulb, whatever its level
+            rel = _window_mean(y, level, near, problem.shape, window, 2.0) / np.maximum(
+                _window_mean(glow**2, level, near, problem.shape, window, 2.0), 1e-300)
             excess = np.where(bulb[None], np.maximum(rel, 0.0) * glow**2, excess)
     return np.where(problem.mask, excess, 0.0)
 
