@@ -114,7 +114,7 @@ def _pinned(r: dict) -> bool:
     return r["sigma_s_std"] <= 0.03 and r["sigma_t_std"] <= 0.03
 
 
-def _text(cases: list[dict]) -> str:
+def _text(cases: list[dict], resolution: tuple[int, int] = RESOLUTION) -> str:
     lines = []
     for c in cases:
         for ss, co in zip(c["check"], c["correct"]):
@@ -147,7 +147,8 @@ def _text(cases: list[dict]) -> str:
     times = ", ".join(f"{c['label']}: single {secs(c['t_check'])}, corrected {secs(c['t_correct'])}" for c in cases)
     spps = sorted({c["spp"] for c in cases})
     spp_text = "–".join(f"{x}" for x in (spps[0], spps[-1])) if len(spps) > 1 else f"{spps[0]}"
-    return f"""## Beyond single scattering: published concentrations (issue 7)
+    title = "" if resolution == RESOLUTION else f", {resolution[0]}×{resolution[1]} pixels"
+    return f"""## Beyond single scattering: published concentrations{title} (issue 7)
 
 `dilumen synth` (all orders, {spp_text} paths per pixel, 16-bit TIFF stacks from the camera
 simulator) → `dilumen measure` → `dilumen fit --multiple-scattering check` (the
@@ -157,7 +158,7 @@ corrections within 4 std of the latest estimate pooled). Where `dilumen fit`'s q
 multiple scattering above 50 % of the glow ("dominant": the milks), the corrections are 4, 8,
 16, 16, ... batches of 256 paths instead, with the excess's slopes from the derivative tallies
 (rendered in 4 batches of each correction, `fit.multiple.DOMINANT_TALLY_BATCHES`),
-κ = 0 and σa ≥ 0 (`fit.multiple.dominant_settings`). Default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, the published
+κ = 0 and σa ≥ 0 (`fit.multiple.dominant_settings`). Default tank, {resolution[0]}×{resolution[1]} pixels, the published
 dilutions. Errors of σs / σt (relative) / g (absolute), ± the reported std (data and the
 correction's Monte Carlo noise — its linear response, scaled once a map pools corrections by
 the factor a delete-a-group jackknife of the fit finds, `fit.multiple.jackknife_inflation` —
@@ -180,7 +181,8 @@ Times: {times}.
 """
 
 
-def run(work: Path | None = None, names: list[str] | None = None, seed: int = 21) -> str:
+def run(work: Path | None = None, names: list[str] | None = None, seed: int = 21,
+        resolution: tuple[int, int] = RESOLUTION) -> str:
     cases = [c for c in CASES if not names or c[0] in names]
     reuse = bool(os.environ.get("DILUMEN_BENCH_REUSE"))  # with a WORKDIR: report the fits already there
     if work is None and os.environ.get("DILUMEN_BENCH_WORK"):
@@ -189,9 +191,11 @@ def run(work: Path | None = None, names: list[str] | None = None, seed: int = 21
     # take seed + 0…7, and cases one apart shared 7 of them (correlated errors).
     if work is None:
         with tempfile.TemporaryDirectory(prefix="dilumen-multiple-") as tmp:
-            return _text([_case(Path(tmp), *c, seed=seed + 100 * CASES.index(c)) for c in cases])
+            return _text([_case(Path(tmp), *c, seed=seed + 100 * CASES.index(c), resolution=resolution)
+                          for c in cases], resolution)
     work.mkdir(parents=True, exist_ok=True)
-    return _text([_case(work, *c, seed=seed + 100 * CASES.index(c), reuse_fits=reuse) for c in cases])
+    return _text([_case(work, *c, seed=seed + 100 * CASES.index(c), reuse_fits=reuse, resolution=resolution)
+                  for c in cases], resolution)
 
 
 if __name__ == "__main__":
