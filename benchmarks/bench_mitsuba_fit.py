@@ -63,7 +63,7 @@ RESOLUTION = (64, 64)
 SPP, SEEDS = 512, 128  # Mitsuba paths per pixel per seed, and seeds (module docstring)
 SEED0 = 5000
 RADIANCE = 1.0e6
-MS_SPP = 1024  # `dilumen fit`'s default
+MS_SPP = bench_multiple.MS_SPP  # `dilumen fit`'s default
 
 
 def _seed_stack(scene, medium, folder: Path, name: str) -> tuple[np.ndarray, float]:
@@ -201,7 +201,7 @@ Mitsuba 3 (scalar_rgb, volpath) renders the reference and the measurement
 ({RESOLUTION[0]}×{RESOLUTION[1]}, {SEEDS} seeds × {SPP} paths per pixel, the same seeds for both,
 variance from the seeds' spread); `dilumen fit` with the single-scattering model and with
 `--multiple-scattering correct` ({MS_SPP} paths per pixel of our renderer per correction; where
-multiple scattering dominates, "(dominant)", the corrections grow to 4× that, fit.multiple).
+multiple scattering dominates, "(dominant)", 4, 8, 16, 16, ... batches of 256 paths, fit.multiple).
 Errors of σs / σt (relative) / g (absolute); MS the share the correction found; "σs, ¼" the
 single-scattering fit's σs on the mean of the first {SEEDS // 4} seeds alone, which shows
 how far Mitsuba's heavy-tailed pixels are from converged (module docstring); "other

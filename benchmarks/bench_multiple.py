@@ -24,6 +24,7 @@ import time
 import tomllib
 from pathlib import Path
 
+from dilumen.cli import FIT_SPP
 from dilumen.cli import main as dilumen
 from model import DEFAULT_SETUP_TOML, parse_setup, scene_to_toml
 
@@ -39,7 +40,7 @@ CASES = [
 # 1024 paths per pixel it was 36–56× the camera's noise and σs's std 3–5 %; 64×64 at
 # 8192 paths has 3.6× the paths per channel.
 RESOLUTION = (64, 64)
-MS_SPP = 1024  # `dilumen fit`'s default
+MS_SPP = FIT_SPP  # `dilumen fit`'s default
 
 
 def _run(cli: list[str]) -> None:

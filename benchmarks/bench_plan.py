@@ -43,15 +43,20 @@ from dilumen.cli import main as dilumen  # noqa: E402
 # of each amount: espresso's recommendation is not the published amount, and with three each
 # their rms errors, of 9 values, differed by less than their own sampling error, ±24 %)
 CASES = [("Lowfat Milk", "lowfat milk", 25, "planned milk", "plan_photos.json", "plan.json", 3),
-         ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json", 5)]
+         ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json", 10)]
 PLANNED_SEED = 41
+# The fit planned for and run: `dilumen fit --ms-spp 1024`, its default until stop 34 (2048
+# since; where multiple scattering dominates, as the milks and 18.5 ml of espresso, the two
+# are the same), which this benchmark's plans and fits were made with.
+FIT_SPP = 1024
+CORRECT = f"correct::{FIT_SPP}"  # bench_multiple._case's mode (its fit in fit_correct__1024)
 NAMES = {"sigma_s": "σs", "sigma_t": "σt", "g": "g"}
 
 
 def _plan(work: Path, setup: Path, material: str, name: str, reuse: bool, photo_spp: int | None) -> dict:
     path = work / name
     if not (reuse and path.exists()):
-        argv = ["plan", "--setup", str(setup), "--material", material, "--out", str(path)]
+        argv = ["plan", "--setup", str(setup), "--material", material, "--fit-ms-spp", str(FIT_SPP), "--out", str(path)]
         if dilumen(argv + (["--photo-spp", str(photo_spp)] if photo_spp else [])) != 0:
             raise RuntimeError("dilumen plan failed")
     return json.loads(path.read_text())
@@ -62,7 +67,7 @@ def _replicates(work: Path, label: str, material: str, volume: float, spp: int, 
     """``n`` cases of one amount: independent photographs (render and camera seeds) and
     corrections (the fit's --seed), the first in the folder ``label``."""
     return [bench_multiple._case(work, label if k == 0 else f"{label} seed {seed + k}", material, volume, spp,
-                                 seed=seed + k, reuse_fits=reuse) for k in range(n)]
+                                 seed=seed + k, reuse_fits=reuse, modes=("check", CORRECT)) for k in range(n)]
 
 
 def _summary(cases: list, mode: str) -> dict:
@@ -81,6 +86,21 @@ def _summary(cases: list, mode: str) -> dict:
     out["converged"] = sum(bool(d.get("converged", True)) and (d.get("converged_at") or 0) <= 5 for d in done)
     out["photos"] = len(cases)
     return out
+
+
+def _ms_ratio(planned: list, published: list, key: str, level: float = 0.90) -> tuple[float, float, float]:
+    """The mean square error of ``key`` over the corrected fits of ``planned`` over that of
+    ``published``, and its ``level`` interval: each a mean of n squared errors about the
+    truth, the ratio of the true ones lies within R / F(1 ∓ level)/2 of the F(n₁, n₂)
+    distribution (channels of one photograph taken as independent)."""
+    from scipy.stats import f as fisher_f
+
+    a = np.array([r[key] for c in planned for r in c[CORRECT]])
+    b = np.array([r[key] for c in published for r in c[CORRECT]])
+    ratio = float(np.mean(a**2) / np.mean(b**2))
+    tail = 0.5 * (1.0 - level)
+    return (ratio, ratio / float(fisher_f.ppf(1.0 - tail, len(a), len(b))),
+            ratio / float(fisher_f.ppf(tail, len(a), len(b))))
 
 
 def _fmt(s: dict, key: str) -> str:
@@ -130,7 +150,7 @@ def run(work: Path | None = None) -> str:
                                         ("published", c["published_ml"], c["published"], pub)):
             if what == "published" and c["same"]:
                 continue
-            single, corrected = _summary(reps, "check"), _summary(reps, "correct")
+            single, corrected = _summary(reps, "check"), _summary(reps, CORRECT)
             expected = "/".join(f"{100 * max(v[f'std_{k}_relative'] for v in row['channels'].values()):.2f}"
                                 for k in ("sigma_s", "sigma_t"))
             ms = max(v["multiple_scattering_fraction"] for v in row["channels"].values())
@@ -147,17 +167,21 @@ def run(work: Path | None = None) -> str:
         if c["same"]:
             verdicts.append(f"{c['material']}: the plan recommends the published amount itself")
             continue
-        p, q = _summary(c["planned"], "correct"), _summary(c["published"], "correct")
+        p, q = _summary(c["planned"], CORRECT), _summary(c["published"], CORRECT)
         better = [NAMES[k] for k in NAMES if p[k] <= q[k]]
         worse = [f"{NAMES[k]} ({_fmt(p, k)} against {_fmt(q, k)})" for k in NAMES if p[k] > q[k]]
         stds = [NAMES[k] for k in NAMES if p[f"{k}_std"] <= q[f"{k}_std"]]
+        ratios = ", ".join(f"{NAMES[k]} {r:.2f} ({lo:.2f}–{hi:.2f})"
+                           for k in NAMES for r, lo, hi in [_ms_ratio(c["planned"], c["published"], k)])
         verdicts.append(f"{c['material']}: rms error at least as small in {', '.join(better) or 'nothing'}"
                         + (f", **not** in {', '.join(worse)}" if worse else "")
-                        + f"; reported std at least as small in {', '.join(stds) or 'nothing'}")
+                        + f"; reported std at least as small in {', '.join(stds) or 'nothing'}; mean square "
+                        f"error recommended over published (90 % interval) {ratios}")
     spp = cases[0]["spp"]
     return f"""## `dilumen plan` against the published dilution (issue 7)
 
-`dilumen plan --material M --photo-spp {spp}` (planned for the corrected fit and for this
+`dilumen plan --material M --photo-spp {spp} --fit-ms-spp {FIT_SPP}` (planned for the corrected fit, `dilumen fit
+--ms-spp {FIT_SPP}` as run here — its default until stop 34 —, and for this
 benchmark's photographs: Monte Carlo renders of {spp} paths per pixel, whose render noise
 the plan adds to the camera's, `fit.plan.render_noise`) on the default tank at
 {bench_multiple.RESOLUTION[0]}×{bench_multiple.RESOLUTION[1]}; the recommended and the published amounts rendered with all

@@ -11,8 +11,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from data_synthetic.synth import SynthOptions, synthesize
 from dilumen.cli import main as cli
 from model import scene_to_toml

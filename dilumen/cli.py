@@ -16,6 +16,12 @@ from pathlib import Path
 from . import __version__
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT = 0, 1, 2
+# `dilumen fit --ms-spp`: Monte Carlo paths per pixel of each correction. Where multiple
+# scattering adds 22-26 % (shampoo, espresso), the correction's noise was 64-85 % of σs's
+# variance at 1024 (σs's std 1.4-2.4 %, 1.1-2.0 % of it the map's), and espresso's B came out
+# −3.4 % at 128×128 (−1.8 and −0.7 % with two other correction seeds); at 2048 σs's std was
+# 1.2-1.3 % and B +0.2 / −0.5 % (benchmarks/RESULTS.md, "Beyond single scattering").
+FIT_SPP = 2048
 
 
 class UsageError(Exception):
@@ -348,6 +354,7 @@ def cmd_fit(args) -> int:
     if args.model_error < 0:
         raise UsageError(f"--model-error: must be at least 0, got {args.model_error}")
     _at_least("--ms-spp", args.ms_spp, 8)
+    _at_least("--ms-dominant-spp", args.ms_dominant_spp, 1)
     _at_least("--ms-size", args.ms_size, 8, " pixels")
     if args.mcmc and (args.walkers < 8 or args.steps < 1):  # before the fit, not after it
         raise UsageError(f"--walkers must be at least 8 and --steps at least 1 (got {args.walkers}, {args.steps})")
@@ -379,9 +386,9 @@ def cmd_fit(args) -> int:
             ms = multiple_scattering_share(scene, medium_at(lsq.q), np.exp(lsq.q[:, 3]), seed=args.seed)
         elif mode == "correct":
             from data_synthetic.montecarlo import render_glow_orders
-            from fit.multiple import MsSettings, correction_summary, fit_with_ms_correction
+            from fit.multiple import correction_summary, fit_settings, fit_with_ms_correction
 
-            settings = MsSettings(spp=args.ms_spp, size=args.ms_size, seed=args.seed)
+            settings = fit_settings(args.ms_spp, args.ms_size, args.seed, args.ms_dominant_spp)
             # With the derivative tallies (1.8-1.9x the Monte Carlo time): the fixed point's gain (fit.multiple)
             render = functools.partial(render_glow_orders, tallies=True)
             fitted = fit_with_ms_correction(problem, render, settings, single=lsq,
@@ -536,11 +543,11 @@ def cmd_plan(args) -> int:
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
     from data_synthetic.montecarlo import render_glow_orders
-    from fit.multiple import MsSettings
+    from fit.multiple import fit_settings
 
     # the corrections the plan renders at every amount, and the fit it plans for (`dilumen fit`'s)
     render = functools.partial(render_glow_orders, tallies=True)
-    settings = MsSettings(spp=args.fit_ms_spp, size=args.ms_size, seed=args.seed)
+    settings = fit_settings(args.fit_ms_spp, args.ms_size, args.seed)
     with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), transient=True) as bar:
         task = bar.add_task("planning", total=None)
         plan = plan_dilution(scene, natural, share, total_ml=args.total_ml, electrons=args.electrons, fit=args.fit,
@@ -743,10 +750,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "until it is consistent (minutes; the Monte Carlo noise enters the std); ignore: neither")
     # 64 pixels at 1024 paths costs what 128 at 256 did; on a 256-pixel photograph the correction's
     # noise per pixel had pulled sigma_s 3-6 % low at 128/256, and 64/1024 met the targets
-    # (benchmarks/RESULTS.md, "A photograph wider than its correction image")
-    p.add_argument("--ms-spp", type=int, default=1024,
-                   help="Monte Carlo paths per pixel of each correction (default 1024); where multiple "
-                   "scattering dominates the glow (above 50 %%) the corrections grow from that to 4x it")
+    # (benchmarks/RESULTS.md, "A photograph wider than its correction image"); then 2048 (FIT_SPP)
+    p.add_argument("--ms-spp", type=int, default=FIT_SPP,
+                   help=f"Monte Carlo paths per pixel of each correction (default {FIT_SPP}), except where "
+                   "multiple scattering dominates the glow (above 50 %%)")
+    p.add_argument("--ms-dominant-spp", type=int, default=256,
+                   help="where multiple scattering dominates the glow, the corrections are 4, 8, 16, 16, ... "
+                   "batches of this many paths per pixel (default 256)")
     p.add_argument("--ms-size", type=int, default=64,
                    help="pixels across of the correction image, at most the photo's (default 64): a wider "
                    "photo gets a coarser correction, with less noise per pixel for the same paths")
@@ -826,8 +836,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="electrons per pixel in its best-exposed frame of the HDR bracket (default 20000)")
     p.add_argument("--ms-spp", type=int, default=128, help="Monte Carlo paths per pixel of the correction "
                    "rendered at every amount (of the multiple-scattering share for --fit single; default 128)")
-    p.add_argument("--fit-ms-spp", type=int, default=1024, help="paths per pixel of the corrections of the fit "
-                   "planned for (dilumen fit --ms-spp; default 1024)")
+    p.add_argument("--fit-ms-spp", type=int, default=FIT_SPP, help="paths per pixel of the corrections of the "
+                   f"fit planned for (dilumen fit --ms-spp; default {FIT_SPP})")
     p.add_argument("--ms-size", type=int, default=64, help="pixels across of the correction image (dilumen fit "
                    "--ms-size; default 64)")
     p.add_argument("--fit", choices=("corrected", "single"), default="corrected",

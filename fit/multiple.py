@@ -346,7 +346,8 @@ from .problem import FitProblem, ms_growth, to_theta
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance",
            "similarity_start", "fixed_point_gain", "through_fixed_point", "widen_draws", "unphysical_channels",
-           "borrowed_start", "borrowed_sigma_t", "dominant_settings", "dominant_correction", "jackknife_inflation"]
+           "borrowed_start", "borrowed_sigma_t", "dominant_settings", "dominant_correction", "jackknife_inflation",
+           "fit_settings"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths, and, for
@@ -440,6 +441,16 @@ def dominant_settings(settings: MsSettings) -> MsSettings:
     return dataclasses.replace(settings, derivatives=True, slopes="rings", kappa_std=1e-6, absorption_floor=1e-3,
                                window=min(settings.window, 0.7), variance="rings", weigh_noise=True,
                                tally_batches=tally)
+
+
+def fit_settings(spp: int, size: int = 64, seed: int = 0, dominant_batch_spp: int = 256) -> MsSettings:
+    """The settings of `dilumen fit --multiple-scattering correct` (``--ms-spp``, ``--ms-size``,
+    ``--seed``, ``--ms-dominant-spp``), and of the fit `dilumen plan` plans for: corrections of
+    ``spp`` paths per pixel in 8 batches; where multiple scattering dominates, 4, 8, 16, 16, ...
+    batches of ``dominant_batch_spp`` (``dominant_correction``; 256, as 1024 / 4 was before
+    `dilumen fit`'s --ms-spp went from 1024 to 2048: the milks' 5 minutes leave no room to
+    double them)."""
+    return MsSettings(spp=spp, size=size, seed=seed, dominant_batch_spp=dominant_batch_spp)
 
 
 def dominant_correction(settings: MsSettings, it: int) -> MsSettings:

@@ -249,6 +249,8 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
             assert ("fitted where it dominates" in beyond[0]) == corr["dominant_multiple_scattering"]
     rc, err = run_cli(capsys, "fit", *base, "--ms-spp", "0", "--out", str(tmp_path / "bad"))
     assert rc == 2 and "--ms-spp" in err and len(err.splitlines()) == 1
+    rc, err = run_cli(capsys, "fit", *base, "--ms-dominant-spp", "0", "--out", str(tmp_path / "bad"))
+    assert rc == 2 and "--ms-dominant-spp" in err and len(err.splitlines()) == 1
     rc, err = run_cli(capsys, "fit", *base, "--multiple-scattering", "correct", "--ms-size", "4", "--out",
                       str(tmp_path / "bad"))
     assert rc == 2 and "--ms-size" in err and len(err.splitlines()) == 1
@@ -978,3 +980,18 @@ def test_the_first_correction_can_switch_to_the_dominant_regime():
     # without the tallies the regime cannot be taken, and the fit stays in the σs scaling
     plain = fit_with_ms_correction(problem, lambda *a: render(*a)[:2], settings)
     assert not plain.dominant and not plain.derivatives
+
+
+def test_fit_settings_keep_the_dominant_corrections_apart_from_ms_spp():
+    """`dilumen fit`'s settings: --ms-spp sets the corrections where multiple scattering does
+    not dominate; where it does, 4, 8, 16, 16 batches of --ms-dominant-spp paths, whatever
+    --ms-spp (the milks' corrections 1024 → 4096 at the defaults, as before --ms-spp became 2048)."""
+    from dilumen.cli import FIT_SPP
+    from fit.multiple import dominant_correction, fit_settings
+
+    for spp in (FIT_SPP, 1024, 64):
+        s = fit_settings(spp, 48, seed=3)
+        assert (s.spp, s.size, s.seed) == (spp, 48, 3)
+        assert [dominant_correction(s, it).spp for it in (1, 2, 3, 4)] == [1024, 2048, 4096, 4096]
+        assert [dominant_correction(s, it).batches for it in (1, 2, 3, 4)] == [4, 8, 16, 16]
+    assert [dominant_correction(fit_settings(FIT_SPP, dominant_batch_spp=64), it).spp for it in (1, 3)] == [256, 1024]
