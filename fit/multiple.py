@@ -194,13 +194,21 @@ channel-runs within 3 %, as on our renderer's photograph at the same paths, with
 both (means over the four: +1.3/+2.0/+3.9 %); σt within 0.5 %, g within 0.002, from a
 single-scattering fit 18–21 % low. (From 8 seeds, whose heavy-tailed mean lay below Mitsuba's
 true glow away from the bulb, it had come out 13–23 % high.) fit.result warns above 50 %.
+`dilumen fit`'s 2048 paths per correction (1024 until stop 34; ``fit_settings``): at 1024 the
+map's noise was 64–85 % of σs's variance on the bench's shampoo and espresso (σs's std
+1.4–2.4 %, 1.1–2.0 % of it the map's), and on the 128×128 photograph of espresso B came out
+−3.4 % ± 1.4 % (−1.8, −0.7 % at two other correction seeds); at 2048 σs's std is 1.2–1.8 %
+(64×64 and 128×128) and espresso's B +0.2 / −0.5 % at two seeds. The twelve channel-fits of
+shampoo and espresso at 2048 (both resolutions) average σs +1.7 % (+0.8 % at 1024; B's high
+runs above): a bias of about one std at 22–26 %, which the reported std does not carry.
 
 Where multiple scattering dominates (stop 28; the bench's lowfat-milk photograph, 91-179 %):
 when the quick look finds multiple scattering above ``dominant_above`` (50 %) of the glow in
 a channel, every channel is fitted by ``dominant_settings``: the excess's slopes from the
 derivative tallies, κ = 0, σa ≥ 0 (``absorption_floor``), the window 0.7, the pixels'
 weights from every fit's own residuals, and corrections of 4, 8, 16, 16, ... batches of
-256 paths (``dominant_batches``; `dilumen fit`'s 1024 paths per correction, growing to 4096). Why each:
+256 paths (``dominant_batches``, `dilumen fit --ms-dominant-spp`: 1024 paths per correction,
+growing to 4096). Why each:
 - σs's scaling alone (the default below 50 %) is right at the truth's map (σs +3.5/−1.9/
   +1.9 % from one of 16384 paths) but the iteration's gain is 0.4-1.3 there: the fixed point
   is not pinned, and σs's std was 7-58 %. The tally slopes make the gain ~0 (from a map at
@@ -395,7 +403,7 @@ class MsSettings:
         this, every channel is fitted by ``dominant_settings`` (None: never)
     dominant_batches : there, the batches of the k-th correction (the last repeated), each of
         ``dominant_batch_spp`` paths per pixel (None: ``spp`` over the first's batches, so the
-        corrections grow from ``spp`` to 4×: 1024 → 4096 at `dilumen fit`'s default), so that
+        corrections grow from ``spp`` to 4×; `dilumen fit` sets 256, ``fit_settings``: 1024 → 4096), so that
         cheap early maps carry the estimate near the answer and the pooled late ones measure it
     tally_batches : batches of each correction rendered with the derivative tallies, which
         take 1.8-1.9× the time (the slopes, ratios of ring sums, need fewer paths than the

@@ -29,7 +29,8 @@ covariance, the correction's Monte Carlo part scaled to the fit's own paths, bot
 through the fixed point as the fit carries them. The bias on top is 0 (``RESIDUAL_BIAS``):
 on the benchmark the corrected fits' errors lie within their reported stds (14 of 15
 channels within 3 %, the 15th, apple juice's G σt, 3.1 % low at 2.0 std; σs within the 90 %
-interval in 14 of 15) — up to ``CORRECTED_MS_MAX``,
+interval in 13 of 15; at 22–26 % σs averages +1.7 % over twelve channel-fits, about one std,
+which is not charged here: fit.multiple) — up to ``CORRECTED_MS_MAX``,
 304 % (regular milk's B), the largest share the correction was shown at; beyond it the
 single-scattering fit's bias is charged, so the plan does not recommend what was not
 shown. Two things the Fisher information of the single-scattering model misses, and
