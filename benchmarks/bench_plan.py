@@ -5,10 +5,12 @@ plan --photo-spp N`, planned for the corrected fit and for this benchmark's phot
 Monte Carlo renders of N paths per pixel, whose render noise `dilumen plan` adds to the
 camera's (fit.plan.render_noise) — picks an amount; photographs at that amount and at the
 published one (all orders, the camera simulator, `dilumen measure`), each in 3 (lowfat milk)
-or 5 (espresso) independent renders, are fitted by `dilumen fit`, single scattering and corrected (at the
-published amount the first replicate is bench_multiple's case, reused when it is there).
+or 7 (espresso) independent renders, are fitted by `dilumen fit`, single scattering and corrected (at the
+published amount the first replicate's photographs are bench_multiple's case, reused when there).
 The recommendation should be at least as accurate as the published dilution: the rms of
-its errors over channels and replicates, and the std its fits report, no larger.
+its errors over channels and replicates, and the std its fits report, no larger; the ratio
+of the two mean square errors is given with its 90 % interval (``_ms_ratio``). Plans and
+fits are those of `dilumen fit --ms-spp 1024`, its default until stop 34 (``FIT_SPP``).
 
 Why the photographs' render noise is planned for: it, not the camera's, is most of their
 noise where multiple scattering is strong — at 8192 paths per pixel a pixel's variance
@@ -40,10 +42,10 @@ from dilumen.cli import main as dilumen  # noqa: E402
 
 # (material, bench_multiple's label and seed of its published dilution, the planned case's
 # folder prefix, the plans' JSON for this benchmark's photographs and for a camera, photographs
-# of each amount: espresso's recommendation is not the published amount, and with three each
-# their rms errors, of 9 values, differed by less than their own sampling error, ±24 %)
+# of each amount: espresso's recommendation is not the published amount, and with five each
+# g's rms errors, of 15 values, 0.0015 and 0.0011, differed by about their own sampling error)
 CASES = [("Lowfat Milk", "lowfat milk", 25, "planned milk", "plan_photos.json", "plan.json", 3),
-         ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json", 10)]
+         ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json", 7)]
 PLANNED_SEED = 41
 # The fit planned for and run: `dilumen fit --ms-spp 1024`, its default until stop 34 (2048
 # since; where multiple scattering dominates, as the milks and 18.5 ml of espresso, the two

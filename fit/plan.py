@@ -57,11 +57,13 @@ multiple scattering dominates: lowfat milk at 16 ml, σs's std 1.9 / 1.4 / 0.9 %
 at every amount, per ring about the bulb's image) to the photo's. Planned so, lowfat milk
 gets the published 16 ml itself (expected std 1.1 / 1.0 %) and espresso 18.5 ml (57–64 %
 multiple scattering, the dominant regime; expected σs / σt 0.8 / 0.6 %, against 1.8 / 1.1 %
-at the published 8 ml). Rendered and fitted (five photographs of each amount,
+at the published 8 ml). Rendered and fitted (seven photographs of each amount,
 benchmarks/RESULTS.md, "`dilumen plan` against the published dilution"), espresso at 18.5 ml
-gives an rms error of σs / σt / g 1.0 % / 0.6 % / 0.0015 (mean reported std 1.0 / 0.6 % /
-0.0012) against 2.0 % / 0.9 % / 0.0011 (1.9 / 1.0 % / 0.0011) at 8 ml: more accurate in σs
-and σt and in the plan's own measure (1.5 % against 2.0 %), not in g alone; lowfat milk at
+gives an rms error of σs / σt / g 1.1 % / 0.6 % / 0.0015 (mean reported std 1.0 / 0.6 % /
+0.0012) against 2.1 % / 1.0 % / 0.0010 (2.0 / 0.9 % / 0.0011) at 8 ml: more accurate in σs
+and σt and in the plan's own measure (about 1.5 % against 2.1 %), not in g alone (2.2× the
+mean square error, 90 % interval 1.07–4.67: g's std at 18.5 ml, 0.0007–0.0010 planned, is
+optimistic there, perhaps the far rings' render noise below); lowfat milk at
 16 ml 1.0 / 1.1 % (three photographs; R's σs +0.0, −1.4, −2.6 %). (Before stop 33 the fit
 weighed the bulb's pixels out where multiple scattering dominates, fit.lsq.estimate_excess_noise,
 and reported 1.5 / 1.3 % at 18.5 ml, twice the plan's std, with R −4.4 % on one photograph.)
