@@ -63,7 +63,9 @@ gives an rms error of σs / σt / g 1.1 % / 0.6 % / 0.0015 (mean reported std 1.
 0.0012) against 2.1 % / 1.0 % / 0.0010 (2.0 / 0.9 % / 0.0011) at 8 ml: more accurate in σs
 and σt and in the plan's own measure (about 1.5 % against 2.1 %), not in g alone (2.2× the
 mean square error, 90 % interval 1.07–4.67: g's std at 18.5 ml, 0.0007–0.0010 planned, is
-optimistic there, perhaps the far rings' render noise below); lowfat milk at
+optimistic — with the render noise from 2048 paths, below, the plan's g std is 0.0010–0.0012
+there against 0.0007–0.0009 at 8 ml, a variance ratio of about 2: the photographs' far rings,
+where g is measured, are noisier than 128 paths show); lowfat milk at
 16 ml 1.0 / 1.1 % (three photographs; R's σs +0.0, −1.4, −2.6 %). (Before stop 33 the fit
 weighed the bulb's pixels out where multiple scattering dominates, fit.lsq.estimate_excess_noise,
 and reported 1.5 / 1.3 % at 18.5 ml, twice the plan's std, with R −4.4 % on one photograph.)
