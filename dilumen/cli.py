@@ -22,6 +22,10 @@ EXIT_OK, EXIT_INTERNAL, EXIT_INPUT = 0, 1, 2
 # −3.4 % at 128×128 (−1.8 and −0.7 % with two other correction seeds); at 2048 σs's std was
 # 1.2-1.3 % and B +0.2 / −0.5 % (benchmarks/RESULTS.md, "Beyond single scattering").
 FIT_SPP = 2048
+# `dilumen fit --ms-dominant-spp`: where multiple scattering dominates, the corrections are
+# 4, 8, 16, 16, ... batches of this many paths per pixel (1024 growing to 4096, as 1024 / 4 was
+# before --ms-spp went to 2048: the milks' 5 minutes leave no room to double them).
+DOMINANT_SPP = 256
 
 
 class UsageError(Exception):
@@ -547,7 +551,7 @@ def cmd_plan(args) -> int:
 
     # the corrections the plan renders at every amount, and the fit it plans for (`dilumen fit`'s)
     render = functools.partial(render_glow_orders, tallies=True)
-    settings = fit_settings(args.fit_ms_spp, args.ms_size, args.seed)
+    settings = fit_settings(args.fit_ms_spp, args.ms_size, args.seed, DOMINANT_SPP)
     with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), transient=True) as bar:
         task = bar.add_task("planning", total=None)
         plan = plan_dilution(scene, natural, share, total_ml=args.total_ml, electrons=args.electrons, fit=args.fit,
@@ -754,9 +758,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ms-spp", type=int, default=FIT_SPP,
                    help=f"Monte Carlo paths per pixel of each correction (default {FIT_SPP}), except where "
                    "multiple scattering dominates the glow (above 50 %%)")
-    p.add_argument("--ms-dominant-spp", type=int, default=256,
+    p.add_argument("--ms-dominant-spp", type=int, default=DOMINANT_SPP,
                    help="where multiple scattering dominates the glow, the corrections are 4, 8, 16, 16, ... "
-                   "batches of this many paths per pixel (default 256)")
+                   f"batches of this many paths per pixel (default {DOMINANT_SPP})")
     p.add_argument("--ms-size", type=int, default=64,
                    help="pixels across of the correction image, at most the photo's (default 64): a wider "
                    "photo gets a coarser correction, with less noise per pixel for the same paths")

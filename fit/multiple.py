@@ -451,13 +451,11 @@ def dominant_settings(settings: MsSettings) -> MsSettings:
                                tally_batches=tally)
 
 
-def fit_settings(spp: int, size: int = 64, seed: int = 0, dominant_batch_spp: int = 256) -> MsSettings:
+def fit_settings(spp: int, size: int, seed: int, dominant_batch_spp: int) -> MsSettings:
     """The settings of `dilumen fit --multiple-scattering correct` (``--ms-spp``, ``--ms-size``,
-    ``--seed``, ``--ms-dominant-spp``), and of the fit `dilumen plan` plans for: corrections of
-    ``spp`` paths per pixel in 8 batches; where multiple scattering dominates, 4, 8, 16, 16, ...
-    batches of ``dominant_batch_spp`` (``dominant_correction``; 256, as 1024 / 4 was before
-    `dilumen fit`'s --ms-spp went from 1024 to 2048: the milks' 5 minutes leave no room to
-    double them)."""
+    ``--seed``, ``--ms-dominant-spp``; defaults in dilumen.cli), and of the fit `dilumen plan`
+    plans for: corrections of ``spp`` paths per pixel in 8 batches; where multiple scattering
+    dominates, 4, 8, 16, 16, ... batches of ``dominant_batch_spp`` (``dominant_correction``)."""
     return MsSettings(spp=spp, size=size, seed=seed, dominant_batch_spp=dominant_batch_spp)
 
 

@@ -986,12 +986,12 @@ def test_fit_settings_keep_the_dominant_corrections_apart_from_ms_spp():
     """`dilumen fit`'s settings: --ms-spp sets the corrections where multiple scattering does
     not dominate; where it does, 4, 8, 16, 16 batches of --ms-dominant-spp paths, whatever
     --ms-spp (the milks' corrections 1024 → 4096 at the defaults, as before --ms-spp became 2048)."""
-    from dilumen.cli import FIT_SPP
+    from dilumen.cli import DOMINANT_SPP, FIT_SPP
     from fit.multiple import dominant_correction, fit_settings
 
     for spp in (FIT_SPP, 1024, 64):
-        s = fit_settings(spp, 48, seed=3)
+        s = fit_settings(spp, 48, 3, DOMINANT_SPP)
         assert (s.spp, s.size, s.seed) == (spp, 48, 3)
         assert [dominant_correction(s, it).spp for it in (1, 2, 3, 4)] == [1024, 2048, 4096, 4096]
         assert [dominant_correction(s, it).batches for it in (1, 2, 3, 4)] == [4, 8, 16, 16]
-    assert [dominant_correction(fit_settings(FIT_SPP, dominant_batch_spp=64), it).spp for it in (1, 3)] == [256, 1024]
+    assert [dominant_correction(fit_settings(FIT_SPP, 64, 0, 64), it).spp for it in (1, 3)] == [256, 1024]
