@@ -51,13 +51,30 @@ growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (`
   shampoo with the tallies' slopes (image means or per pixel) against 0.1–15 % and ≤ 5 %
   with the σs scaling; the slopes, though unbiased (tests/test_montecarlo.py), let the
   fit trade the map's Monte Carlo noise for σs, σt and g (g moved up to 0.09 on milk).
-- κ, the glow's own extinction (fit.problem), stays free as in the single-scattering fit
-  (``MsSettings.kappa_std``), so that σt is measured by the bulb's attenuation and not by
-  the glow's fall-off, which the correction's Monte Carlo noise shapes too. Fits from
-  correction maps rendered at the truth (512 paths per pixel, two seeds; espresso, 22 %
-  multiple scattering): σt within 1.0 % with κ free, −9.1…+4.8 % with κ fixed at 0; σs the
-  same either way (−5…+5 %, the map's noise). (An early version, before the ring profile and
-  the noise weights, had found σs 21–39 % off on apple juice with κ free.)
+- κ, the glow's own extinction (fit.problem), is held at 0 in the corrected fit
+  (``MsSettings.kappa_std`` 10⁻⁶; stop 35, free before): the single-scattering fit frees κ
+  because multiple scattering reshapes the glow's fall-off, and once the correction models
+  that there is no physics left for κ: the single glow's extinction is σt. Free, κ took up the
+  Monte Carlo noise of the photograph's and the map's far rings, where multiple scattering is
+  as bright as the single glow (M/S 0.9–1.2 at 20–34 pixels from the bulb at 22–26 %), and σs
+  followed it: 1–2 % per 0.04 of κ. Measured on four Monte Carlo photographs each of
+  shampoo and espresso (benchmarks/bench_kappa.py: 64×64, 8192 paths per pixel, the whole
+  iteration at 2048 paths per correction, the same correction seeds both ways): with κ free,
+  κ came out +0.02 and +0.04 on average and σs's mean error per channel +0.8…+2.3 % (standard
+  errors 0.3–1.0 %), its rms 1.7–2.1 % against a reported std of 1.3–2.0 %, 20 of 24 channels
+  with σs and σt within 3 %; with κ = 0, σs's mean error +0.0…+0.5 % (± 0.2–0.4 %), its rms
+  0.7 % against a std of 0.9 %, 24 of 24 within 3 %. The price: σt's mean error +0.4…+0.9 %
+  with κ = 0 (−0.7…+0.5 % free), its rms 1.1–1.5 % against a std of 0.9–1.1 %, and g's 90 %
+  coverage 19 of 24 (22 free). On bench_multiple's apple juice (1–2 %), G's σt, −3.1 % ± 1.5 % with
+  κ free, is +0.9 % ± 0.8 % with κ = 0 (R +1.7 % ± 0.9 %, B +0.0 % ± 0.3 %): the glow's
+  fall-off, no longer absorbed by κ, measures σt beside the bulb's four partly covered
+  pixels, and σt's std falls 2–3×. The model's single glow agrees with the
+  Monte Carlo's single-scattering tally within 0.3 % in every ring (espresso at the truth,
+  4096 paths), and the merged photographs with the rendered radiance within 0.02 %: the bias
+  was the fit's freedom, not a renderer's or the camera's. (At 512 paths per correction,
+  before the ring profile's variance and pooling, κ = 0 had put σt −9.1…+4.8 % off on maps
+  at the truth, against 1.0 % with κ free; an early version, before the ring profile and the
+  noise weights, had found σs 21–39 % off on apple juice with κ free.)
 - Where multiple scattering dominates the iteration is neutral in σs: on regular milk
   (200–300 %) the fit from a map rendered at 0.9 σs (σt kept) returns σs 6–16 % low, with
   κ free or fixed — the fit follows the map rather than the photograph, and from there
@@ -200,7 +217,8 @@ map's noise was 64–85 % of σs's variance on the bench's shampoo and espresso 
 −3.4 % ± 1.4 % (−1.8, −0.7 % at two other correction seeds); at 2048 σs's std is 1.2–1.8 %
 (64×64 and 128×128) and espresso's B +0.2 / −0.5 % at two seeds. The twelve channel-fits of
 shampoo and espresso at 2048 (both resolutions) average σs +1.7 % (+0.8 % at 1024; B's high
-runs above): a bias of about one std at 22–26 %, which the reported std does not carry.
+runs above): a bias of about one std at 22–26 %, which the reported std did not carry. It was
+κ's (stop 35, κ's bullet above): with κ = 0 σs's mean error is +0.0…+0.5 %.
 
 Where multiple scattering dominates (stop 28; the bench's lowfat-milk photograph, 91-179 %):
 when the quick look finds multiple scattering above ``dominant_above`` (50 %) of the glow in
@@ -365,6 +383,9 @@ __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_cor
 RenderAllOrders = Callable[[Scene, Medium, np.ndarray, int, int], tuple]
 
 
+KAPPA_FIXED = 1e-6  # κ's prior std in the corrected fit: κ = 0 (module docstring)
+
+
 @dataclass(frozen=True)
 class MsSettings:
     """Settings of the multiple-scattering correction.
@@ -393,7 +414,7 @@ class MsSettings:
     symmetry : average the Monte Carlo images over the setup's mirror symmetries
         (``model.scene.image_symmetries``: unbiased, the variance of that many times the paths)
     kappa_std : prior std of κ, the glow's own extinction (``fit.problem.predict_q``), in the
-        corrected fit; None keeps the problem's own (κ free), ~0 fixes κ = 0
+        corrected fit; ~0 (the default) fixes κ = 0, None keeps the problem's own (κ free)
     variance : the ratio's Monte Carlo variance in the pixels' weights (``weigh_noise``):
         "rings", its mean over the ring about the bulb's image a pixel lies in, or "pixels",
         each pixel's own (``MsCorrection.model_variance``)
@@ -426,7 +447,7 @@ class MsSettings:
     slopes: str = "rings"
     similarity_above: float | None = 0.5
     symmetry: bool = True
-    kappa_std: float | None = None
+    kappa_std: float | None = KAPPA_FIXED
     variance: str = "rings"
     absorption_floor: float | None = None
     dominant_above: float | None = 0.5
@@ -446,7 +467,7 @@ def dominant_settings(settings: MsSettings) -> MsSettings:
     # photograph, 4, 8, 16, 16, 16 batches, came out as with them in all (σs −0.8/−1.2/−0.5 %,
     # converged at the 4th), in 335 s against 373 s (stop 31).
     tally = DOMINANT_TALLY_BATCHES if settings.tally_batches is None else settings.tally_batches
-    return dataclasses.replace(settings, derivatives=True, slopes="rings", kappa_std=1e-6, absorption_floor=1e-3,
+    return dataclasses.replace(settings, derivatives=True, slopes="rings", kappa_std=KAPPA_FIXED, absorption_floor=1e-3,
                                window=min(settings.window, 0.7), variance="rings", weigh_noise=True,
                                tally_batches=tally)
 

@@ -77,7 +77,10 @@ at each amount and is itself noisy (neighbouring amounts differ by up to 2×), a
 photograph of espresso at 18.5 ml the residuals' variance 15–32 pixels out was 4–13× the
 plan's render noise in R and B, against 0.5–2.7× with 2048 paths, which raised R's expected σs std from
 0.72 to 1.10 % (the others' by less than 15 %); the far rings weigh little, so the default
-stays (40–100 s more per amount at 2048).
+stays (40–100 s more per amount at 2048). All of these were measured before stop 35, when the
+corrected fit below 50 % multiple scattering freed κ, the glow's own extinction; it holds κ = 0
+now (fit.multiple), and so does the plan (the dominant regime, espresso at 18.5 ml and the
+milks, had κ = 0 already). The benchmark comparing amounts has not been re-run since.
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
 every pixel in some frame to between a quarter and all of the sensor's full well, so its

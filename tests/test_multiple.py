@@ -135,6 +135,9 @@ def test_corrected_fit_recovers_the_truth_the_single_scattering_fit_misses(ms_ph
     assert np.all(np.abs(np.tanh(fitted.lsq.q[:, 2]) - g) < 0.005)
     sigma_t = np.asarray(medium.sigma_a) + sigma_s
     assert np.all(np.abs((fitted.lsq.q[:, 0] + fitted.lsq.q[:, 1]) / sigma_t - 1) < 0.01)
+    # κ, the glow's own extinction, is held at 0: the correction models the fall-off that the
+    # single-scattering fit frees κ for (fit.multiple, stop 35)
+    assert np.all(np.abs(fitted.lsq.q[:, 4]) < 1e-4) and fitted.problem.kappa_std < 1e-3
     assert fitted.converged and fitted.iterations <= 5
     if fitted.stopped_by == "moved_below_tol":
         assert fitted.moved[-1] < 0.1
@@ -305,14 +308,18 @@ def test_expected_std_of_the_corrected_fit_in_its_limits():
             return single + extra, single, t
         return render
 
-    # No multiple scattering: the corrected fit is the single-scattering one, and so are its
-    # stds: those of the single fit of the same noiseless photos, and within 20 % the
-    # Cramér–Rao bounds of ``expected_std``.
+    # No multiple scattering: the corrected fit is the single-scattering one with κ = 0, and so
+    # are its stds: those of that fit of the same noiseless photos, and no larger than the
+    # Cramér–Rao bounds of ``expected_std`` (the single-scattering fit, κ free): a parameter
+    # held fixed cannot lose information (σt's std falls 3x here, the glow's fall-off joining
+    # the bulb's attenuation).
     from fit.lsq import physical_std
+    from fit.multiple import KAPPA_FIXED
     from fit.plan import _photos
 
     ref, meas = _photos(scene, prepare_render(scene), medium, 20000.0)
-    lsq = fit_least_squares(build_problem(scene, meas, ref, model_error=0.01), excess_noise=False)
+    problem = dataclasses.replace(build_problem(scene, meas, ref, model_error=0.01), kappa_std=KAPPA_FIXED)
+    lsq = fit_least_squares(problem, excess_noise=False)
     phys = physical_std(lsq.cov, lsq.q)
     fitted = {"sigma_s": phys[:, 0] / lsq.q[:, 1], "sigma_t": phys[:, 1] / (lsq.q[:, 0] + lsq.q[:, 1]), "g": phys[:, 2]}
     single, _ = expected_std(scene, medium)
@@ -320,7 +327,7 @@ def test_expected_std_of_the_corrected_fit_in_its_limits():
     assert not none.dominant and np.allclose(none.multiple_scattering, 0.0)
     for key in ("sigma_s", "sigma_t", "g"):
         np.testing.assert_allclose(none.std[key], fitted[key], rtol=0.02)
-        np.testing.assert_allclose(none.std[key], single[key], rtol=0.2)
+        assert np.all(none.std[key] <= 1.02 * single[key]), (key, none.std[key], single[key])
     # A noisy halo (16-22 %): the correction's Monte Carlo noise adds to the photo's, by a
     # variance that falls as 1 / (the fit's paths).
     few, many = (expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3), MsSettings(size=32, spp=spp),
@@ -818,7 +825,9 @@ def test_the_correction_starts_an_unphysical_channel_from_its_neighbour():
     lost = q.copy()
     lost[0, 0], lost[0, 1], lost[0, 2] = -0.7 * 2.5 * q[0, 1], 2.5 * q[0, 1], np.arctanh(-0.88)
     single = dataclasses.replace(single, q=lost)
-    settings = MsSettings(batches=2, size=24, spp=16, max_iterations=3, similarity_above=None)
+    # five corrections: from the borrowed start (σt 3.7x) the iterates alternate about the
+    # answer, σs +17, −8, +3.8, −0.7, +0.9 % with κ = 0 (+13, −0.3, +0.03 % with κ free)
+    settings = MsSettings(batches=2, size=24, spp=16, max_iterations=5, similarity_above=None)
     fitted = fit_with_ms_correction(problem, _stand_in(0.0), settings, single=single)
     assert fitted.borrowed.tolist() == [True] + [False] * (problem.n_channels - 1)
     start = fitted.history[1]
