@@ -155,11 +155,12 @@ def _text(cases: list[dict], resolution: tuple[int, int] = RESOLUTION) -> str:
 simulator) → `dilumen measure` → `dilumen fit --multiple-scattering check` (the
 single-scattering fit) and `--multiple-scattering correct` ({MS_SPP} Monte Carlo paths per
 pixel per correction in 8 seeds, averaged over the tank's 8 mirror symmetries; the
-corrections within 4 std of the latest estimate pooled). Where `dilumen fit`'s quick look finds
+corrections within 4 std of the latest estimate pooled; κ, the glow's own extinction, held at
+0 since stop 35, "κ in the corrected fit"). Where `dilumen fit`'s quick look finds
 multiple scattering above 50 % of the glow ("dominant": the milks), the corrections are 4, 8,
 16, 16, ... batches of 256 paths instead, with the excess's slopes from the derivative tallies
-(rendered in 4 batches of each correction, `fit.multiple.DOMINANT_TALLY_BATCHES`),
-κ = 0 and σa ≥ 0 (`fit.multiple.dominant_settings`). Default tank, {resolution[0]}×{resolution[1]} pixels, the published
+(rendered in 4 batches of each correction, `fit.multiple.DOMINANT_TALLY_BATCHES`)
+and σa ≥ 0 (`fit.multiple.dominant_settings`). Default tank, {resolution[0]}×{resolution[1]} pixels, the published
 dilutions. Errors of σs / σt (relative) / g (absolute), ± the reported std (data and the
 correction's Monte Carlo noise — its linear response, scaled once a map pools corrections by
 the factor a delete-a-group jackknife of the fit finds, `fit.multiple.jackknife_inflation` —

@@ -20,7 +20,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 RESULTS = HERE / "RESULTS.md"
-ORDER = ["render", "montecarlo", "measure", "fit", "accuracy", "series", "multiple", "fine", "large", "mitsuba_fit", "plan"]
+ORDER = ["render", "montecarlo", "measure", "fit", "accuracy", "series", "multiple", "kappa", "fine", "large", "mitsuba_fit", "plan"]
 
 
 def _sections(text: str) -> dict[str, str]:
