@@ -34,7 +34,7 @@ import bench_multiple
 from dilumen.cli import DOMINANT_SPP, FIT_SPP
 
 CASES = [c for c in bench_multiple.CASES if c[0] in ("shampoo", "espresso")]
-PHOTOS = 4  # per material: bench_multiple's photograph and three of other seeds
+PHOTOS = 6  # per material: bench_multiple's photograph and five of other seeds
 VARIANTS = {"κ = 0": {}, "κ free": {"kappa_std": None}}
 
 

@@ -57,15 +57,15 @@ growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (`
   that there is no physics left for κ: the single glow's extinction is σt. Free, κ took up the
   Monte Carlo noise of the photograph's and the map's far rings, where multiple scattering is
   as bright as the single glow (M/S 0.9–1.2 at 20–34 pixels from the bulb at 22–26 %), and σs
-  followed it: 1–2 % per 0.04 of κ. Measured on four Monte Carlo photographs each of
+  followed it: 1–2 % per 0.04 of κ. Measured on six Monte Carlo photographs each of
   shampoo and espresso (benchmarks/bench_kappa.py: 64×64, 8192 paths per pixel, the whole
   iteration at 2048 paths per correction, the same correction seeds both ways): with κ free,
-  κ came out +0.02 and +0.04 on average and σs's mean error per channel +0.8…+2.3 % (standard
-  errors 0.3–1.0 %), its rms 1.7–2.1 % against a reported std of 1.3–2.0 %, 20 of 24 channels
-  with σs and σt within 3 %; with κ = 0, σs's mean error +0.0…+0.5 % (± 0.2–0.4 %), its rms
-  0.7 % against a std of 0.9 %, 24 of 24 within 3 %. The price: σt's mean error +0.4…+0.9 %
-  with κ = 0 (−0.7…+0.5 % free), its rms 1.1–1.5 % against a std of 0.9–1.1 %, and g's 90 %
-  coverage 19 of 24 (22 free). On bench_multiple's apple juice (1–2 %), G's σt, −3.1 % ± 1.5 % with
+  κ came out +0.02 and +0.05 on average and σs's mean error per channel +0.7…+2.3 % (standard
+  errors 0.3–0.8 %), its rms 2.0–2.2 % against a reported std of 1.4–2.0 %, 30 of 36 channels
+  with σs and σt within 3 %; with κ = 0, σs's mean error −0.0…+0.5 % (± 0.1–0.3 %), its rms
+  0.6–0.7 % against a std of 0.9 %, 36 of 36 within 3 %. The price: σt's mean error +0.5…+1.4 %
+  with κ = 0 (−0.8…+0.4 % free), its rms 1.2–1.4 % against a std of 0.9–1.1 %, and the 90 %
+  coverage of σt 28 of 36 (31 free) and of g 30 of 36 (31 free). On bench_multiple's apple juice (1–2 %), G's σt, −3.1 % ± 1.5 % with
   κ free, is +0.9 % ± 0.8 % with κ = 0 (R +1.7 % ± 0.9 %, B +0.0 % ± 0.3 %): the glow's
   fall-off, no longer absorbed by κ, measures σt beside the bulb's four partly covered
   pixels, and σt's std falls 2–3×. The model's single glow agrees with the
@@ -218,7 +218,7 @@ map's noise was 64–85 % of σs's variance on the bench's shampoo and espresso 
 (64×64 and 128×128) and espresso's B +0.2 / −0.5 % at two seeds. The twelve channel-fits of
 shampoo and espresso at 2048 (both resolutions) average σs +1.7 % (+0.8 % at 1024; B's high
 runs above): a bias of about one std at 22–26 %, which the reported std did not carry. It was
-κ's (stop 35, κ's bullet above): with κ = 0 σs's mean error is +0.0…+0.5 %.
+κ's (stop 35, κ's bullet above): with κ = 0 σs's mean error is −0.0…+0.5 %.
 
 Where multiple scattering dominates (stop 28; the bench's lowfat-milk photograph, 91-179 %):
 when the quick look finds multiple scattering above ``dominant_above`` (50 %) of the glow in

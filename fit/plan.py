@@ -81,8 +81,8 @@ stays (40–100 s more per amount at 2048). All of these were measured before st
 corrected fit below 50 % multiple scattering freed κ, the glow's own extinction; it holds κ = 0
 now (fit.multiple), and so does the plan (the dominant regime, espresso at 18.5 ml and the
 milks, had κ = 0 already). The benchmark comparing amounts has not been re-run since; but
-four photographs of espresso at 8 ml fitted with κ = 0 (benchmarks/bench_kappa.py, 2048 paths
-per correction) give an rms error of σs / σt / g 0.7 % / 1.1 % / 0.0008, more accurate than the
+six photographs of espresso at 8 ml fitted with κ = 0 (benchmarks/bench_kappa.py, 2048 paths
+per correction) give an rms error of σs / σt / g 0.6 % / 1.2 % / 0.0008, more accurate than the
 recommended 18.5 ml above in σs and g, while the plan, planning for κ = 0, still recommends
 18.5 ml (expected 0.84 / 0.60 %) and expects 1.11 / 1.12 % at 8 ml: its objective or its
 expected stds are not yet right for the κ = 0 fit.
