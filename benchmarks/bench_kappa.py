@@ -35,7 +35,8 @@ from dilumen.cli import DOMINANT_SPP, FIT_SPP
 
 CASES = [c for c in bench_multiple.CASES if c[0] in ("shampoo", "espresso")]
 PHOTOS = 6  # per material: bench_multiple's photograph and five of other seeds
-VARIANTS = {"κ = 0": {}, "κ free": {"kappa_std": None}}
+# label: (cache file name, MsSettings changed from `dilumen fit`'s)
+VARIANTS = {"κ = 0": ("fixed", {}), "κ free": ("free", {"kappa_std": None})}
 
 
 def _photo(work: Path, case: tuple, k: int) -> Path:
@@ -51,7 +52,7 @@ def _photo(work: Path, case: tuple, k: int) -> Path:
 
 def _fit(folder: Path, variant: str) -> dict:
     """The corrected fit of one photograph (cached in the folder as kappa_<variant>.json)."""
-    cache = folder / f"kappa_{'fixed' if variant == 'κ = 0' else 'free'}.json"
+    cache = folder / f"kappa_{VARIANTS[variant][0]}.json"
     if cache.exists():
         return json.loads(cache.read_text())
     from data_synthetic.montecarlo import render_glow_orders
@@ -66,7 +67,7 @@ def _fit(folder: Path, variant: str) -> dict:
     truth = json.loads((folder / "synth" / "truth.json").read_text())["tank"]
     true = np.array([[truth[c]["sigma_s"], truth[c]["sigma_t"], truth[c]["g"]] for c in problem.channels])
     seed = 300 + 100 * (zlib.crc32(str(folder.relative_to(folder.parents[1])).encode()) % 1000)
-    settings = dataclasses.replace(fit_settings(FIT_SPP, 128, seed, DOMINANT_SPP), **VARIANTS[variant])
+    settings = dataclasses.replace(fit_settings(FIT_SPP, 128, seed, DOMINANT_SPP), **VARIANTS[variant][1])
     t0 = time.perf_counter()
     fitted = fit_with_ms_correction(problem, functools.partial(render_glow_orders, tallies=True), settings,
                                     single=fit_least_squares(problem))

@@ -49,6 +49,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_multiple  # noqa: E402
+from dilumen.cli import DOMINANT_SPP  # noqa: E402
 from dilumen.cli import main as dilumen  # noqa: E402
 from model import scene_to_toml  # noqa: E402
 from model.imageio import write_exr  # noqa: E402
@@ -201,7 +202,7 @@ Mitsuba 3 (scalar_rgb, volpath) renders the reference and the measurement
 ({RESOLUTION[0]}×{RESOLUTION[1]}, {SEEDS} seeds × {SPP} paths per pixel, the same seeds for both,
 variance from the seeds' spread); `dilumen fit` with the single-scattering model and with
 `--multiple-scattering correct` ({MS_SPP} paths per pixel of our renderer per correction; where
-multiple scattering dominates, "(dominant)", 4, 8, 16, 16, ... batches of 256 paths, fit.multiple).
+multiple scattering dominates, "(dominant)", 4, 8, 16, 16, ... batches of {DOMINANT_SPP} paths, fit.multiple).
 Errors of σs / σt (relative) / g (absolute); MS the share the correction found; "σs, ¼" the
 single-scattering fit's σs on the mean of the first {SEEDS // 4} seeds alone, which shows
 how far Mitsuba's heavy-tailed pixels are from converged (module docstring); "other

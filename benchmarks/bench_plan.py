@@ -90,19 +90,17 @@ def _summary(cases: list, mode: str) -> dict:
     return out
 
 
-def _ms_ratio(planned: list, published: list, key: str, level: float = 0.90) -> tuple[float, float, float]:
-    """The mean square error of ``key`` over the corrected fits of ``planned`` over that of
-    ``published``, and its ``level`` interval: each a mean of n squared errors about the
-    truth, the ratio of the true ones lies within R / F(1 ∓ level)/2 of the F(n₁, n₂)
+def _ms_ratio(planned: dict, published: dict, key: str, level: float = 0.90) -> tuple[float, float, float]:
+    """The mean square error of ``key`` of the ``planned`` fits over that of the ``published``
+    ones (``_summary``s), and its ``level`` interval: each a mean of n squared errors about
+    the truth, the ratio of the true ones lies within R / F(1 ∓ level)/2 of the F(n₁, n₂)
     distribution (channels of one photograph taken as independent)."""
     from scipy.stats import f as fisher_f
 
-    a = np.array([r[key] for c in planned for r in c[CORRECT]])
-    b = np.array([r[key] for c in published for r in c[CORRECT]])
-    ratio = float(np.mean(a**2) / np.mean(b**2))
+    ratio = (planned[key] / published[key]) ** 2  # rms² is the mean square error
+    n_a, n_b = planned["n"], published["n"]
     tail = 0.5 * (1.0 - level)
-    return (ratio, ratio / float(fisher_f.ppf(1.0 - tail, len(a), len(b))),
-            ratio / float(fisher_f.ppf(tail, len(a), len(b))))
+    return (ratio, ratio / float(fisher_f.ppf(1.0 - tail, n_a, n_b)), ratio / float(fisher_f.ppf(tail, n_a, n_b)))
 
 
 def _fmt(s: dict, key: str) -> str:
@@ -174,7 +172,7 @@ def run(work: Path | None = None) -> str:
         worse = [f"{NAMES[k]} ({_fmt(p, k)} against {_fmt(q, k)})" for k in NAMES if p[k] > q[k]]
         stds = [NAMES[k] for k in NAMES if p[f"{k}_std"] <= q[f"{k}_std"]]
         ratios = ", ".join(f"{NAMES[k]} {r:.2f} ({lo:.2f}–{hi:.2f})"
-                           for k in NAMES for r, lo, hi in [_ms_ratio(c["planned"], c["published"], k)])
+                           for k in NAMES for r, lo, hi in [_ms_ratio(p, q, k)])
         verdicts.append(f"{c['material']}: rms error at least as small in {', '.join(better) or 'nothing'}"
                         + (f", **not** in {', '.join(worse)}" if worse else "")
                         + f"; reported std at least as small in {', '.join(stds) or 'nothing'}; mean square "

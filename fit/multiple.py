@@ -65,11 +65,11 @@ growth = exp(a_k log(σs/σs₀) − a_L (σt − σt₀) + a_g (g − g₀)) (`
   with σs and σt within 3 %; with κ = 0, σs's mean error −0.0…+0.5 % (± 0.1–0.3 %), its rms
   0.6–0.7 % against a std of 0.9 %, 36 of 36 within 3 %. The price: σt's mean error +0.5…+1.4 %
   with κ = 0 (−0.8…+0.4 % free), its rms 1.2–1.4 % against a std of 0.9–1.1 %, and the 90 %
-  coverage of σt 28 of 36 (31 free) and of g 30 of 36 (31 free). On bench_multiple's apple juice (1–2 %), G's σt, −3.1 % ± 1.5 % with
-  κ free, is +0.9 % ± 0.8 % with κ = 0 (R +1.7 % ± 0.9 %, B +0.0 % ± 0.3 %): the glow's
-  fall-off, no longer absorbed by κ, measures σt beside the bulb's four partly covered
-  pixels, and σt's std falls 2–3×. The model's single glow agrees with the
-  Monte Carlo's single-scattering tally within 0.3 % in every ring (espresso at the truth,
+  coverage of σt 28 of 36 (31 free) and of g 30 of 36 (31 free). On bench_multiple's apple
+  juice (1–2 %), G's σt, −3.1 % ± 1.5 % with κ free, is +0.9 % ± 0.8 % with κ = 0 (R +1.7 %
+  ± 0.9 %, B +0.0 % ± 0.3 %): the glow's fall-off, no longer absorbed by κ, measures σt
+  beside the bulb's four partly covered pixels, and σt's std falls 2–3×. The model's single
+  glow agrees with the Monte Carlo's single-scattering tally within 0.3 % in every ring (espresso at the truth,
   4096 paths), and the merged photographs with the rendered radiance within 0.02 %: the bias
   was the fit's freedom, not a renderer's or the camera's. (At 512 paths per correction,
   before the ring profile's variance and pooling, κ = 0 had put σt −9.1…+4.8 % off on maps
