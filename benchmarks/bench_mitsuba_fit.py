@@ -23,6 +23,11 @@ reported beside the whole as the measure of what is left: −14.0 / −15.7 / �
 against −17.8 / −19.6 / −21.4 % with all 128 (stop 27: mitsuba 3.9.1, the box-mean model pixels;
 −19.1 / −19.2 / −19.7 % on our renderer's photograph, bench_multiple).
 
+With κ held at 0 in the corrected fit (stop 35, fit.multiple), espresso's corrected σs came
+out +0.3 / +1.5 / +0.3 % and σt +0.6 / +1.7 / +0.5 % (stop 36; the three other correction
+seeds within −0.3…+0.3 % and +0.2…+1.1 %): 12 of 12 channel-runs within the targets, against
+9 of 12 with κ free (σs +1.4 / +4.6 / +2.4 %).
+
 Lowfat milk at its published 16 ml (stop 29; 97–180 % multiple scattering, the regime where
 it dominates, fit.multiple) shares the clear water's seeds with espresso (the same scene).
 Its 128 seeds took 20 minutes (7–10 s a seed). The single-scattering fit is 41–49 % low in
@@ -73,6 +78,9 @@ def _seed_stack(scene, medium, folder: Path, name: str) -> tuple[np.ndarray, flo
     import mitsuba_tank
 
     path = folder / f"{name}_seeds.npy"
+    shared = folder.parent / "mitsuba_reference_seeds.npy"  # clear water: one scene and seeds for every case
+    if name == "reference" and shared.exists() and not path.exists():
+        path = shared
     if path.exists():
         stack = np.load(path)
         if len(stack) == SEEDS:
@@ -82,6 +90,9 @@ def _seed_stack(scene, medium, folder: Path, name: str) -> tuple[np.ndarray, flo
     stack = np.stack(imgs)
     np.save(folder / f"{name}_seeds.tmp.npy", stack)
     (folder / f"{name}_seeds.tmp.npy").replace(path)
+    if name == "reference" and not shared.exists():
+        np.save(shared.with_suffix(".tmp.npy"), stack)
+        shared.with_suffix(".tmp.npy").replace(shared)
     return stack, time.perf_counter() - start
 
 
@@ -215,8 +226,8 @@ photographs: the correction's Monte Carlo noise alone).
 
 Channel-runs within 3 % in σs and σt and 0.02 in g: {"; ".join(counts)}.
 
-Times: {times}. Mitsuba renders 7–11 s a seed here (2 × {SEEDS} seeds a case; the clear
-water's are the same scene and seeds for every case).
+Times: {times}. Mitsuba renders 7–11 s a seed here ({SEEDS} seeds a case, and {SEEDS} of the
+clear water, the same scene and seeds for every case, rendered for the first).
 """
 
 
