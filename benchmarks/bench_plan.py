@@ -4,13 +4,14 @@ For lowfat milk and espresso in the default tank (bench_multiple's resolution): 
 plan --photo-spp N`, planned for the corrected fit and for this benchmark's photographs —
 Monte Carlo renders of N paths per pixel, whose render noise `dilumen plan` adds to the
 camera's (fit.plan.render_noise) — picks an amount; photographs at that amount and at the
-published one (all orders, the camera simulator, `dilumen measure`), each in 3 (lowfat milk)
-or 7 (espresso) independent renders, are fitted by `dilumen fit`, single scattering and corrected (at the
+published one (all orders, the camera simulator, `dilumen measure`), each in 2 (lowfat milk)
+or 6 (espresso) independent renders, are fitted by `dilumen fit`, single scattering and corrected (at the
 published amount the first replicate's photographs are bench_multiple's case, reused when there).
 The recommendation should be at least as accurate as the published dilution: the rms of
 its errors over channels and replicates, and the std its fits report, no larger; the ratio
 of the two mean square errors is given with its 90 % interval (``_ms_ratio``). Plans and
-fits are those of `dilumen fit --ms-spp 1024`, its default until stop 34 (``FIT_SPP``).
+fits are those of `dilumen plan` and `dilumen fit` with their defaults (2048 paths per pixel
+per correction, κ = 0; the plan's finalists from 1024 paths, fit.plan.plan_dilution).
 
 Why the photographs' render noise is planned for: it, not the camera's, is most of their
 noise where multiple scattering is strong — at 8192 paths per pixel a pixel's variance
@@ -42,23 +43,25 @@ from dilumen.cli import main as dilumen  # noqa: E402
 
 # (material, bench_multiple's label and seed of its published dilution, the planned case's
 # folder prefix, the plans' JSON for this benchmark's photographs and for a camera, photographs
-# of each amount: espresso's recommendation is not the published amount, and with five each
-# g's rms errors, of 15 values, 0.0015 and 0.0011, differed by about their own sampling error)
-CASES = [("Lowfat Milk", "lowfat milk", 25, "planned milk", "plan_photos.json", "plan.json", 3),
-         ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json", 7)]
+# of each amount: espresso's recommendation was not the published amount, and with five each
+# g's rms errors, of 15 values, 0.0015 and 0.0011, differed by about their own sampling error;
+# 7 until stop 35, 6 since, and lowfat milk's 3 then 2, for time)
+CASES = [("Lowfat Milk", "lowfat milk", 25, "planned milk", "plan_photos.json", "plan.json", 2),
+         ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json", 6)]
 PLANNED_SEED = 41
-# The fit planned for and run: `dilumen fit --ms-spp 1024`, its default until stop 34 (2048
-# since; where multiple scattering dominates, as the milks and 18.5 ml of espresso, the two
-# are the same), which this benchmark's plans and fits were made with.
-FIT_SPP = 1024
-CORRECT = f"correct::{FIT_SPP}"  # bench_multiple._case's mode (its fit in fit_correct__1024)
+# The fit planned for and run: `dilumen fit`'s default paths per correction (stop 34 and
+# before, this benchmark used 1024)
+FIT_SPP = bench_multiple.MS_SPP
+CORRECT = "correct"  # bench_multiple._case's mode (its fit in fit_correct, as bench_multiple's own)
 NAMES = {"sigma_s": "σs", "sigma_t": "σt", "g": "g"}
 
 
-def _plan(work: Path, setup: Path, material: str, name: str, reuse: bool, photo_spp: int | None) -> dict:
+def _plan(work: Path, setup: Path, material: str, name: str, reuse: bool, photo_spp: int | None,
+          extra: tuple = ()) -> dict:
     path = work / name
     if not (reuse and path.exists()):
-        argv = ["plan", "--setup", str(setup), "--material", material, "--fit-ms-spp", str(FIT_SPP), "--out", str(path)]
+        argv = ["plan", "--setup", str(setup), "--material", material, "--fit-ms-spp", str(FIT_SPP), "--out", str(path),
+                *extra]
         if dilumen(argv + (["--photo-spp", str(photo_spp)] if photo_spp else [])) != 0:
             raise RuntimeError("dilumen plan failed")
     return json.loads(path.read_text())
@@ -90,6 +93,17 @@ def _summary(cases: list, mode: str) -> dict:
     return out
 
 
+def _measure(cases: list, mode: str, one_minus_g: np.ndarray) -> float:
+    """The plan's measure of the fits' errors (fit.plan): per channel the rms over photographs
+    of σs's and σt's relative errors and of g's over 1 − g, the worst of them."""
+    worst = 0.0
+    for i in range(len(one_minus_g)):
+        rows = [c[mode][i] for c in cases]
+        rms = {k: float(np.sqrt(np.mean([r[k] ** 2 for r in rows]))) for k in NAMES}
+        worst = max(worst, rms["sigma_s"], rms["sigma_t"], rms["g"] / one_minus_g[i])
+    return worst
+
+
 def _ms_ratio(planned: dict, published: dict, key: str, level: float = 0.90) -> tuple[float, float, float]:
     """The mean square error of ``key`` of the ``planned`` fits over that of the ``published``
     ones (``_summary``s), and its ``level`` interval: each a mean of n squared errors about
@@ -109,9 +123,11 @@ def _fmt(s: dict, key: str) -> str:
 
 def _material(work: Path, setup: Path, material: str, label: str, seed: int, prefix: str, photos_plan: str,
               camera_plan: str, replicates: int, reuse: bool) -> dict:
+    from model.materials import find_material
+
     published_ml, spp = next((ml, n) for lab, mat, ml, n in bench_multiple.CASES if mat == material)
     plan = _plan(work, setup, material, photos_plan, reuse, spp)
-    camera = _plan(work, setup, material, camera_plan, reuse, None)
+    camera = _plan(work, setup, material, camera_plan, reuse, None, ("--refine", "0"))  # the grid alone, for time
     volume = round(plan["recommended"]["volume_ml"], 3)
     published = _replicates(work, label, material, published_ml, spp, seed, reuse=True, n=replicates)
     same = abs(volume - published_ml) < 1e-6
@@ -120,7 +136,8 @@ def _material(work: Path, setup: Path, material: str, label: str, seed: int, pre
     planned = published if same else _replicates(work, f"{prefix} {volume:g} ml", material, volume, spp,
                                                  PLANNED_SEED, reuse, replicates)
     return {"material": material, "plan": plan, "camera": camera, "volume": volume, "published_ml": published_ml,
-            "spp": spp, "same": same, "planned": planned, "published": published}
+            "spp": spp, "same": same, "planned": planned, "published": published,
+            "one_minus_g": np.maximum(1.0 - np.abs(np.asarray(find_material(material).g, float)), 1e-3)}
 
 
 def run(work: Path | None = None) -> str:
@@ -155,7 +172,8 @@ def run(work: Path | None = None) -> str:
                                 for k in ("sigma_s", "sigma_t"))
             ms = max(v["multiple_scattering_fraction"] for v in row["channels"].values())
             label = "recommended = published" if c["same"] else what
-            rows.append(f"| {c['material']} | {label} {amount:g} ml | {expected} % ({ms:.0%}) | "
+            measure = f"{100 * row['expected_relative_error']:.2f} / {100 * _measure(reps, CORRECT, c['one_minus_g']):.2f} %"
+            rows.append(f"| {c['material']} | {label} {amount:g} ml | {expected} % ({ms:.0%}) | {measure} | "
                         f"{' / '.join(_fmt(single, k) for k in NAMES)} | "
                         f"{' / '.join(_fmt(corrected, k) for k in NAMES)} | "
                         f"{' / '.join(_fmt(corrected, k + '_std') for k in NAMES)} | "
@@ -171,34 +189,39 @@ def run(work: Path | None = None) -> str:
         better = [NAMES[k] for k in NAMES if p[k] <= q[k]]
         worse = [f"{NAMES[k]} ({_fmt(p, k)} against {_fmt(q, k)})" for k in NAMES if p[k] > q[k]]
         stds = [NAMES[k] for k in NAMES if p[f"{k}_std"] <= q[f"{k}_std"]]
+        mp, mq = (_measure(r, CORRECT, c["one_minus_g"]) for r in (c["planned"], c["published"]))
         ratios = ", ".join(f"{NAMES[k]} {r:.2f} ({lo:.2f}–{hi:.2f})"
                            for k in NAMES for r, lo, hi in [_ms_ratio(p, q, k)])
         verdicts.append(f"{c['material']}: rms error at least as small in {', '.join(better) or 'nothing'}"
                         + (f", **not** in {', '.join(worse)}" if worse else "")
+                        + f"; in the plan's measure {100 * mp:.2f} % against {100 * mq:.2f} % "
+                        + ("(at least as accurate)" if mp <= mq else "(**less** accurate)")
                         + f"; reported std at least as small in {', '.join(stds) or 'nothing'}; mean square "
                         f"error recommended over published (90 % interval) {ratios}")
     spp = cases[0]["spp"]
     return f"""## `dilumen plan` against the published dilution (issue 7)
 
 `dilumen plan --material M --photo-spp {spp} --fit-ms-spp {FIT_SPP}` (planned for the corrected fit, `dilumen fit
---ms-spp {FIT_SPP}` as run here — its default until stop 34 —, and for this
+--ms-spp {FIT_SPP}` as run here — its default —, and for this
 benchmark's photographs: Monte Carlo renders of {spp} paths per pixel, whose render noise
 the plan adds to the camera's, `fit.plan.render_noise`) on the default tank at
 {bench_multiple.RESOLUTION[0]}×{bench_multiple.RESOLUTION[1]}; the recommended and the published amounts rendered with all
 orders, {" or ".join(f"{c[-1]} ({c[0].lower()})" for c in CASES)} independent photographs of each (render and camera
 seeds, and the corrections' seeds), taken by the camera simulator, merged and fitted by `dilumen fit`. Plan: its expected std of σs / σt,
-worst channel (its multiple-scattering share). Fits: rms over channels and photographs of the
+worst channel (its multiple-scattering share); the plan's measure, the worst of σs's, σt's and
+g's over 1 − g relative errors, worst channel: the plan's expected / the corrected fits' (per
+channel the rms over photographs). Fits: rms over channels and photographs of the
 errors of σs / σt (relative) / g (absolute); the corrected fits' mean reported std and how many
 errors lie within ±1.645 reported std; converged: the corrected fits that converged within 5
 corrections.
 
-| material | amount | plan: std (MS) | single: rms | corrected: rms | corrected: mean std | within 90 % | converged |
-|---|---|---|---|---|---|---|---|
+| material | amount | plan: std (MS) | plan's measure: expected / fits | single: rms | corrected: rms | corrected: mean std | within 90 % | converged |
+|---|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 
 {"; ".join(verdicts)}.
 
-Planned for a camera alone (without --photo-spp), the plan recommends {", ".join(cameras)}:
+Planned for a camera alone (without --photo-spp; the grid of 128 paths alone, `--refine 0`), the plan recommends {", ".join(cameras)}:
 there a camera's photographs are as clean as at the published amount, this benchmark's are
 not (their render noise grows with multiple scattering: module docstring).
 """

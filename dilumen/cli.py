@@ -530,6 +530,8 @@ def cmd_plan(args) -> int:
 
     _at_least("--ms-spp", args.ms_spp, 8)
     _at_least("--fit-ms-spp", args.fit_ms_spp, 8)
+    _at_least("--refine-spp", args.refine_spp, 8)
+    _at_least("--refine", args.refine, 0)
     _at_least("--ms-size", args.ms_size, 8, " pixels")
     if args.photo_spp is not None:
         _at_least("--photo-spp", args.photo_spp, 1)
@@ -557,7 +559,8 @@ def cmd_plan(args) -> int:
         plan = plan_dilution(scene, natural, share, total_ml=args.total_ml, electrons=args.electrons, fit=args.fit,
                              progress=lambda text: bar.update(task, description=text), render=render,
                              settings=settings, spp=args.ms_spp, seed=args.seed, photo_spp=args.photo_spp,
-                             model_error=args.model_error, published_ml=published_ml)
+                             model_error=args.model_error, published_ml=published_ml, refine=args.refine,
+                             refine_spp=args.refine_spp)
     channels = scene.channels
     fit_text = ("dilumen fit --multiple-scattering correct" if args.fit == "corrected"
                 else "a single-scattering fit")
@@ -567,7 +570,8 @@ def cmd_plan(args) -> int:
     print(f"{'ml':>10} {'sigma_t max':>12} {'MS share':>9} {'std sigma_s':>12} {'std sigma_t':>12} {'std g':>8} "
           f"{'error':>7} {'frames':>6}" + ("  regime" if args.fit == "corrected" else ""))
     for r in plan.rows:
-        mark = ("  <- recommended" if r is plan.best else "") + ("  <- published" if r is plan.published else "")
+        mark = ((f"  finalist ({r.spp} paths)" if r.refined else "") + ("  <- recommended" if r is plan.best else "")
+                + ("  <- published" if r is plan.published else ""))
         print(f"{r.volume_ml:10.4g} {np.max(r.sigma_t):12.3g} {100 * np.max(r.multiple_scattering):8.1f}% "
               f"{100 * np.max(r.std['sigma_s']):11.2f}% {100 * np.max(r.std['sigma_t']):11.2f}% "
               f"{np.max(r.std['g']):8.4f} {100 * r.error:6.2f}% {r.frames:6d}"
@@ -602,6 +606,7 @@ def cmd_plan(args) -> int:
 def _plan_row(row, channels) -> dict:
     return {"volume_ml": row.volume_ml, "expected_relative_error": row.error, "frames": row.frames,
             "dynamic_range": row.dynamic_range, "dominant_multiple_scattering": row.dominant,
+            "spp": row.spp, "finalist": row.refined,
             "channels": {ch: {"sigma_t": float(row.sigma_t[i]),
                               "multiple_scattering_fraction": float(row.multiple_scattering[i]),
                               "std_sigma_s_relative": float(row.std["sigma_s"][i]),
@@ -844,6 +849,10 @@ def build_parser() -> argparse.ArgumentParser:
                    f"fit planned for (dilumen fit --ms-spp; default {FIT_SPP})")
     p.add_argument("--ms-size", type=int, default=64, help="pixels across of the correction image (dilumen fit "
                    "--ms-size; default 64)")
+    p.add_argument("--refine", type=int, default=3, help="planned again as finalists, with --refine-spp paths: "
+                   "this many amounts of least expected error, and the published one (default 3; 0: none)")
+    p.add_argument("--refine-spp", type=int, default=1024,
+                   help="paths per pixel of the finalists' corrections, in 32 batches (default 1024)")
     p.add_argument("--fit", choices=("corrected", "single"), default="corrected",
                    help="the fit the measurement will use: corrected (--multiple-scattering correct, the default) "
                         "or single (single scattering), which leaves the bias of multiple scattering in")

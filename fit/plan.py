@@ -4,88 +4,55 @@ Two errors pull in opposite directions (Narasimhan et al. 2006, §3; issue 7). T
 material and the glow is faint: the estimates' statistical error, the Cramér–Rao bound
 from the Fisher information of the model (the fit's own Jacobian, fit.lsq), grows as the
 glow weakens; in a dilute medium σt rests on the bulb's small attenuation and its std is
-the first to grow. Too much and multiple scattering, which single scattering does not
-hold, adds to the glow a share m(v) that grows with the amount v. The plan minimises the
-expected relative error of σs, σt and 1 − g (g's std over 1 − g: a forward medium's g
-pins its reduced scattering σs(1 − g) to that accuracy), worst channel, over a logarithmic
-grid of amounts, and reports where m crosses 5 % (the fit's warning) and the exposure bracket.
+the first to grow. Too much and multiple scattering adds to the glow a share m(v) that
+grows with the amount v. The plan minimises the expected relative error of σs, σt and
+1 − g (g's std over 1 − g: a forward medium's g pins its reduced scattering σs(1 − g) to
+that accuracy), worst channel, over a logarithmic grid of amounts, and reports where m
+crosses 5 % (the fit's warning) and the exposure bracket.
 
 Planned for a single-scattering fit (``fit="single"``) the error of each is its Cramér–Rao
 std with the bias multiple scattering leaves on top, √(std(v)² + (β m(v))²), β from
 ``RESIDUAL_BIAS``: 1 for σs (17–21 % low at m = 22–26 %, benchmarks/RESULTS.md, "Beyond
 single scattering") and 0.07 for σt (measured by the bulb's attenuation: within 0.2–1.6 %
-there); σs's std has a floor from the 0.5 % accuracy of the bulb's flux. m(v) comes from the
-caller (a Monte Carlo renderer: fit/ does not import one) at a few amounts, interpolated in
-log–log. Lowfat milk gets 0.86 ml (4–7 % multiple scattering), where the bulb's attenuation
-is 6–8 % and the glow on its image 3 %: rendered and fitted, σt came out 0 in one channel.
+there). m(v) comes from the caller (a Monte Carlo renderer: fit/ does not import one) at a
+few amounts, interpolated in log–log. Lowfat milk gets 0.86 ml (4–7 % multiple scattering),
+where the bulb's attenuation is 6–8 %: rendered and fitted, σt came out 0 in one channel.
 
 Planned for the corrected fit (``fit="corrected"``, the default; `dilumen fit
---multiple-scattering correct`) the error is the std that fit reports
+--multiple-scattering correct`) the error is the std that fit would report
 (``expected_std_corrected``): at every amount a correction is rendered at the truth (the
-caller's renderer, 128 paths per pixel at `dilumen plan`'s default), the photo is the
-corrected model there, and the corrected problem — in the regime the fit would take, the
-dominant one where the share passes 50 % (fit.multiple) — gives the photo's part of the
-covariance, the correction's Monte Carlo part scaled to the fit's own paths, both carried
-through the fixed point as the fit carries them. The bias on top is 0 (``RESIDUAL_BIAS``):
-on the benchmark the corrected fits' errors lie within their reported stds (14 of 15
-channels within 3 %, the 15th, apple juice's G σt, 3.1 % low at 2.0 std; σs within the 90 %
-interval in 13 of 15; at 22–26 % σs averages +1.7 % over twelve channel-fits, about one std,
-which is not charged here: fit.multiple) — up to ``CORRECTED_MS_MAX``,
-304 % (regular milk's B), the largest share the correction was shown at; beyond it the
-single-scattering fit's bias is charged, so the plan does not recommend what was not
-shown. Two things the Fisher information of the single-scattering model misses, and
-which had made the plan recommend too little (2.68 ml of lowfat milk before stop 29, which
-rendered and fitted came out 1.9 % / 1.9 %, against 0.8 % / 0.7 % at the published 16 ml):
-the correction's Monte Carlo noise, the larger part wherever the share is above a few per
-cent (lowfat milk at 2.7 ml: σs's std 0.5 % from the photo, 2.1 % with the correction's at
-1024 paths), and the corrections of 4096 paths where multiple scattering dominates, which
-make the std smaller there (0.7–1.7 % at 12–18 ml) than at 3–6 ml (2.0–2.8 %).
-The photo's part of the corrected fit is its Laplace covariance on a noiseless photo, with
-the fit's 1 % model-error floor (`dilumen fit --model-error`, ``model_error``) in its
-weights as in the fit's. The published amount of a material joins the grid
-(``published_ml``), so the plan says how the two compare.
+caller's renderer), the photo is the corrected model there, and the corrected problem — in
+the regime the fit would take, the dominant one where the share passes 50 % (fit.multiple),
+with κ = 0 as the fit holds it — gives the photo's part of the covariance (its Laplace
+covariance on a noiseless photo, with the fit's 1 % model-error floor in its weights), the
+correction's Monte Carlo part scaled to the fit's own paths, both carried through the fixed
+point as the fit carries them. No bias is charged on top (``RESIDUAL_BIAS``) up to
+``CORRECTED_MS_MAX``, 304 % (regular milk's B), the largest share the correction was shown
+at; beyond, the single-scattering fit's bias is, so the plan does not recommend what was not
+shown. The correction's Monte Carlo part is the larger wherever the share is above a few
+per cent, and left out (before stop 29) it made the plan recommend 2.68 ml of lowfat milk,
+which rendered and fitted gave 1.9 % / 1.9 % against 0.8 % / 0.7 % at the published 16 ml.
 
-Photographs from a renderer (``photo_spp``, `dilumen plan --photo-spp`): a Monte Carlo
-photograph carries its render's noise besides the camera's, and where multiple scattering
-is strong that is most of its noise — at 8192 paths per pixel and 64×64, a pixel's variance
-about the tank's mirror images is 3× the camera's at 2.7 ml of lowfat milk, 6× for espresso
-at 8 ml, 40× at 18.5 ml and 45–150× for lowfat milk at 16–18 ml — and it grows with the
-amount. The corrected fit of such photos reports it (its weights from its residuals where
-multiple scattering dominates: lowfat milk at 16 ml, σs's std 1.9 / 1.4 / 0.9 %, against
-0.1 % from the camera alone), and so must a plan that is checked on them:
-``render_noise`` adds the variance of a render of that many paths (the spread of a few runs
-at every amount, per ring about the bulb's image) to the photo's. Planned so, lowfat milk
-gets the published 16 ml itself (expected std 1.1 / 1.0 %) and espresso 18.5 ml (57–64 %
-multiple scattering, the dominant regime; expected σs / σt 0.8 / 0.6 %, against 1.8 / 1.1 %
-at the published 8 ml). Rendered and fitted (seven photographs of each amount,
-benchmarks/RESULTS.md, "`dilumen plan` against the published dilution"), espresso at 18.5 ml
-gives an rms error of σs / σt / g 1.1 % / 0.6 % / 0.0015 (mean reported std 1.0 / 0.6 % /
-0.0012) against 2.1 % / 1.0 % / 0.0010 (2.0 / 0.9 % / 0.0011) at 8 ml: more accurate in σs
-and σt and in the plan's own measure (about 1.5 % against 2.1 %), not in g alone (2.2× the
-mean square error, 90 % interval 1.07–4.67: g's std at 18.5 ml, 0.0007–0.0010 planned, is
-optimistic — with the render noise from 2048 paths, below, the plan's g std is 0.0010–0.0012
-there against 0.0007–0.0009 at 8 ml, a variance ratio of about 2: the photographs' far rings,
-where g is measured, are noisier than 128 paths show); lowfat milk at
-16 ml 1.0 / 1.1 % (three photographs; R's σs +0.0, −1.4, −2.6 %). (Before stop 33 the fit
-weighed the bulb's pixels out where multiple scattering dominates, fit.lsq.estimate_excess_noise,
-and reported 1.5 / 1.3 % at 18.5 ml, twice the plan's std, with R −4.4 % on one photograph.)
-Weighing σs and σt alone, the plan had chosen 27.1 ml of espresso, where two photographs
-gave 1.6 / 0.7 % but g 0.0023 against 0.0012. Planned for a camera alone, lowfat milk gets
-16 ml and espresso 27.1 ml. The plan's std comes from one correction of 128 paths per pixel
-at each amount and is itself noisy (neighbouring amounts differ by up to 2×), and
-``render_noise``'s 128 paths miss the heavy tail of a render far from the bulb: on a
-photograph of espresso at 18.5 ml the residuals' variance 15–32 pixels out was 4–13× the
-plan's render noise in R and B, against 0.5–2.7× with 2048 paths, which raised R's expected σs std from
-0.72 to 1.10 % (the others' by less than 15 %); the far rings weigh little, so the default
-stays (40–100 s more per amount at 2048). All of these were measured before stop 35, when the
-corrected fit below 50 % multiple scattering freed κ, the glow's own extinction; it holds κ = 0
-now (fit.multiple), and so does the plan (the dominant regime, espresso at 18.5 ml and the
-milks, had κ = 0 already). The benchmark comparing amounts has not been re-run since; but
-six photographs of espresso at 8 ml fitted with κ = 0 (benchmarks/bench_kappa.py, 2048 paths
-per correction) give an rms error of σs / σt / g 0.6 % / 1.2 % / 0.0008, more accurate than the
-recommended 18.5 ml above in σs and g, while the plan, planning for κ = 0, still recommends
-18.5 ml (expected 0.84 / 0.60 %) and expects 1.11 / 1.12 % at 8 ml: its objective or its
-expected stds are not yet right for the κ = 0 fit.
+Photographs from a renderer (``photo_spp``, `dilumen plan --photo-spp`) carry their render's
+noise besides the camera's, and where multiple scattering is strong that is most of it: at
+8192 paths per pixel and 64×64, a pixel's variance about the tank's mirror images is 6× the
+camera's for espresso at 8 ml, 40× at 18.5 ml and 45–150× for lowfat milk at 16–18 ml.
+``render_noise`` adds the variance of a render of that many paths (the spread of batches,
+per ring about the bulb's image) to the photo's.
+
+The grid and its finalists. A grid row's Monte Carlo std rests on the spread of 8 batches of
+``spp`` paths (128 by default): 7 degrees of freedom, so one row is a noisy draw, and the least
+of sixteen noisy draws is biased low (the winner's curse); 128 paths also miss the heavy tail
+of the render noise far from the bulb, so the grid rates strong multiple scattering too well
+(espresso at 18.5 ml: 0.92–1.08 % at 128 paths over three seeds, 1.15–1.21 % at 1024 paths in 32
+batches; at 8 ml 1.03–1.58 % and 1.31–1.36 %). So the ``refine`` best rows and the published
+amount are planned again from ``refine_spp`` paths in ``refine_batches`` batches, then every
+row that still promises less than the best finalist, and the best finalist is recommended
+(``plan_dilution``). Before stop 36 the grid's best was recommended: 18.5 ml of espresso
+(expected σs / σt 0.84 / 0.60 %), which, rendered and fitted, was less accurate than the
+published 8 ml in σs and g once the fit held κ = 0 (rms 1.1 % / 0.6 % / 0.0015 against
+0.6 % / 1.2 % / 0.0008).
+Rendered and fitted against the published amounts: benchmarks/RESULTS.md, "`dilumen plan` against the published dilution".
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
 every pixel in some frame to between a quarter and all of the sensor's full well, so its
@@ -137,6 +104,8 @@ class PlanRow:
     frames: int  # exposures at 2-stop spacing that cover the photo's range
     dynamic_range: float  # bulb over faintest fitted glow
     dominant: bool = False  # the corrected fit would take the regime of dominant multiple scattering
+    spp: int | None = None  # paths per pixel of the correction its stds come from (corrected plans)
+    refined: bool = False  # re-planned with more paths as a finalist (``plan_dilution``'s ``refine``)
 
 
 @dataclass
@@ -257,11 +226,11 @@ class CorrectedExpectation:
 def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders,
                            settings: MsSettings = MsSettings(), electrons: float = 20000.0, geom=None,
                            spp: int = 128, seed: int = 0, photo_spp: int | None = None,
-                           model_error: float = 0.01) -> CorrectedExpectation:
+                           model_error: float = 0.01, batches: int = 8) -> CorrectedExpectation:
     """The standard deviations the corrected fit (``fit.multiple.fit_with_ms_correction``
     with ``settings``) reports at its fixed point, for photos of ``medium`` with all orders.
 
-    One correction of ``spp`` paths per pixel (8 batches, with the derivative tallies) is
+    One correction of ``spp`` paths per pixel (``batches`` batches, with the derivative tallies) is
     rendered at the medium; the photo is the corrected model there (the glow with all
     orders), noisy as the module docstring says; the corrected problem is fitted from the
     truth (noiseless: it stays there) in the regime the fit would choose (its share above
@@ -277,7 +246,7 @@ def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders
     (``render_noise``) joins the camera's; ``model_error`` the fit's relative floor."""
     problem, q = _planned_problem(scene, medium, electrons, geom, model_error)
     # the default model's slopes (the excess scaled with σs) and, beside, the tallies' in rings
-    look = dataclasses.replace(settings, spp=spp, batches=min(8, spp), derivatives=False)
+    look = dataclasses.replace(settings, spp=spp, batches=min(batches, spp), derivatives=False)
     correction = render_correction(problem, q, render, look, seed=seed)
     share = np.nan_to_num(np.asarray(correction.share, float))
     dominant = settings.dominant_above is not None and bool(np.any(share > settings.dominant_above))
@@ -299,7 +268,7 @@ def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders
     if photo_spp is not None:
         glow = photo - _transmittance(fixed, q[:, 0] + q[:, 1]) * fixed.reference
         var = var + render_noise(scene, medium, render, np.maximum(glow, 0.0), photo_spp, spp=spp, seed=seed + 7919,
-                                 rings=correction.rings)
+                                 rings=correction.rings, batches=min(batches, spp))
     fixed = dataclasses.replace(fixed, measurement=np.where(fixed.mask, photo, 0.0),
                                 var_measurement=np.where(fixed.mask, var, np.inf))
     lsq = fit_least_squares(fixed, theta0=_start(q), excess_noise=False)
@@ -316,7 +285,8 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
                   fit: str = "corrected", progress: Callable[[str], None] | None = None,
                   render: RenderAllOrders | None = None, settings: MsSettings = MsSettings(), spp: int = 128,
                   seed: int = 0, photo_spp: int | None = None, model_error: float = 0.01,
-                  published_ml: float | None = None) -> Plan:
+                  published_ml: float | None = None, refine: int = 3, refine_spp: int | None = 1024,
+                  refine_batches: int = 32) -> Plan:
     """The plan for a material of natural coefficients ``natural`` (module docstring), for
     the ``fit`` the measurement will use: "corrected" or "single" (``RESIDUAL_BIAS``).
 
@@ -329,7 +299,18 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
     photographs of ``photo_spp`` paths per pixel (synthetic ones; None: a camera's alone)
     and the fit's model-error floor ``model_error``. ``published_ml``, the amount a
     publication used, joins the grid, so that the plan says how it compares
-    (``Plan.published``)."""
+    (``Plan.published``).
+
+    Finalists (corrected plans with ``refine_spp`` above ``spp``): the ``refine`` amounts of
+    least expected error on the grid, and the published one, are planned again from
+    ``refine_spp`` paths per pixel in ``refine_batches`` batches at other seeds, then every
+    grid row whose error is below the best finalist's, the most promising first, until
+    none is; the recommendation is the best finalist. A grid row's error is one noisy draw: the Monte
+    Carlo part of its std comes from the spread of 8 batches, 7 degrees of freedom, and the
+    least of sixteen noisy draws is biased low (the winner's curse); 128 paths also
+    under-count the render noise far from the bulb. Espresso at 8 ml, over seeds: 1.03–1.58 %
+    at 128 paths in 8 batches (three seeds), 1.26 % at 1024 and at 2048 paths in 8, 1.31–1.36 %
+    at 1024 in 32 (three); at 18.5 ml 0.92–1.08 %, 1.61 and 1.66 %, 1.15–1.21 %."""
     if fit not in RESIDUAL_BIAS:
         raise ValueError(f"fit: one of {', '.join(RESIDUAL_BIAS)}, got {fit!r}")
     if fit == "corrected" and render is None:
@@ -353,30 +334,7 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
         cfrac = v / total_ml
         return dataclasses.replace(natural, sigma_a=natural.sigma_a * cfrac, sigma_s=natural.sigma_s * cfrac)
 
-    if fit == "single":
-        at = np.unique(np.linspace(0, len(volumes) - 1, min(n_ms, len(volumes))).round().astype(int))
-        shares = []
-        for i in at:
-            if progress is not None:
-                progress(f"multiple scattering at {volumes[i]:.3g} ml (Monte Carlo)")
-            shares.append(np.maximum(np.asarray(ms_share(scene, medium_at(volumes[i])), float), 1e-6))
-        shares = np.array(shares)  # (n_ms, C)
-        log_v = np.log(volumes)
-    rows = []
-    for k, v in enumerate(volumes):
-        med = medium_at(v)
-        dominant = False
-        if fit == "single":
-            if progress is not None:
-                progress(f"Fisher information at {v:.3g} ml")
-            m = np.exp([np.interp(log_v[k], log_v[at], np.log(shares[:, c])) for c in range(shares.shape[1])])
-            std, dyn = expected_std(scene, med, electrons, geom, model_error)
-        else:
-            if progress is not None:
-                progress(f"correction and Fisher information at {v:.3g} ml (Monte Carlo)")
-            e = expected_std_corrected(scene, med, render, settings, electrons, geom, spp=spp, seed=seed + 10 * k,
-                                       photo_spp=photo_spp, model_error=model_error)
-            std, dyn, m, dominant = e.std, e.dynamic_range, np.maximum(e.multiple_scattering, 1e-6), e.dominant
+    def row(v, std, dyn, m, dominant=False, paths=None, refined=False):
         # The worst of σs, σt and g (a dilute medium pins σt only through the bulb's small
         # attenuation), each with the bias multiple scattering leaves in this fit on top.
         bias_s, bias_t = RESIDUAL_BIAS[fit]
@@ -387,9 +345,58 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
         error = float(np.max(np.maximum.reduce([np.hypot(std["sigma_s"], bias_s * m),
                                                 np.hypot(std["sigma_t"], bias_t * m), std["g"] / one_minus_g])))
         frames = int(np.ceil(np.log2(max(dyn, 1.0)) / STOPS_PER_FRAME)) + 1
-        rows.append(PlanRow(volume_ml=float(v), sigma_t=np.asarray(med.sigma_a) + np.asarray(med.sigma_s), std=std,
-                            multiple_scattering=m, error=error, frames=frames, dynamic_range=dyn, dominant=dominant))
-    best = min(rows, key=lambda r: r.error)
+        med = medium_at(v)
+        return PlanRow(volume_ml=float(v), sigma_t=np.asarray(med.sigma_a) + np.asarray(med.sigma_s), std=std,
+                       multiple_scattering=m, error=error, frames=frames, dynamic_range=dyn, dominant=dominant,
+                       spp=paths, refined=refined)
+
+    def corrected_row(v, paths, at_seed, refined=False, batches=8):
+        if progress is not None:
+            progress(f"correction and Fisher information at {v:.3g} ml ({paths} paths per pixel"
+                     f"{', a finalist' if refined else ''})")
+        e = expected_std_corrected(scene, medium_at(v), render, settings, electrons, geom, spp=paths, seed=at_seed,
+                                   photo_spp=photo_spp, model_error=model_error, batches=batches)
+        return row(v, e.std, e.dynamic_range, np.maximum(e.multiple_scattering, 1e-6), e.dominant, paths, refined)
+
+    if fit == "single":
+        at = np.unique(np.linspace(0, len(volumes) - 1, min(n_ms, len(volumes))).round().astype(int))
+        shares = []
+        for i in at:
+            if progress is not None:
+                progress(f"multiple scattering at {volumes[i]:.3g} ml (Monte Carlo)")
+            shares.append(np.maximum(np.asarray(ms_share(scene, medium_at(volumes[i])), float), 1e-6))
+        shares = np.array(shares)  # (n_ms, C)
+        log_v = np.log(volumes)
+        rows = []
+        for k, v in enumerate(volumes):
+            if progress is not None:
+                progress(f"Fisher information at {v:.3g} ml")
+            m = np.exp([np.interp(log_v[k], log_v[at], np.log(shares[:, c])) for c in range(shares.shape[1])])
+            std, dyn = expected_std(scene, medium_at(v), electrons, geom, model_error)
+            rows.append(row(v, std, dyn, m))
+    else:
+        rows = [corrected_row(v, spp, seed + 10 * k) for k, v in enumerate(volumes)]
+    candidates = rows
+    if fit == "corrected" and refine > 0 and refine_spp is not None and refine_spp > spp:
+        def finalist(k):  # at seeds the grid's rows did not use
+            rows[k] = corrected_row(rows[k].volume_ml, refine_spp, seed + 10 * k + 5, refined=True,
+                                    batches=refine_batches)
+
+        first = sorted(range(len(rows)), key=lambda k: rows[k].error)[:refine]
+        first += [k for k, r in enumerate(rows) if published_ml is not None and r.volume_ml == float(published_ml)]
+        for k in sorted(set(first)):
+            finalist(k)
+        # The grid rates strong multiple scattering too well (its render noise from 128 paths
+        # misses the far rings' heavy tail): until no grid row promises less than the best
+        # finalist, the most promising of them becomes a finalist too.
+        while True:
+            bar = min(r.error for r in rows if r.refined)
+            below = [k for k, r in enumerate(rows) if not r.refined and r.error < bar]
+            if not below:
+                break
+            finalist(min(below, key=lambda k: rows[k].error))
+        candidates = [r for r in rows if r.refined]
+    best = min(candidates, key=lambda r: r.error)
     ok = [r.volume_ml for r in rows if np.all(r.multiple_scattering <= MS_LIMIT)]
     published = next((r for r in rows if published_ml is not None and r.volume_ml == float(published_ml)), None)
     return Plan(rows=rows, best=best, ms_limit_ml=max(ok) if ok else None, total_ml=total_ml, electrons=electrons,

@@ -392,14 +392,24 @@ def test_plan_for_either_fit_and_bad_requests(tmp_path, capsys):
     plans = {}
     for fit in ("single", "corrected"):
         rc, err = run_cli(capsys, "plan", "--setup", str(setup), "--material", "Lowfat Milk", "--fit", fit,
-                          "--ms-spp", "64", "--out", str(tmp_path / f"plan_{fit}.json"))
+                          "--ms-spp", "64", "--refine-spp", "128", "--out", str(tmp_path / f"plan_{fit}.json"))
         assert rc == 0, err
         plans[fit] = json.loads((tmp_path / f"plan_{fit}.json").read_text())
         assert plans[fit]["fit"] == fit
     for fit, plan in plans.items():
         best = plan["recommended"]
         errors = [r["expected_relative_error"] for r in plan["rows"]]
-        assert best["expected_relative_error"] == min(errors)
+        # The corrected plan's finalists, the 3 best of the grid and the published amount,
+        # planned again from more paths at other seeds, and then any grid row that promises
+        # less than the best of them; the recommendation is the best finalist.
+        finalists = [r for r in plan["rows"] if r["finalist"]]
+        if fit == "corrected":
+            assert len(finalists) >= 2 and best in finalists and plan["published"]["finalist"]
+            assert all(r["spp"] == (128 if r["finalist"] else 64) for r in plan["rows"])
+            assert best["expected_relative_error"] == min(r["expected_relative_error"] for r in finalists)
+            assert min(errors) == best["expected_relative_error"]  # no grid row below it is left
+        else:
+            assert not finalists and best["expected_relative_error"] == min(errors)
         # the published amount (16 ml in 23 l) is planned too, as one of the rows
         assert plan["published"]["volume_ml"] == 16.0 and plan["published"] in plan["rows"]
         assert best["expected_relative_error"] <= plan["published"]["expected_relative_error"]
@@ -444,6 +454,8 @@ def test_plan_for_either_fit_and_bad_requests(tmp_path, capsys):
                        (["--material", "Lowfat Milk", "--fit", "both"], "--fit"),
                        (["--material", "Lowfat Milk", "--ms-spp", "4"], "--ms-spp"),
                        (["--material", "Lowfat Milk", "--fit-ms-spp", "0"], "--fit-ms-spp"),
+                       (["--material", "Lowfat Milk", "--refine", "-1"], "--refine"),
+                       (["--material", "Lowfat Milk", "--refine-spp", "4"], "--refine-spp"),
                        (["--material", "Lowfat Milk", "--ms-size", "4"], "--ms-size"),
                        (["--material", "Lowfat Milk", "--photo-spp", "0"], "--photo-spp"),
                        (["--material", "Lowfat Milk", "--fit", "single", "--photo-spp", "64"], "--photo-spp"),
