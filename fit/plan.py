@@ -52,7 +52,14 @@ row that still promises less than the best finalist, and the best finalist is re
 (expected σs / σt 0.84 / 0.60 %), which, rendered and fitted, was less accurate than the
 published 8 ml in σs and g once the fit held κ = 0 (rms 1.1 % / 0.6 % / 0.0015 against
 0.6 % / 1.2 % / 0.0008).
-Rendered and fitted against the published amounts: benchmarks/RESULTS.md, "`dilumen plan` against the published dilution".
+Since, with photographs of 8192 paths (benchmarks/RESULTS.md, "`dilumen plan` against the
+published dilution"), espresso gets 8.67 ml (expected 1.25 % in the plan's measure, against
+1.41 % at 8 ml); six photographs of each, fitted: 1.31 % against 1.70 % (rms σs / σt / g
+0.9 % / 0.9 % / 0.0011 against 0.7 % / 1.1 % / 0.0009). Lowfat milk gets 8.39 ml (1.60 %,
+against 2.26 % at 16 ml); four photographs of each, fitted: 2.01 % against 1.97 % (rms
+1.5 % / 1.1 % / 0.0013 against 1.3 % / 1.2 % / 0.0010), a tie, and the plan's expected errors
+there off by +26 and −13 %. At these amounts the optimum is flat (espresso's
+finalists at 8–27 ml expect 1.25–1.65 %).
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
 every pixel in some frame to between a quarter and all of the sensor's full well, so its
