@@ -77,10 +77,8 @@ def _seed_stack(scene, medium, folder: Path, name: str) -> tuple[np.ndarray, flo
     seconds spent rendering them (0 when kept from an earlier run)."""
     import mitsuba_tank
 
-    path = folder / f"{name}_seeds.npy"
-    shared = folder.parent / "mitsuba_reference_seeds.npy"  # clear water: one scene and seeds for every case
-    if name == "reference" and shared.exists() and not path.exists():
-        path = shared
+    # the clear water is one scene and one set of seeds for every case: rendered once, beside the cases
+    path = folder.parent / "mitsuba_reference_seeds.npy" if name == "reference" else folder / f"{name}_seeds.npy"
     if path.exists():
         stack = np.load(path)
         if len(stack) == SEEDS:
@@ -88,11 +86,9 @@ def _seed_stack(scene, medium, folder: Path, name: str) -> tuple[np.ndarray, flo
     start = time.perf_counter()
     imgs = [mitsuba_tank.render(scene, *medium, RADIANCE, spp=SPP, seed=SEED0 + 17 * s)[0] for s in range(SEEDS)]
     stack = np.stack(imgs)
-    np.save(folder / f"{name}_seeds.tmp.npy", stack)
-    (folder / f"{name}_seeds.tmp.npy").replace(path)
-    if name == "reference" and not shared.exists():
-        np.save(shared.with_suffix(".tmp.npy"), stack)
-        shared.with_suffix(".tmp.npy").replace(shared)
+    tmp = path.with_suffix(".tmp.npy")
+    np.save(tmp, stack)
+    tmp.replace(path)
     return stack, time.perf_counter() - start
 
 

@@ -93,15 +93,13 @@ def _summary(cases: list, mode: str) -> dict:
     return out
 
 
-def _measure(cases: list, mode: str, one_minus_g: np.ndarray) -> float:
-    """The plan's measure of the fits' errors (fit.plan): per channel the rms over photographs
-    of σs's and σt's relative errors and of g's over 1 − g, the worst of them."""
-    worst = 0.0
-    for i in range(len(one_minus_g)):
-        rows = [c[mode][i] for c in cases]
-        rms = {k: float(np.sqrt(np.mean([r[k] ** 2 for r in rows]))) for k in NAMES}
-        worst = max(worst, rms["sigma_s"], rms["sigma_t"], rms["g"] / one_minus_g[i])
-    return worst
+def _measure(cases: list, mode: str, g_natural: np.ndarray) -> float:
+    """The plan's measure (fit.plan.worst_relative_error) of the fits' errors, per channel
+    the rms over photographs."""
+    from fit.plan import worst_relative_error
+
+    rms = {k: np.sqrt(np.mean([[r[k] ** 2 for r in c[mode]] for c in cases], axis=0)) for k in NAMES}  # (C,)
+    return worst_relative_error(rms["sigma_s"], rms["sigma_t"], rms["g"], g_natural)
 
 
 def _ms_ratio(planned: dict, published: dict, key: str, level: float = 0.90) -> tuple[float, float, float]:
@@ -137,7 +135,7 @@ def _material(work: Path, setup: Path, material: str, label: str, seed: int, pre
                                                  PLANNED_SEED, reuse, replicates)
     return {"material": material, "plan": plan, "camera": camera, "volume": volume, "published_ml": published_ml,
             "spp": spp, "same": same, "planned": planned, "published": published,
-            "one_minus_g": np.maximum(1.0 - np.abs(np.asarray(find_material(material).g, float)), 1e-3)}
+            "g_natural": np.asarray(find_material(material).g, float)}
 
 
 def run(work: Path | None = None) -> str:
@@ -172,7 +170,7 @@ def run(work: Path | None = None) -> str:
                                 for k in ("sigma_s", "sigma_t"))
             ms = max(v["multiple_scattering_fraction"] for v in row["channels"].values())
             label = "recommended = published" if c["same"] else what
-            measure = f"{100 * row['expected_relative_error']:.2f} / {100 * _measure(reps, CORRECT, c['one_minus_g']):.2f} %"
+            measure = f"{100 * row['expected_relative_error']:.2f} / {100 * _measure(reps, CORRECT, c['g_natural']):.2f} %"
             rows.append(f"| {c['material']} | {label} {amount:g} ml | {expected} % ({ms:.0%}) | {measure} | "
                         f"{' / '.join(_fmt(single, k) for k in NAMES)} | "
                         f"{' / '.join(_fmt(corrected, k) for k in NAMES)} | "
@@ -189,7 +187,7 @@ def run(work: Path | None = None) -> str:
         better = [NAMES[k] for k in NAMES if p[k] <= q[k]]
         worse = [f"{NAMES[k]} ({_fmt(p, k)} against {_fmt(q, k)})" for k in NAMES if p[k] > q[k]]
         stds = [NAMES[k] for k in NAMES if p[f"{k}_std"] <= q[f"{k}_std"]]
-        mp, mq = (_measure(r, CORRECT, c["one_minus_g"]) for r in (c["planned"], c["published"]))
+        mp, mq = (_measure(r, CORRECT, c["g_natural"]) for r in (c["planned"], c["published"]))
         ratios = ", ".join(f"{NAMES[k]} {r:.2f} ({lo:.2f}–{hi:.2f})"
                            for k in NAMES for r, lo, hi in [_ms_ratio(p, q, k)])
         verdicts.append(f"{c['material']}: rms error at least as small in {', '.join(better) or 'nothing'}"

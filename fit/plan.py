@@ -88,7 +88,7 @@ from .multiple import (MsSettings, RenderAllOrders, _render_batches, _ring_means
 from .problem import _flat, build_problem
 
 __all__ = ["PlanRow", "Plan", "CorrectedExpectation", "expected_std", "expected_std_corrected", "plan_dilution",
-           "render_noise", "MS_LIMIT", "RESIDUAL_BIAS", "CORRECTED_MS_MAX"]
+           "render_noise", "worst_relative_error", "MS_LIMIT", "RESIDUAL_BIAS", "CORRECTED_MS_MAX"]
 
 MS_LIMIT = 0.05  # the share of multiple scattering above which the fit warns
 STOPS_PER_FRAME = 2.0
@@ -125,6 +125,15 @@ class Plan:
     fit: str  # the fit it plans for: a key of RESIDUAL_BIAS
     published: PlanRow | None = None  # the row of the published amount, when given
     photo_spp: int | None = None  # paths per pixel of the synthetic photographs planned for (None: a camera)
+
+
+def worst_relative_error(sigma_s: np.ndarray, sigma_t: np.ndarray, g: np.ndarray, g_natural: np.ndarray) -> float:
+    """The plan's measure of errors (C,) each: σs's and σt's relative, g's absolute over
+    1 − |g| of the medium's ``g_natural`` (a strongly forward medium's g pins its reduced
+    scattering σs(1 − g) only to the relative accuracy of 1 − g), the worst of the three and
+    of the channels."""
+    one_minus_g = np.maximum(1.0 - np.abs(np.asarray(g_natural, float)), 1e-3)
+    return float(np.max(np.maximum.reduce([np.asarray(sigma_s), np.asarray(sigma_t), np.asarray(g) / one_minus_g])))
 
 
 def _photos(scene: Scene, geom, medium: Medium, electrons: float, radiance: float = 1.0):
@@ -328,7 +337,6 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
         raise ValueError("photo_spp: the render noise of the photographs is planned for the corrected fit only")
     geom = prepare_render(scene)
     sigma_t_nat = float(np.max(np.asarray(natural.sigma_a) + np.asarray(natural.sigma_s)))
-    one_minus_g = np.maximum(1.0 - np.abs(np.asarray(natural.g, float)), 1e-3)
     if not sigma_t_nat > 0:
         raise ValueError("the material neither absorbs nor scatters")
     targets = np.geomspace(*sigma_t_range, n)
@@ -347,10 +355,8 @@ def plan_dilution(scene: Scene, natural: Medium, ms_share: MultipleShare | None 
         bias_s, bias_t = RESIDUAL_BIAS[fit]
         if fit == "corrected" and np.any(m > CORRECTED_MS_MAX):
             bias_s, bias_t = RESIDUAL_BIAS["single"]
-        # g on the scale of 1 − g (a strongly forward medium's g pins its reduced scattering
-        # σs(1 − g) only to the relative accuracy of 1 − g)
-        error = float(np.max(np.maximum.reduce([np.hypot(std["sigma_s"], bias_s * m),
-                                                np.hypot(std["sigma_t"], bias_t * m), std["g"] / one_minus_g])))
+        error = worst_relative_error(np.hypot(std["sigma_s"], bias_s * m), np.hypot(std["sigma_t"], bias_t * m),
+                                     std["g"], natural.g)
         frames = int(np.ceil(np.log2(max(dyn, 1.0)) / STOPS_PER_FRAME)) + 1
         med = medium_at(v)
         return PlanRow(volume_ml=float(v), sigma_t=np.asarray(med.sigma_a) + np.asarray(med.sigma_s), std=std,
