@@ -28,8 +28,10 @@ import bench_multiple
 LABEL, MATERIAL, VOLUME = "espresso", "Espresso", 8.0
 RESOLUTION = (256, 256)
 PHOTO_SPP = 2048  # 16× bench_multiple's pixels at ¼ of its paths: 4× its paths per channel
-MS_SPP = 256  # paths per pixel of a mode that names none
-MODES = ("check", "correct:128:256", "correct:64:1024")  # two former defaults, the same cost
+MS_SPP = 2048  # `dilumen fit`'s default paths per pixel per correction (a mode that names none)
+# `dilumen fit`'s defaults (a 64-pixel correction of 2048 paths), and at the same cost one 2×
+# coarser than the photograph instead of 4× (until stop 36: 128 px × 256 paths and 64 × 1024)
+MODES = ("check", "correct:128:512", "correct")
 SEED = 321
 
 
@@ -53,10 +55,9 @@ def _text(case: dict) -> str:
 
 {LABEL.capitalize()} ({VOLUME:g} ml in 23 l), default tank, {RESOLUTION[0]}×{RESOLUTION[1]} pixels, {case['spp']} paths
 per pixel with all orders (`dilumen synth`, 16-bit TIFF stacks) → `dilumen measure` → `dilumen fit`:
-single scattering, and `--multiple-scattering correct` with the command line's former defaults
-(`--ms-size 128 --ms-spp 256`: a correction image 2× coarser than the photograph) and, at the
-same cost, its defaults of stops 26–33 (`--ms-size 64 --ms-spp 1024`: 4× coarser, 4× the paths per
-pixel; `--ms-spp` is 2048 since).
+single scattering, and `--multiple-scattering correct` with its defaults (`--ms-size 64
+--ms-spp 2048`: a correction image 4× coarser than the photograph; κ = 0) and, at the same cost,
+`--ms-size 128 --ms-spp 512` (2× coarser, ¼ of the paths per pixel).
 Errors of σs / σt (relative) / g (absolute) ± the reported std, (corrections); MS the share
 in the truth's render; **no** where σs or σt is off by more than 3 %, g by more than 0.02, or the
 corrections did not converge within 5 (bench_multiple's targets).
@@ -66,8 +67,8 @@ corrections did not converge within 5 (bench_multiple's targets).
 {chr(10).join(lines)}
 
 Channels within the targets: {", ".join(f"{n_ok[m]} of 3 ({pixels[m][0] if pixels[m] else '?'} px)" for m in MODES[1:])}.
-Times: photographs {f"{case['t_synth']:.0f} s" if case['t_synth'] >= 1 else "kept from an earlier run"}, single {case['t_check']:.0f} s, corrected {case['t_correct:128:256']:.0f} s
-(128 px) and {case['t_correct:64:1024']:.0f} s (64 px).
+Times: photographs {f"{case['t_synth']:.0f} s" if case['t_synth'] >= 1 else "kept from an earlier run"}, single {case['t_check']:.0f} s, corrected {case['t_correct:128:512']:.0f} s
+(128 px) and {case['t_correct']:.0f} s (64 px).
 """
 
 
