@@ -42,14 +42,20 @@ so that the bulb's flux is right even when it spans a few pixels; the glow is
 supersampled where a pixel's centre ray does not stand for its mean: on the tank's
 silhouette and where rays change the wall they leave by (3 × 3 rays), wherever the
 pixel's footprint exceeds 0.1 of its distance from the bulb (the glow's curvature; n × n
-rays, n = footprint / (0.05 · distance) between 3 and 9), and where the ray's path to the
+rays, n = footprint / (0.025 · distance) between 3 and 15), and where the ray's path to the
 black walls bends enough to move the pixel's mean by 0.2 % (rays that leave by a side
-wall, floor or lid near the silhouette). Elsewhere a pixel is its centre ray, as
-DESIGN.md samples it. Against pixels averaged over 6 × 6 or 8 × 8 sub-pixels (64 × 64,
-the DESIGN.md tank; tests/test_render.py) the rings about the bulb agree within 0.31 %;
-before (3 × 3 rays where the footprint exceeded 0.15 of the distance, nothing for the
-bending paths) pixels 1-2 px from the bulb's centre were 1.4 % low, 6-10 px out 0.4 %
-low, and the last pixels before the side walls 1-4 % high.
+wall, floor or lid near the silhouette; n × n rays, enough to leave 1e-4 of the path's
+bend, at most 15). Elsewhere a pixel is its centre ray, as DESIGN.md samples it, plus the
+box filter's curvature term h²∇²f / 24 from the five-point Laplacian of the pixels
+(``_box_stencil``). Against pixels averaged over 8 × 8 sub-pixels (48 × 48 and 64 × 64, the
+DESIGN.md tank; tests/test_render.py) the rings about the bulb agree within 0.05 % and the
+band along the walls within 0.01 %, and a fit of such pixels (espresso at its published
+dilution, 64 × 64) finds σs and σt within 0.09 %. Until stop 37 (centre rays alone, 3 × 3
+rays where the path bends, sub-rays of 0.05 of the distance) rings were up to 0.31 % off,
+the last pixels before the side walls 0.4-0.5 % high, and that fit's σt came out 0.45 %
+high, 2.5 times its std; before (3 × 3 rays where the footprint exceeded 0.15 of the
+distance, nothing for the bending paths) pixels 1-2 px from the bulb's centre were 1.4 %
+low, 6-10 px out 0.4 % low, and the last pixels before the side walls 1-4 % high.
 
 The geometry of every ray and node is fixed by the setup and computed once, in
 float64, by :func:`prepare_render`; :func:`render` is then a pure jitted function of
@@ -107,12 +113,15 @@ class RenderSettings(eqx.Module):
     table_dv: float = 0.04  # spacing of the table's v axis
     table_w0: float = 0.005  # rad, grading scale of χ near the forward direction
     glow_subsamples: int = 3  # per axis, where a pixel's centre does not represent it (at least)
-    max_glow_subsamples: int = 9  # per axis, at most
-    sub_ray_ratio: float = 0.05  # sub-rays per axis: footprint / (impact parameter · this), within the two
+    max_glow_subsamples: int = 15  # per axis, at most
+    max_near_subsamples: int = 9  # per axis, at most, for pixels whose centre ray passes within near_radius
+    sub_ray_ratio: float = 0.025  # sub-rays per axis: footprint / (impact parameter · this), within the two
     box_filter_ratio: float = 0.1  # supersample the glow where footprint > ratio × impact parameter (0.15: -0.4 % 6-10 px out)
     exit_curvature: float = 0.002  # ... and where the path to the black walls bends enough to move the box mean by this share
+    exit_tolerance: float = 1e-4  # there, sub-rays enough to leave at most this share of it (within the two)
     bulb_subsamples: int = 16  # per axis, on the rim of the bulb's image
     wall_reflection: bool = True
+    box_curvature: bool = True  # a centre ray's pixel gets the box filter's curvature term (_box_stencil)
 
 
 @functools.cache
@@ -267,6 +276,13 @@ class _Bulb(eqx.Module):
     path: Array
 
 
+class _BoxStencil(eqx.Module):
+    """Pixels whose glow is their centre ray, and their four neighbours (``_box_stencil``)."""
+
+    index: Array  # (n,) pixel
+    neighbours: Array  # (n, 4) the pixels above, below, left and right of it
+
+
 class RenderGeometry(eqx.Module):
     """Everything about the setup that the parameters do not change."""
 
@@ -281,6 +297,7 @@ class RenderGeometry(eqx.Module):
     bulb_coverage: Array  # (H, W) fraction of each pixel covered by the bulb
     bulb_path: Array  # (H, W) coverage-weighted mean path in water to the bulb, mm
     radiance_factor: Array  # (H, W) T_wall / n² of the centre ray (0 outside the tank)
+    box: _BoxStencil | None = None  # the centre-ray pixels' curvature term (None: none)
 
 
 def _np(x) -> np.ndarray:
@@ -710,6 +727,8 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
     steep = valid & (np.abs(exits.mean(axis=0) - centre["t_exit"]) > 3.0 * st.exit_curvature * centre["t_exit"])
     boxed = (rim | curved | steep) & ~edge
     plain = valid & ~boxed & ~edge
+    box = _box_stencil(plain & ~centre["hit"], valid & ~edge & ~rim & ~centre["hit"], (ny, nx)) \
+        if st.box_curvature else None
 
     # Glow rays: centre rays of plain pixels, sub-rays of the others.
     pix = np.flatnonzero(plain)
@@ -723,6 +742,18 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
     n_sub = np.clip(np.ceil(fp / np.maximum(centre["b"], 1e-300) / st.sub_ray_ratio), st.glow_subsamples,
                     st.max_glow_subsamples).astype(int)
     n_sub = np.where(centre["hit"] & ~rim, st.glow_subsamples, n_sub)
+    # Half as many per axis by the bulb, where every sub-ray is a near ray of the direct
+    # quadrature (~20× a far ray's cost), at most ``max_near_subsamples``: with as many as
+    # elsewhere the near rays of 512 × 512 tripled (the bulb's rim), its render took 1.7×.
+    n_near = np.clip(np.ceil(0.5 * fp / np.maximum(centre["b"], 1e-300) / st.sub_ray_ratio), st.glow_subsamples,
+                     st.max_near_subsamples).astype(int)
+    n_sub = np.where(centre["b"] < st.near_radius * r, np.minimum(n_sub, n_near), n_sub)
+    # Where the path bends, n × n sub-rays leave 1/n² of the centre ray's error, which is about
+    # a third of the corners' mean's difference from it: 3 × 3 left the last pixels before the
+    # side walls 0.4-0.5 % above their mean (64×64, espresso), which moved a fit's σt by +0.2 %.
+    bend = np.abs(exits.mean(axis=0) - centre["t_exit"]) / np.maximum(3.0 * centre["t_exit"], 1e-300)
+    n_bend = np.ceil(np.sqrt(np.where(steep, bend, 0.0) / st.exit_tolerance)).astype(int)
+    n_sub = np.where(steep, np.clip(np.maximum(n_sub, n_bend), st.glow_subsamples, st.max_glow_subsamples), n_sub)
     for n in np.unique(n_sub[boxed]):
         boxed_pix = np.flatnonzero(boxed & (n_sub == n))
         rows, cols, owner = _subsample(ii[boxed_pix], jj[boxed_pix], n)
@@ -780,7 +811,32 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
         bulb_coverage=jnp.asarray(cover.reshape(ny, nx), dtype),
         bulb_path=jnp.asarray(bulb_path.reshape(ny, nx), dtype),
         radiance_factor=jnp.asarray(centre["factor"].reshape(ny, nx), dtype),
+        box=box,
     )
+
+
+def _box_stencil(centre_rays: np.ndarray, smooth: np.ndarray, shape: tuple[int, int]) -> _BoxStencil | None:
+    """The pixels of ``centre_rays`` (H·W,) whose four neighbours all lie in ``smooth``
+    (no silhouette, kink, bulb or its rim between them), with those neighbours.
+
+    A sensor pixel is the mean of the glow f over its square; its centre ray is f at the
+    centre, short of the mean by h²∇²f / 24 (h the pixel) to second order. The five-point
+    Laplacian of the pixels themselves, f₊ₓ + f₋ₓ + f₊ᵧ + f₋ᵧ − 4f, is h²∇²f to that order
+    (whether the neighbours are centre rays or box means: the box filter of a quadratic is
+    the quadratic plus a constant), so f + (Σ neighbours − 4f) / 24 is the box mean up to
+    O(h⁴). Where the footprint is below 0.1 of the distance from the bulb (the pixels left
+    to their centre ray) the glow is convex, and without this term rings 8–18 px from the
+    bulb's image came out 0.14–0.17 % below their box mean (64×64, espresso at its published
+    dilution), which put a fit's σt 0.4 % high (2.5 times its std from the photograph)."""
+    ny, nx = shape
+    ok = smooth.reshape(ny, nx)
+    pad = np.pad(ok, 1)
+    sides = pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:]
+    index = np.flatnonzero(centre_rays.reshape(ny, nx) & sides)
+    if not len(index):
+        return None
+    neighbours = np.stack([index - nx, index + nx, index - 1, index + 1], axis=-1)
+    return _BoxStencil(index=jnp.asarray(index), neighbours=jnp.asarray(neighbours))
 
 
 def restrict_to_pixels(geom: RenderGeometry, keep: ArrayLike) -> RenderGeometry:
@@ -799,8 +855,12 @@ def restrict_to_pixels(geom: RenderGeometry, keep: ArrayLike) -> RenderGeometry:
         sel = keep[np.asarray(part.index)]
         return jax.tree_util.tree_map(lambda a: a[sel] if isinstance(a, jax.Array) and a.ndim else a, part)
 
-    return eqx.tree_at(lambda g: (g.near, g.far, g.mirror, g.bulb), geom,
-                       (rows(geom.near), rows(geom.far), rows(geom.mirror), rows(geom.bulb)),
+    box = geom.box
+    if box is not None:  # a dropped neighbour is 0: its pixel keeps its centre ray
+        sel = keep[np.asarray(box.index)] & keep[np.asarray(box.neighbours)].all(axis=-1)
+        box = _BoxStencil(index=box.index[sel], neighbours=box.neighbours[sel]) if sel.any() else None
+    return eqx.tree_at(lambda g: (g.near, g.far, g.mirror, g.bulb, g.box), geom,
+                       (rows(geom.near), rows(geom.far), rows(geom.mirror), rows(geom.bulb), box),
                        is_leaf=lambda x: x is None)
 
 
@@ -864,7 +924,12 @@ def channel_glow(geom: RenderGeometry, sigma_t, lobe_w, lobe_g) -> Float[Array, 
         values.append(geom.mirror.weight * mirror_val)
     # One scatter-add of all samples: chained scatters into one buffer came out wrong
     # under jit(vmap(...)) on XLA:CPU (jax 0.4–0.7), by up to 60 % in pixels with many samples.
-    return jax.ops.segment_sum(jnp.concatenate(values), jnp.concatenate(index), num_segments=n_pix)
+    image = jax.ops.segment_sum(jnp.concatenate(values), jnp.concatenate(index), num_segments=n_pix)
+    if geom.box is not None:  # the box filter's curvature term of the centre-ray pixels (_box_stencil)
+        # (a scatter into a buffer of its own: see above)
+        term = (jnp.sum(image[geom.box.neighbours], axis=-1) - 4.0 * image[geom.box.index]) / 24.0
+        image = image + jax.ops.segment_sum(term, geom.box.index, num_segments=n_pix)
+    return image
 
 
 def _channel_images(geom: RenderGeometry, sigma_a, sigma_s, lobe_w, lobe_g, radiance):

@@ -326,10 +326,12 @@ def test_pixels_are_box_means_of_the_glow():
     """A sensor pixel averages its area: the model's pixels (48 × 48) against the mean of
     8 × 8 sub-pixels (the same setup rendered at 384 × 384), in rings about the bulb and in
     the band of pixels next to the tank's walls, where the rays' path to the black walls
-    bends. Measured: rings within 0.31 % (those just inside the 0.1 footprint ratio, centre
-    rays), the band's mean 0.09 % high; with 3 × 3 rays
-    where the footprint exceeded 0.15 of the distance from the bulb and nothing for the
-    band (the settings before), rings up to 1.9 % off, the band 0.96 % high (1.4 % in |err|)."""
+    bends. Measured: rings within 0.048 %, the band's mean +0.007 % (0.12 % in |err|).
+    Without the centre rays' curvature term, with 3 × 3 sub-rays wherever the path bends
+    and sub-rays of 0.05 of the distance from the bulb (the settings until stop 37): rings
+    up to 0.31 % off, the band +0.11 % (0.22 % in |err|); before those (3 × 3 rays where the
+    footprint exceeded 0.15 of the distance, nothing for the band) rings up to 1.9 % off,
+    the band +0.96 % (1.4 % in |err|)."""
     from scipy.ndimage import distance_transform_edt
 
     from fit.problem import inside_tank
@@ -349,8 +351,8 @@ def test_pixels_are_box_means_of_the_glow():
     d = np.hypot(rows - np.sum(rows * w) / w.sum(), cols - np.sum(cols * w) / w.sum())
     for lo in range(20):
         ring = inside & (d >= lo) & (d < lo + 1)
-        assert pix[ring].sum() / mean[ring].sum() == pytest.approx(1.0, abs=4e-3), lo
+        assert pix[ring].sum() / mean[ring].sum() == pytest.approx(1.0, abs=1e-3), lo
     band = inside & (distance_transform_edt(inside) <= 3)
     err = np.where(band, pix / np.maximum(mean, 1e-300) - 1.0, 0.0)
-    assert abs(np.sum(err * mean) / np.sum(mean * band)) < 3e-3
-    assert np.sum(np.abs(err) * mean) / np.sum(mean * band) < 8e-3
+    assert abs(np.sum(err * mean) / np.sum(mean * band)) < 5e-4
+    assert np.sum(np.abs(err) * mean) / np.sum(mean * band) < 2.5e-3
