@@ -23,6 +23,9 @@ relative model-error floor with the model's glow), so the fit is repeated with w
 the previous solution (iteratively reweighted least squares): a robust first pass with a
 5 % floor, a pass weighted by the stated variances and, where its residuals scatter more
 than those allow, a pass with the excess noise they show (``estimate_excess_noise``).
+A pixel's weight comes from its neighbours, never from its own noise (``local_mean``:
+with its own, the weights of a Monte Carlo photograph's upward-skewed pixels put σt
+0.6-1.1 % high), except where its residual is a gross outlier (``OUTLIER_Z``).
 
 Uncertainty: the Laplace approximation N(q̂, (JᵀJ)⁻¹) of the weighted residual's
 Gauss–Newton Hessian in q = (σa, σs, atanh g, log L, κ) — linear in the coefficients, so
@@ -57,6 +60,8 @@ N_PARAMS = 5  # per channel: σa, σs, g, L and the glow's extinction ratio κ (
 N_PRIORS = 3  # residual rows after the pixels: the priors on log L and on κ, the floor σa ≥ 0
 POLISH_TOL = 0.05  # standard deviations: Gauss–Newton stops when no parameter moves by more
 EXCESS_CHI2 = 1.5  # reduced χ² with the stated variances above which excess noise is estimated
+OUTLIER_Z = 30.0  # residuals beyond this many std of the neighbours' noise are weighed by their own (estimate_excess_noise)
+COLLAPSED_SIGMA_T = 100.0  # a first pass that divides a channel's σt by more than this left it on the σt → 0 plateau
 G_SCAN = np.array([-0.3, 0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.92, 0.94, 0.96, 0.975])
 
 
@@ -82,25 +87,37 @@ def local_mean(values: np.ndarray, guide: np.ndarray, mask: np.ndarray, shape: t
                ratio: float = 2.0) -> np.ndarray:
     """Mean of ``values`` (C, P) over each pixel's ``window`` × ``window`` neighbours that take
     part (``mask``) and whose ``guide`` level lies within a factor ``ratio`` of its own
-    (a bilateral box filter): smooth within the glow, never across the bulb's edge."""
-    return np.where(mask, _window_mean(values, guide, mask, shape, window, ratio), values)
+    (a bilateral box filter): smooth within the glow, never across the bulb's edge.
+
+    The pixel itself is left out (its own value where no neighbour qualifies): a weight
+    built from it must not depend on the pixel's own noise. With it, 1/49-1/81 of each
+    pixel's weight came from its own residual or variance, which under skewed noise (a Monte
+    Carlo photograph's, heavy-tailed upward, most far from the bulb) down-weights the
+    pixels that came out high: espresso at its published dilution, 64×64, six photographs
+    fitted with a correction rendered at the truth, σt came out +0.9/+1.1/+0.6 % (± 0.2-0.3 %)
+    with each photograph's own weights, −0.1/+0.1/−0.3 % with another photograph's, and
+    +0.3/+0.5/+0.1 % left out (with ``estimate_excess_noise``'s outliers beyond 30 std; beyond
+    12 std +0.6/+0.9/+0.5 %, beyond 5 std +1.1/+1.2/+0.8 %: the mean of a Monte Carlo pixel
+    holds its rare bright paths)."""
+    return np.where(mask, _window_mean(values, guide, mask, shape, window, ratio, own=False), values)
 
 
 def _window_mean(values: np.ndarray, guide: np.ndarray, use: np.ndarray, shape: tuple[int, int], window: int,
-                 ratio: float) -> np.ndarray:
+                 ratio: float, own: bool = True) -> np.ndarray:
     """(C, P) at every pixel, whether it is one of them or not, the mean of ``values`` over
     the ``use`` pixels of its ``window`` × ``window`` neighbourhood whose ``guide`` level lies
-    within a factor ``ratio`` of its own (``local_mean``)."""
+    within a factor ``ratio`` of its own (``local_mean``); without ``own`` the pixel itself
+    is left out, and keeps its own value where no neighbour qualifies."""
     h, w = shape
     c = values.shape[0]
     out = _local_mean(jnp.asarray(np.where(use, values, 0.0).reshape(c, h, w)),
                       jnp.asarray(np.abs(guide).reshape(c, h, w)), jnp.asarray(use.reshape(c, h, w)), window,
-                      float(np.log(ratio)))
+                      float(np.log(ratio)), own)
     return np.asarray(out).reshape(c, -1)
 
 
-@partial(jax.jit, static_argnums=(3,))
-def _local_mean(v, guide, ok, window, log_ratio):
+@partial(jax.jit, static_argnums=(3, 5))
+def _local_mean(v, guide, ok, window, log_ratio, own):
     # One fused pass over the window's shifts (XLA), instead of 49 NumPy passes.
     h, w = v.shape[1:]
     lg = jnp.log(jnp.maximum(guide, 1e-300))
@@ -110,11 +127,13 @@ def _local_mean(v, guide, ok, window, log_ratio):
     total, count = jnp.zeros_like(v), jnp.zeros_like(v)
     for dy in range(window):
         for dx in range(window):
+            if not own and dy == half and dx == half:
+                continue
             sl = (slice(None), slice(dy, dy + h), slice(dx, dx + w))
             near = op[sl] & (jnp.abs(lp[sl] - lg) <= log_ratio)
             total = total + jnp.where(near, vp[sl], 0.0)
             count = count + near
-    return total / jnp.maximum(count, 1)
+    return jnp.where(count > 0, total / jnp.maximum(count, 1), v)
 
 
 def stated_variance(problem: FitProblem, model: np.ndarray, transmittance: np.ndarray) -> np.ndarray:
@@ -163,6 +182,14 @@ def estimate_excess_noise(problem: FitProblem, residual: np.ndarray, variance: n
     """
     y = residual**2 - variance
     excess = np.maximum(local_mean(y, model, problem.mask, problem.shape, window), 0.0)
+    # A pixel beyond OUTLIER_Z of its neighbours' noise (a hot pixel, a speck, a Monte Carlo
+    # photograph's rarest bright path: 18× its neighbours' level, 450 std, on shampoo at
+    # 64×64) is weighed by its own residual: left to its neighbours' noise that one pixel held
+    # 98 % of the channel's χ² (reduced χ² 89, σt's std 11 %). Below that a pixel's own noise
+    # sets none of its weight (``local_mean``); a lower bound clips the bright paths that a
+    # Monte Carlo pixel's mean holds (σt +0.6-0.9 % at 12 std, espresso: ``local_mean``).
+    outlier = residual**2 > OUTLIER_Z**2 * (variance + excess)
+    excess = np.where(outlier, np.maximum(y, excess), excess)
     if glow is not None:
         # The bulb's pixels: the glow's relative excess around them (docstring).
         bulb = np.asarray(problem.geom.bulb_coverage).ravel() > 0
@@ -449,8 +476,16 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
         solve_args = (m, jnp.asarray(w), r, path, ll, ps)
         tols = (jnp.asarray(tol[0]), jnp.asarray(tol[1]))
         if k == 0:
+            u_start = u
             u, converged, steps = (np.asarray(a) for a in _solve(geom_sample if passes > 1 else geom, jnp.asarray(u),
                                                                  *solve_args, *tols, jnp.ones_like(u), max_steps))
+            if passes > 1:
+                # The floored pass can walk σt onto the plateau σt → 0, where the model no
+                # longer depends on log σt and no later pass leaves it (lowfat milk at 0.3 ml,
+                # 96×96, channel G: σt 4e-9, χ² 11 above the optimum at 1.7e-4 that a start
+                # from there finds): such a channel starts the next pass from its start again.
+                collapsed = u[:, 0] < u_start[:, 0] - np.log(COLLAPSED_SIGMA_T)
+                u = np.where(collapsed[:, None], u_start, u)
             q = u_to_q(u)
             model, t = _model_at(problem, q)
             continue

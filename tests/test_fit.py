@@ -381,6 +381,23 @@ def test_bulb_attenuation_is_beer_lambert_through_the_bulbs_core():
             assert np.all(np.isnan(got))
 
 
+def _camera_problem(pixels: int):
+    """The fit problem of camera photographs (fit.plan's, no render noise) of a medium with
+    σa 4e-3, σs 6e-3 /mm, g 0.9 on a square camera, and the model and the bulb light's
+    transmittance at the truth."""
+    from fit import build_problem
+    from fit.lsq import _model_at
+    from fit.plan import _photos, _truth_q
+
+    scene = make_scene(**{"camera.resolution": [pixels, pixels]})
+    geom = prepare_render(scene)
+    medium = Medium.hg(np.full(3, 4e-3), np.full(3, 6e-3), np.full(3, 0.9))
+    ref, meas = _photos(scene, geom, medium, 20000.0)
+    problem = build_problem(scene, meas, ref, geom=geom)
+    model, t = _model_at(problem, _truth_q(problem, medium))
+    return problem, model, t
+
+
 def test_excess_noise_of_the_bulbs_pixels_is_the_glows():
     """fit.lsq.estimate_excess_noise: the noise the residuals show beyond the stated variance
     is the glow's (a Monte Carlo photo's render noise, speckle), so the bulb's partly covered
@@ -388,16 +405,9 @@ def test_excess_noise_of_the_bulbs_pixels_is_the_glows():
     own residuals — those are σt's evidence (the light the bulb sends through the water has
     the camera's noise alone). Estimated from them, a 5 % misfit at the bulb, which a wrong
     σt leaves, was taken for noise and weighed out (espresso at 18.5 ml: σt 4.4 % low)."""
-    from fit import build_problem
-    from fit.lsq import _model_at, estimate_excess_noise, stated_variance
-    from fit.plan import _photos, _truth_q
+    from fit.lsq import estimate_excess_noise, stated_variance
 
-    scene = make_scene(**{"camera.resolution": [64, 64]})
-    geom = prepare_render(scene)
-    medium = Medium.hg(np.full(3, 4e-3), np.full(3, 6e-3), np.full(3, 0.9))
-    ref, meas = _photos(scene, geom, medium, 20000.0)
-    problem = build_problem(scene, meas, ref, geom=geom)
-    model, t = _model_at(problem, _truth_q(problem, medium))
+    problem, model, t = _camera_problem(64)
     glow = model - t * problem.reference
     var = stated_variance(problem, model, t)
     bulb = np.asarray(problem.geom.bulb_coverage).ravel() > 0
@@ -416,3 +426,50 @@ def test_excess_noise_of_the_bulbs_pixels_is_the_glows():
     np.testing.assert_array_equal(got[:, ~bulb], old[:, ~bulb])
     far = problem.mask & ~bulb[None] & (glow > 0)
     assert np.median(got[far] / glow[far] ** 2) == pytest.approx(excess, rel=0.3)
+
+
+def test_a_pixels_weight_does_not_depend_on_its_own_noise():
+    """fit.lsq.local_mean leaves the pixel itself out: the stated variance (the merge's,
+    averaged over pixels of like level) and the excess noise (from the residuals) that weigh
+    a pixel do not change with its own value, while its neighbours' do. With the pixel in,
+    1/49-1/81 of its weight followed its own noise, which under a Monte Carlo photograph's
+    upward-skewed noise down-weighted the pixels that came out high: espresso at 8 ml,
+    64×64, six photographs fitted with a correction rendered at the truth, σt came out
+    +0.9/+1.1/+0.6 % with each photograph's own weights (±0.2-0.3 %), +0.3/+0.5/+0.1 %
+    without it, and −0.1/+0.1/−0.3 % with another photograph's weights. A gross outlier
+    (beyond fit.lsq.OUTLIER_Z std) is weighed by its own residual instead."""
+    import dataclasses
+
+    from fit.lsq import estimate_excess_noise, local_mean, stated_variance
+
+    problem, model, t = _camera_problem(48)
+    rng = np.random.default_rng(3)
+    residual = rng.gamma(0.25, 1.0, model.shape) - 0.25  # skewed, like rare bright paths
+    residual *= 0.05 * (model - t * problem.reference) / np.sqrt(0.25)
+    var = stated_variance(problem, model, t)
+    excess = estimate_excess_noise(problem, residual, var, model)
+    # a pixel of the glow, well inside the mask: its own noise ten times larger
+    h, w = problem.shape
+    pix = (h // 2 + 8) * w + w // 2 + 8
+    assert problem.mask[:, pix].all()
+    bumped = residual.copy()
+    bumped[:, pix] *= 10.0
+    var_bumped = problem.var_measurement.copy()
+    var_bumped[:, pix] *= 100.0
+    excess_b = estimate_excess_noise(problem, bumped, var, model)
+    var_b = stated_variance(dataclasses.replace(problem, var_measurement=var_bumped), model, t)
+    np.testing.assert_allclose(excess_b[:, pix], excess[:, pix], rtol=1e-12)
+    np.testing.assert_allclose(var_b[:, pix], var[:, pix], rtol=1e-12)
+    for side in (pix - 1, pix + 1, pix - w, pix + w):  # its neighbours see it
+        assert np.all(excess_b[:, side] > excess[:, side]) and np.all(var_b[:, side] > var[:, side])
+    # a gross outlier, 100 std of its neighbours' noise: its own residual sets its variance
+    gross = residual.copy()
+    gross[:, pix] = 100.0 * np.sqrt(var[:, pix] + excess[:, pix])
+    np.testing.assert_allclose(estimate_excess_noise(problem, gross, var, model)[:, pix],
+                               gross[:, pix] ** 2 - var[:, pix], rtol=1e-9)
+    # a mean over the neighbours: a constant stays itself, and so does a pixel without any
+    flat = local_mean(np.full(model.shape, 2.5), model, problem.mask, problem.shape)
+    np.testing.assert_allclose(flat[problem.mask], 2.5)
+    lone = np.zeros_like(problem.mask)
+    lone[:, pix] = True
+    np.testing.assert_allclose(local_mean(bumped, model, lone, problem.shape)[:, pix], bumped[:, pix])
