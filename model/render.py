@@ -724,7 +724,8 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
     # ray there was 1-4 % above the pixel's mean (64×64, the DESIGN.md tank). A box mean
     # differs from the centre by about a third of the corners' mean's difference.
     exits = at_corners(np.where(corner_rays["valid"], corner_rays["t_exit"], 0.0))
-    steep = valid & (np.abs(exits.mean(axis=0) - centre["t_exit"]) > 3.0 * st.exit_curvature * centre["t_exit"])
+    bend = np.abs(exits.mean(axis=0) - centre["t_exit"])  # the corners' mean's difference from the centre
+    steep = valid & (bend > 3.0 * st.exit_curvature * centre["t_exit"])
     boxed = (rim | curved | steep) & ~edge
     plain = valid & ~boxed & ~edge
     box = _box_stencil(plain & ~centre["hit"], valid & ~edge & ~rim & ~centre["hit"], (ny, nx)) \
@@ -739,20 +740,19 @@ def _prepare(scene: Scene, st: RenderSettings, dtype) -> RenderGeometry:
     # the centre ray's distance from the bulb (3 × 3 everywhere left the pixels 1-2 px from
     # the bulb's centre 1.4 % below their mean on 64 × 64). Not in front of the bulb, whose
     # own light outshines that glow by orders of magnitude.
-    n_sub = np.clip(np.ceil(fp / np.maximum(centre["b"], 1e-300) / st.sub_ray_ratio), st.glow_subsamples,
-                    st.max_glow_subsamples).astype(int)
+    per_axis = fp / np.maximum(centre["b"], 1e-300) / st.sub_ray_ratio
+    n_sub = np.clip(np.ceil(per_axis), st.glow_subsamples, st.max_glow_subsamples).astype(int)
     n_sub = np.where(centre["hit"] & ~rim, st.glow_subsamples, n_sub)
     # Half as many per axis by the bulb, where every sub-ray is a near ray of the direct
     # quadrature (~20× a far ray's cost), at most ``max_near_subsamples``: with as many as
     # elsewhere the near rays of 512 × 512 tripled (the bulb's rim), its render took 1.7×.
-    n_near = np.clip(np.ceil(0.5 * fp / np.maximum(centre["b"], 1e-300) / st.sub_ray_ratio), st.glow_subsamples,
-                     st.max_near_subsamples).astype(int)
+    n_near = np.clip(np.ceil(0.5 * per_axis), st.glow_subsamples, st.max_near_subsamples).astype(int)
     n_sub = np.where(centre["b"] < st.near_radius * r, np.minimum(n_sub, n_near), n_sub)
     # Where the path bends, n × n sub-rays leave 1/n² of the centre ray's error, which is about
     # a third of the corners' mean's difference from it: 3 × 3 left the last pixels before the
     # side walls 0.4-0.5 % above their mean (64×64, espresso), which moved a fit's σt by +0.2 %.
-    bend = np.abs(exits.mean(axis=0) - centre["t_exit"]) / np.maximum(3.0 * centre["t_exit"], 1e-300)
-    n_bend = np.ceil(np.sqrt(np.where(steep, bend, 0.0) / st.exit_tolerance)).astype(int)
+    share = np.where(steep, bend / np.maximum(3.0 * centre["t_exit"], 1e-300), 0.0)  # the centre ray's error
+    n_bend = np.ceil(np.sqrt(share / st.exit_tolerance)).astype(int)
     n_sub = np.where(steep, np.clip(np.maximum(n_sub, n_bend), st.glow_subsamples, st.max_glow_subsamples), n_sub)
     for n in np.unique(n_sub[boxed]):
         boxed_pix = np.flatnonzero(boxed & (n_sub == n))
