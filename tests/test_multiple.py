@@ -27,6 +27,22 @@ from tests.conftest import make_scene, run_cli, write_setup
 MS_AMPLITUDE = 80.0  # the stand-in's multiple scattering adds A·σs to the glow (16–22 % here)
 
 
+_GLOWS: dict = {}
+
+
+def _single_glow(scene, medium, radiance):
+    """The model's single-scattered glow (float64), rendered once per scene, medium and
+    radiance: the stand-ins are called once per batch with the same ones."""
+    import jax
+
+    key = (id(scene), tuple(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(medium)),
+           np.asarray(radiance).tobytes())
+    if key not in _GLOWS:
+        glow, _ = render_components(prepare_render(scene), medium, radiance)
+        _GLOWS[key] = (scene, np.asarray(glow, np.float64))  # the scene kept: its id stays its own
+    return _GLOWS[key][1].copy()
+
+
 def _multiple(single, sigma_s, amplitude=MS_AMPLITUDE):
     """The stand-in's multiple scattering: a diffuse halo, the single-scattered glow
     spread by a 2-pixel Gaussian, of total A·σs times the glow's (so it grows as σs²)."""
@@ -41,8 +57,7 @@ def _stand_in(noise: float):
     """A RenderAllOrders: the model's single-scattered glow and, on top, the analytic
     multiple scattering, with relative noise ``noise`` per pixel that depends on the seed."""
     def render(scene, medium, radiance, spp, seed):
-        glow, _ = render_components(prepare_render(scene), medium, radiance)
-        single = np.asarray(glow, np.float64)
+        single = _single_glow(scene, medium, radiance)
         extra = _multiple(single, medium.sigma_s)
         rng = np.random.default_rng(seed)
         extra = extra * (1 + noise * rng.standard_normal(extra.shape))
@@ -298,8 +313,7 @@ def test_expected_std_of_the_corrected_fit_in_its_limits():
 
     def stand_in(amplitude, noise, with_tallies=True):
         def render(scene, medium, radiance, spp, seed, tallies=with_tallies):
-            glow, _ = render_components(prepare_render(scene), medium, radiance)
-            single = np.asarray(glow, np.float64)
+            single = _single_glow(scene, medium, radiance)
             extra = _multiple(single, medium.sigma_s, amplitude)
             extra = extra * (1 + noise * np.random.default_rng(seed).standard_normal(extra.shape))
             if not tallies:
@@ -523,8 +537,7 @@ def test_rare_bright_paths_keep_the_ratio_unbiased():
     problem, q = _flat_problem()
 
     def spiky(scene, medium, radiance, spp, seed):
-        glow, _ = render_components(prepare_render(scene), medium, radiance)
-        single = np.asarray(glow, np.float64)
+        single = _single_glow(scene, medium, radiance)
         spikes = np.random.default_rng(seed).random(single.shape) < 0.02
         return single * (1 + 200.0 * spikes), single
 
@@ -542,8 +555,7 @@ def test_slopes_from_derivative_tallies_and_the_factor_they_give():
     problem, q = _flat_problem()
 
     def with_tallies(scene, medium, radiance, spp, seed):
-        glow, _ = render_components(prepare_render(scene), medium, radiance)
-        single = np.asarray(glow, np.float64)
+        single = _single_glow(scene, medium, radiance)
         multiple = 0.3 * single
         tallies = np.stack([3.5 * multiple, 170.0 * multiple, 1.5 * multiple, 150.0 * single, -0.5 * single], axis=-1)
         return single + multiple, single, tallies
@@ -649,8 +661,7 @@ def test_a_steep_convex_excess_is_not_raised_by_the_smoothing():
     problem, q = _flat_problem()
 
     def convex(scene, medium, radiance, spp, seed):
-        glow, _ = render_components(prepare_render(scene), medium, radiance)
-        single = np.asarray(glow, np.float64)
+        single = _single_glow(scene, medium, radiance)
         nx, ny = scene.camera.resolution
         rows, cols = np.mgrid[0:ny, 0:nx]
         d2 = (rows + 0.5 - ny / 2) ** 2 + (cols + 0.5 - nx / 2) ** 2
@@ -715,8 +726,7 @@ def _steep_stand_in(power: float):
     single glow (the model's default slope is 1): M = 0.3 (σs/σs_ref)^power S, with tallies
     that say so (⟨k⟩_M = power + 1) and no extra path or phase score (a_L = a_g = 0)."""
     def render(scene, medium, radiance, spp, seed):
-        glow, _ = render_components(prepare_render(scene), medium, radiance)
-        single = np.asarray(glow, np.float64)
+        single = _single_glow(scene, medium, radiance)
         multiple = 0.3 * (np.asarray(medium.sigma_s) / 2e-3) ** power * single
         tallies = np.stack([(power + 1) * multiple, 150.0 * multiple, -0.5 * multiple, 150.0 * single,
                             -0.5 * single], axis=-1)
@@ -872,8 +882,7 @@ def _skewed_stand_in(shape: float):
     """A RenderAllOrders whose excess carries skewed noise, as Monte Carlo's does (rare
     bright paths): each pixel's excess times Gamma(shape)/shape, mean 1, per seed."""
     def render(scene, medium, radiance, spp, seed):
-        glow, _ = render_components(prepare_render(scene), medium, radiance)
-        single = np.asarray(glow, np.float64)
+        single = _single_glow(scene, medium, radiance)
         extra = _multiple(single, medium.sigma_s)
         return single + extra * np.random.default_rng(seed).gamma(shape, 1.0 / shape, extra.shape), single
     return render
@@ -948,8 +957,7 @@ def test_where_multiple_scattering_dominates_the_fit_takes_the_tallies_slopes():
     problem, medium = _ms_photos(resolution=32, amplitude=amplitude)
 
     def render(scene, medium, radiance, spp, seed):
-        glow, _ = render_components(prepare_render(scene), medium, radiance)
-        single = np.asarray(glow, np.float64)
+        single = _single_glow(scene, medium, radiance)
         extra = _multiple(single, medium.sigma_s, amplitude)
         extra = extra * (1 + 0.05 * np.random.default_rng(seed).standard_normal(extra.shape))
         tallies = np.stack([2.0 * extra, 150.0 * extra, -0.5 * extra, 150.0 * single, -0.5 * single], axis=-1)
@@ -982,8 +990,7 @@ def test_the_first_correction_can_switch_to_the_dominant_regime():
     looks = []
 
     def render(scene, medium, radiance, spp, seed):
-        glow, _ = render_components(prepare_render(scene), medium, radiance)
-        single = np.asarray(glow, np.float64)
+        single = _single_glow(scene, medium, radiance)
         extra = _multiple(single, medium.sigma_s) * (0.0 if spp <= 16 else 1.0)
         looks.append(spp <= 16)
         extra = extra * (1 + 0.05 * np.random.default_rng(seed).standard_normal(extra.shape))
