@@ -1,8 +1,13 @@
-"""Dilution series with all orders of scattering (issue 6): `dilumen series` on Monte
-Carlo photographs of lowfat milk at five amounts in the default tank (96×96, HDR with the
-Monte Carlo variance), each fitted by `dilumen fit` with its multiple-scattering check.
-Says how far each member's single-scattering estimate is from the truth, where the
-series stops scaling, and how close the joint natural coefficients come."""
+"""Dilution series with all orders of scattering (issues 6 and 7): `dilumen series` on Monte
+Carlo photographs of lowfat milk at six amounts in the default tank (96×96, HDR with the
+Monte Carlo variance), up to the published 16 ml in 23 l.
+
+Each photograph is fitted twice by `dilumen fit`: with single scattering and its
+multiple-scattering check (issue 6), and with `--multiple-scattering correct` (issue 7).
+Says how far each member's estimate is from the truth, where each series stops scaling,
+and how close its joint natural coefficients come: the corrected series should keep the
+members the single-scattering one must drop (multiple scattering above 5 %, or members
+that disagree with the more dilute ones at p < 0.001), and so end with a smaller std."""
 
 from __future__ import annotations
 
@@ -17,7 +22,31 @@ from model import scene_to_toml
 from model.materials import find_material
 from model.scene import DEFAULT_SETUP_TOML, parse_setup
 
-VOLUMES = [0.1, 0.3, 1.0, 3.0, 10.0]
+VOLUMES = [0.1, 0.3, 1.0, 3.0, 10.0, 16.0]
+
+
+def _member_row(v: float, fit: dict, ms_true: list, mat, channels) -> str:
+    nat = fit["natural"]
+    err_s = [nat[ch]["sigma_s"]["value"] / mat.sigma_s[c] - 1 for c, ch in enumerate(channels)]
+    err_g = [nat[ch]["g"]["value"] - mat.g[c] for c, ch in enumerate(channels)]
+    ms_fit = [fit["diagnostics"][ch]["multiple_scattering_fraction"] for ch in channels]
+    return (f"| {v:g} | {'/'.join(f'{100 * x:.1f}' for x in ms_true)} | "
+            f"{'/'.join(f'{100 * x:.1f}' for x in ms_fit)} | "
+            f"{'/'.join(f'{100 * x:+.1f}' for x in err_s)} | {'/'.join(f'{x:+.4f}' for x in err_g)} |")
+
+
+def _series_rows(res: dict, mat, channels) -> list:
+    lin, rows = res["linearity"], []
+    for c, ch in enumerate(channels):
+        n = res["natural"][ch]
+        e_s = n["sigma_s"]["value"] / mat.sigma_s[c] - 1
+        z_s = (n["sigma_s"]["value"] - mat.sigma_s[c]) / n["sigma_s"]["std"]
+        e_g = n["g"]["value"] - mat.g[c]
+        brk = lin[ch]["first_failing_fraction"]
+        rows.append(f"| {ch} | {lin[ch]['members_used']} of {len(VOLUMES)} | "
+                    f"{'none' if brk is None else f'{brk * 23000:g} ml'} | {100 * e_s:+.2f} % ({z_s:+.1f} σ) | "
+                    f"{100 * n['sigma_s']['std'] / mat.sigma_s[c]:.2f} % | {e_g:+.4f} ± {n['g']['std']:.4f} |")
+    return rows
 
 
 def run() -> str:
@@ -26,8 +55,9 @@ def run() -> str:
     data = tomllib.loads(DEFAULT_SETUP_TOML)
     data["camera"]["resolution"] = [96, 96]
     scene = parse_setup(data, "bench")
+    channels = scene.channels
     mat = find_material("Lowfat Milk")
-    rows, fits = [], []
+    rows, rows_c, fits, fits_c, notes = [], [], [], [], []
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -36,53 +66,65 @@ def run() -> str:
             folder = tmp / f"synth{i}"
             truth = synthesize(folder, scene, mat.medium(v), 1e6, SynthOptions(spp=64, seed=10 + i, stack="none",
                                                                             progress=False))
-            out = tmp / f"fit{i}"
-            rc = cli(["fit", str(folder / "measurement"), "--reference", str(folder / "reference"), "--setup",
-                      str(tmp / "setup.toml"), "--out", str(out), "--volume-ml", str(v), "--seed", str(i)])
-            assert rc == 0
-            fit = json.loads((out / "fit.json").read_text())
-            fits.append(str(out))
-            ms_true = [truth["render"]["glow"][ch]["multiple_scattering_fraction"] for ch in scene.channels]
-            nat = fit["natural"]
-            err_s = [nat[ch]["sigma_s"]["value"] / mat.sigma_s[c] - 1 for c, ch in enumerate(scene.channels)]
-            err_g = [nat[ch]["g"]["value"] - mat.g[c] for c, ch in enumerate(scene.channels)]
-            ms_fit = [fit["diagnostics"][ch]["multiple_scattering_fraction"] for ch in scene.channels]
-            rows.append(f"| {v:g} | {'/'.join(f'{100 * x:.1f}' for x in ms_true)} | "
-                        f"{'/'.join(f'{100 * x:.1f}' for x in ms_fit)} | "
-                        f"{'/'.join(f'{100 * x:+.1f}' for x in err_s)} | {'/'.join(f'{x:+.4f}' for x in err_g)} |")
-        rc = cli(["series", *fits, "--out", str(tmp / "series")])
-        assert rc == 0
-        res = json.loads((tmp / "series" / "series.json").read_text())
+            ms_true = [truth["render"]["glow"][ch]["multiple_scattering_fraction"] for ch in channels]
+            base = ["fit", str(folder / "measurement"), "--reference", str(folder / "reference"), "--setup",
+                    str(tmp / "setup.toml"), "--volume-ml", str(v), "--seed", str(i)]
+            for mode, out, into, table in (("check", tmp / f"fit{i}", fits, rows),
+                                           ("correct", tmp / f"fitc{i}", fits_c, rows_c)):
+                assert cli([*base, "--multiple-scattering", mode, "--out", str(out)]) == 0
+                fit = json.loads((out / "fit.json").read_text())
+                into.append(str(out))
+                table.append(_member_row(v, fit, ms_true, mat, channels))
+                if mode == "correct":
+                    corr = [fit["diagnostics"][ch]["multiple_scattering_correction"] for ch in channels]
+                    notes.append(f"{v:g} ml " + "/".join(
+                        (f"{c['converged_at']}" if c["converged"] else "not") + ("d" if c["dominant_multiple_scattering"]
+                                                                                 else "") for c in corr))
+        results = []
+        for name, members in (("series", fits), ("series_corrected", fits_c)):
+            assert cli(["series", *members, "--out", str(tmp / name)]) == 0
+            results.append(json.loads((tmp / name / "series.json").read_text()))
     seconds = time.perf_counter() - start
-    lin = res["linearity"]
-    summary = []
-    for c, ch in enumerate(scene.channels):
-        n = res["natural"][ch]
-        e_s = n["sigma_s"]["value"] / mat.sigma_s[c] - 1
-        z_s = (n["sigma_s"]["value"] - mat.sigma_s[c]) / n["sigma_s"]["std"]
-        e_g = n["g"]["value"] - mat.g[c]
-        brk = lin[ch]["first_failing_fraction"]
-        summary.append(f"| {ch} | {lin[ch]['members_used']} of {len(VOLUMES)} | "
-                       f"{'none' if brk is None else f'{brk * 23000:g} ml'} | {100 * e_s:+.2f} % ({z_s:+.1f} σ) | "
-                       f"{e_g:+.4f} ± {n['g']['std']:.4f} |")
-    return f"""## Dilution series with all orders of scattering (issue 6)
+    res, res_c = results
+    gain = "/".join(f"{res['natural'][ch]['sigma_s']['std'] / res_c['natural'][ch]['sigma_s']['std']:.1f}"
+                    for ch in channels)
+    return f"""## Dilution series with all orders of scattering (issues 6 and 7)
 
-Lowfat milk at {', '.join(f'{v:g}' for v in VOLUMES)} ml in 23 l, Monte Carlo photographs with
-all orders of scattering (96×96, 64 paths per pixel, HDR with its variance), each fitted
-with single scattering (`dilumen fit`, multiple-scattering check on), then `dilumen series`.
-Multiple-scattering share of the glow: the truth from the renderer and the fit's quick check;
-errors of each member's natural estimate (R/G/B):
+Lowfat milk at {', '.join(f'{v:g}' for v in VOLUMES)} ml in 23 l (16 ml: the published
+dilution), Monte Carlo photographs with all orders of scattering (96×96, 64 paths per pixel,
+HDR with its variance), each fitted with single scattering (`dilumen fit`, multiple-scattering
+check on) and with `dilumen fit --multiple-scattering correct`, then `dilumen series` on
+each set. Multiple-scattering share of the glow: the truth from the renderer and the fit's
+quick check (for the corrected fits, the share in its converged correction); errors of each
+member's natural estimate (R/G/B).
+
+Single scattering:
 
 | ml | MS share, truth (%) | MS share, fit's check (%) | σs,nat error (%) | g error |
 |---|---|---|---|---|
 {chr(10).join(rows)}
 
-`dilumen series` (members from the most dilute up, until one disagrees with the ones below
-it at p < 0.001 or its check measures more than 5 % of multiple scattering):
+Corrected (`--multiple-scattering correct`; converged at correction R/G/B, "d" where the fit took
+the dominant regime: {', '.join(notes)}):
 
-| channel | members used | first failing | natural σs error | g error ± std |
+| ml | MS share, truth (%) | MS share, the fit's (%) | σs,nat error (%) | g error |
 |---|---|---|---|---|
-{chr(10).join(summary)}
+{chr(10).join(rows_c)}
 
-{len(res['warnings'])} warnings. {seconds:.0f} s in all.
+`dilumen series` (members from the most dilute up, until one disagrees with the ones below
+it at p < 0.001, or its check measures more than 5 % of multiple scattering and it was not
+corrected):
+
+| channel | members used | first failing | natural σs error | its std | g error ± std |
+|---|---|---|---|---|---|
+{chr(10).join(_series_rows(res, mat, channels))}
+
+The same with the corrected fits:
+
+| channel | members used | first failing | natural σs error | its std | g error ± std |
+|---|---|---|---|---|---|
+{chr(10).join(_series_rows(res_c, mat, channels))}
+
+The corrected series' std of natural σs is {gain}× smaller (R/G/B). Warnings: {len(res['warnings'])} single,
+{len(res_c['warnings'])} corrected. {seconds:.0f} s in all.
 """

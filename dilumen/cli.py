@@ -593,6 +593,9 @@ def cmd_plan(args) -> int:
         doc = {"software": f"dilumen {__version__}", "material": label, "total_ml": args.total_ml,
                "electrons": args.electrons, "photo_spp": args.photo_spp, "model_error": args.model_error,
                "channels": list(channels), "fit": plan.fit,
+               # what the plan was computed with: its corrections (paths per pixel, image
+               # size, seed) and the fit's paths per correction it planned for
+               "ms_spp": args.ms_spp, "ms_size": args.ms_size, "fit_ms_spp": args.fit_ms_spp, "seed": args.seed,
                "recommended": _plan_row(b, channels),
                "published": None if plan.published is None else _plan_row(plan.published, channels),
                "ms_limit_ml": plan.ms_limit_ml,

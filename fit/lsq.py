@@ -78,7 +78,7 @@ class LsqResult:
     steps: np.ndarray  # (C,)
     model: np.ndarray  # (C, P) model image at θ̂
     weights: np.ndarray  # (C, P) 1/σ per pixel (0 where masked)
-    theta0: np.ndarray
+    q0: np.ndarray  # (C, 5) the start, as q
     excess_noise: np.ndarray  # (C, P) excess variance the weights include (0: none)
     chi2_reduced_stated: np.ndarray  # (C,) reduced χ² with the stated variances only
 
@@ -407,7 +407,8 @@ def _reduced_chi2(problem: FitProblem, model: np.ndarray, variance: np.ndarray) 
 
 def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rtol: float = 1e-6,
                       atol: float = 1e-4, max_steps: int = 256, passes: int = 3,
-                      excess_noise: bool = True, weights_of: LsqResult | None = None) -> LsqResult:
+                      excess_noise: bool = True, weights_of: LsqResult | None = None,
+                      q0: np.ndarray | None = None) -> LsqResult:
     """Levenberg–Marquardt on every channel at once, then the Laplace approximation.
 
     The solver works in u = (log σt, log σs, atanh g, log L, κ) (``u_to_q``): σt > 0, σs > 0
@@ -431,14 +432,22 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     (χ²_red > EXCESS_CHI2) is reweighted with the excess noise estimated from them
     (``estimate_excess_noise``).
 
+    ``q0``: a starting point q₀ = (σa, σs, atanh g, log L, κ) (C, 5) instead of ``theta0``,
+    σa of either sign: an earlier fit's unconstrained optimum, which θ (an albedo within
+    [0, 1]) cannot hold where σa < 0 (``to_theta`` had moved σs to σt: lowfat milk at 0.1 ml
+    in 23 l, σt 1e-8 ± 2e-5 /mm, σs 6e-5, started 4000× too low in σs).
+
     ``weights_of``: a fit of the same photos whose pixel weights (and excess noise) are
-    kept: one Gauss–Newton pass from ``theta0``, no reweighting — for a sequence of fits
+    kept: one Gauss–Newton pass from the start, no reweighting — for a sequence of fits
     whose models differ a little (fit.multiple), whose weights would otherwise follow
     every change of the residuals."""
     keep = sample_pixels(problem)
     geom_sample = restrict_to_pixels(problem.geom, keep)
-    theta0 = initial_guess(problem) if theta0 is None else np.asarray(theta0, float)
-    q0 = to_q(theta0)
+    if q0 is None:
+        theta0 = initial_guess(problem) if theta0 is None else np.asarray(theta0, float)
+        q0 = to_q(theta0)
+    else:
+        q0 = np.array(q0, float)
     u = q_to_u(q0)
     q = q0
     geom, path = problem.geom, jnp.asarray(problem.path)
@@ -544,7 +553,7 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     chi2_stated = _reduced_chi2(problem, model, stated_variance(problem, model, t))
     return LsqResult(theta=u, q=q, cov=cov, cov_unscaled=cov_u, chi2=chi2, n_pixels=n_pix, chi2_reduced=chi2_red,
                      converged=np.asarray(converged), steps=np.asarray(steps), model=model, weights=w,
-                     theta0=theta0, excess_noise=excess, chi2_reduced_stated=chi2_stated)
+                     q0=q0, excess_noise=excess, chi2_reduced_stated=chi2_stated)
 
 
 def physical_std(cov: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -367,7 +367,7 @@ from model.scene import image_symmetries, with_resolution
 
 from .lsq import (LsqResult, N_PRIORS, _jacobian_physical, _model_at, bulb_attenuation, fit_least_squares,
                   initial_guess, physical_std)
-from .problem import FitProblem, ms_growth, to_theta
+from .problem import FitProblem, ms_growth
 
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance",
@@ -1034,9 +1034,11 @@ def _move_noise_factor(rendered: list, pool: list, pool_prev: list) -> float:
 
 
 def _start(q: np.ndarray) -> np.ndarray:
-    """θ (log σt, logit ϖ, atanh g, log L) of an estimate, to start the next fit from."""
-    sigma_t = np.maximum(q[:, 0] + q[:, 1], 1e-12)
-    return to_theta(sigma_t, q[:, 1] / sigma_t, np.tanh(q[:, 2]), np.exp(q[:, 3]))
+    """q (C, 5) of an estimate to start the next fit from (``fit_least_squares``'s ``q0``):
+    its σa (of either sign), σs, g and L, with κ = 0 (the corrected fits hold κ there)."""
+    q = np.array(q, float)
+    q[:, 4] = 0.0
+    return q
 
 
 def _linear_response(problem: FitProblem, lsq: LsqResult, correction: MsCorrection):
@@ -1169,14 +1171,23 @@ def widen_draws(draws: dict, channels, cov_from: np.ndarray, cov_to: np.ndarray)
     return out
 
 
-def _coords(q: np.ndarray) -> np.ndarray:
-    """(C, 3) the coordinates the iteration moves in: log σs, log σt, atanh g."""
-    return np.stack([np.log(q[:, 1]), np.log(np.maximum(q[:, 0] + q[:, 1], 1e-300)), q[:, 2]], axis=-1)
+def _coords(q: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """(C, 3) the coordinates the iteration moves in: asinh(σs / s_s), asinh(σt / s_t) and
+    atanh g, with ``std`` (C, 2) the stds s_s, s_t of σs and σt at the first corrected fit.
+
+    Where σ ≫ s this is log σ (up to a constant, which Anderson mixing ignores): the
+    correction scales the glow, and σs, σt move by factors. Where σt is not told apart from 0
+    (a faint photograph: lowfat milk at 0.1 ml in 23 l, σt 1e-8 ± 2e-5 /mm, σa < 0 unconstrained),
+    it is linear in σt: in log σt, with σt clipped at 1e-300 below 0, the mixing had thrown
+    the estimate 550-760 std away and the iteration never settled."""
+    sigma = np.stack([q[:, 1], q[:, 0] + q[:, 1]], axis=-1)
+    return np.concatenate([np.arcsinh(sigma / std), q[:, 2:3]], axis=-1)
 
 
-def _from_coords(x: np.ndarray, like: np.ndarray) -> np.ndarray:
-    """q (C, 5) with log σs, log σt, atanh g from x and log L, κ from ``like``."""
-    sigma_s, sigma_t = np.exp(x[:, 0]), np.exp(x[:, 1])
+def _from_coords(x: np.ndarray, like: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """q (C, 5) with σs, σt, atanh g from x (``_coords``) and log L, κ from ``like``."""
+    # σs, σt > 0 (the solver's coordinates are their logs): a step below 0 stops just above it
+    sigma_s, sigma_t = (np.maximum(std[:, k] * np.sinh(x[:, k]), 1e-6 * std[:, k]) for k in (0, 1))
     return np.stack([sigma_t - sigma_s, sigma_s, x[:, 2], like[:, 3], like[:, 4]], axis=-1)
 
 
@@ -1354,7 +1365,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # ``first`` as they are when it is called.)
         corrected = corrected_problem(problem, correction, settings.weigh_noise, settings.kappa_std,
                                       settings.absorption_floor)
-        return corrected, fit_least_squares(corrected, theta0=_start(q_start), weights_of=None if dominant else first)
+        return corrected, fit_least_squares(corrected, q0=_start(q_start), weights_of=None if dominant else first)
 
     stopped_by = "max_iterations"
     converged_at = None  # the first correction whose move lay below tol or within its Monte Carlo noise
@@ -1429,13 +1440,13 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
             stopped_by = "moves_within_monte_carlo_noise"
             break
         pool_prev = pool
-        if scale is None:  # std of the coordinates log σs, log σt, atanh g, fixed for the whole iteration
-            std = physical_std(lsq.cov, lsq.q)
-            scale = np.stack([std[:, 0] / lsq.q[:, 1], std[:, 1] / (lsq.q[:, 0] + lsq.q[:, 1]),
-                              np.sqrt(lsq.cov[:, 2, 2])], axis=-1)
-        xs.append(_coords(at) / scale)
-        fs.append(_coords(lsq.q) / scale)
-        at = _from_coords(anderson_step(xs, fs, settings.mixing) * scale, lsq.q)
+        if scale is None:  # the coordinates (``_coords``) and their stds, fixed for the whole iteration
+            s0 = np.maximum(physical_std(lsq.cov, lsq.q)[:, :2], 1e-300)
+            sigma = np.abs(np.stack([lsq.q[:, 1], lsq.q[:, 0] + lsq.q[:, 1]], axis=-1))
+            scale = np.concatenate([s0 / np.hypot(sigma, s0), np.sqrt(lsq.cov[:, 2, 2])[:, None]], axis=-1)
+        xs.append(_coords(at, s0) / scale)
+        fs.append(_coords(lsq.q, s0) / scale)
+        at = _from_coords(anderson_step(xs, fs, settings.mixing) * scale, lsq.q, s0)
     # The estimate is the iteration's fixed point, whose noise is F's through (I − G)⁻¹.
     gain = fixed_point_gain(fixed, lsq, correction)
     cov_fixed_point = through_fixed_point(cov_total, gain)

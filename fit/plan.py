@@ -287,7 +287,7 @@ def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders
                                  rings=correction.rings, batches=min(batches, spp))
     fixed = dataclasses.replace(fixed, measurement=np.where(fixed.mask, photo, 0.0),
                                 var_measurement=np.where(fixed.mask, var, np.inf))
-    lsq = fit_least_squares(fixed, theta0=_start(q), excess_noise=False)
+    lsq = fit_least_squares(fixed, q0=_start(q), excess_noise=False)
     cov_mc = mc_covariance(fixed, lsq, correction) * scale
     gain = fixed_point_gain(fixed, lsq, correction)
     cov = through_fixed_point(lsq.cov + cov_mc, gain)

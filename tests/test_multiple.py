@@ -406,7 +406,8 @@ def test_plan_for_either_fit_and_bad_requests(tmp_path, capsys):
     plans = {}
     for fit in ("single", "corrected"):
         rc, err = run_cli(capsys, "plan", "--setup", str(setup), "--material", "Lowfat Milk", "--fit", fit,
-                          "--ms-spp", "64", "--refine-spp", "128", "--out", str(tmp_path / f"plan_{fit}.json"))
+                          "--ms-spp", "64", "--refine-spp", "128", "--ms-size", "24",
+                          "--out", str(tmp_path / f"plan_{fit}.json"))
         assert rc == 0, err
         plans[fit] = json.loads((tmp_path / f"plan_{fit}.json").read_text())
         assert plans[fit]["fit"] == fit
@@ -428,6 +429,7 @@ def test_plan_for_either_fit_and_bad_requests(tmp_path, capsys):
         assert plan["published"]["volume_ml"] == 16.0 and plan["published"] in plan["rows"]
         assert best["expected_relative_error"] <= plan["published"]["expected_relative_error"]
         assert plan["photo_spp"] is None and plan["model_error"] == 0.01
+        assert (plan["ms_spp"], plan["ms_size"]) == (64, 24)  # the corrections a 24-pixel image (--ms-size)
         assert errors[0] > 3 * best["expected_relative_error"]  # too dilute: σt from a faint attenuation
         assert best["frames"] >= 3
     single, corrected = plans["single"]["recommended"], plans["corrected"]["recommended"]
@@ -528,6 +530,37 @@ def _flat_problem():
     q = np.stack([np.asarray(medium.sigma_a), np.asarray(medium.sigma_s), np.arctanh(np.asarray(medium.g)),
                   problem.log_source, np.zeros(problem.n_channels)], axis=-1)
     return problem, q
+
+
+def test_the_next_fit_starts_at_the_estimate_whatever_the_sign_of_sigma_a():
+    """An estimate with σa < 0 — the unconstrained optimum where a faint photograph cannot
+    tell σt from 0 — is the next corrected fit's start as it is (``fit_least_squares``'s q0;
+    θ's albedo, within [0, 1], had put σs at σt, 4000× too low for lowfat milk at 0.1 ml, and
+    the fit wandered to g < 0). The iteration's coordinates (``_coords``) are log σ where σ is
+    many stds from 0 and linear in σ through 0, and give the estimate back."""
+    from fit.lsq import _model_at
+    from fit.multiple import _coords, _from_coords, _start
+
+    problem, q = _flat_problem()
+    unphysical = q.copy()
+    unphysical[:, 0] = -0.5 * q[:, 1]  # σt = σs / 2
+    photo, _ = _model_at(problem, unphysical)
+    faint = dataclasses.replace(problem, measurement=np.where(problem.mask, photo, 0.0))
+    start = _start(unphysical)
+    lsq = fit_least_squares(faint, q0=start, excess_noise=False)
+    assert np.array_equal(lsq.q0, start) and np.all(start[:, 4] == 0.0)
+    np.testing.assert_allclose(lsq.q[:, :3], unphysical[:, :3], rtol=1e-5, atol=1e-9)
+    assert np.all(lsq.steps <= 2), lsq.steps  # started at its optimum, it stays there
+    # coordinates: back to the same q; log-like far from 0, linear near it
+    std = np.stack([0.01 * q[:, 1], np.full(len(q), 1e-3 * q[:, 1].max())], axis=-1)
+    x = _coords(unphysical, std)
+    np.testing.assert_allclose(_from_coords(x, unphysical, std), unphysical, rtol=1e-12)
+    up = unphysical.copy()
+    up[:, 1] *= 1.01  # σs 100 stds from 0: a 1 % change is 0.01 in log σs
+    np.testing.assert_allclose(_coords(up, std)[:, 0] - x[:, 0], np.log(1.01), rtol=1e-3)
+    tiny = std[:, 1] * np.array([1e-3, -1e-3, 0.0])[:, None]  # σt within 0.001 std of 0, σs as before
+    near = np.stack([tiny[:, 0] - q[:, 1], q[:, 1], q[:, 2], q[:, 3], q[:, 4]], axis=-1)
+    np.testing.assert_allclose(_coords(near, std)[:, 1], tiny[:, 0] / std[:, 1], rtol=1e-6, atol=1e-12)
 
 
 def test_rare_bright_paths_keep_the_ratio_unbiased():
@@ -755,7 +788,7 @@ def test_fixed_point_gain_predicts_how_the_fit_follows_the_map():
     moved[:, 0] -= 0.02 * q[:, 1]  # σt kept
     c1 = render_correction(problem, moved, render, settings)
     f1 = fit_least_squares(corrected_problem(problem, c1, weigh_noise=False), weights_of=f0,
-                           theta0=_start(f0.q))
+                           q0=_start(f0.q))
     measured = (f1.q - f0.q)[:, 1]
     predicted = np.einsum("cij,cj->ci", gain, moved - q)[:, 1]
     assert np.all(np.abs(measured) > 0.005 * q[:, 1])  # the map does move the fit
