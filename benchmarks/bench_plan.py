@@ -155,7 +155,14 @@ def run(work: Path | None = None) -> str:
     data = tomllib.loads(DEFAULT_SETUP_TOML)
     data["camera"]["resolution"] = list(bench_multiple.RESOLUTION)
     setup.write_text(scene_to_toml(parse_setup(data, "benchmark setup")))
-    cases = [_material(work, setup, *c, reuse=reuse) for c in CASES]
+    # DILUMEN_BENCH_PLAN_MATERIALS="Lowfat Milk": re-run only these (comma-separated); the
+    # section then says which were left out
+    only = [m.strip() for m in os.environ.get("DILUMEN_BENCH_PLAN_MATERIALS", "").split(",") if m.strip()]
+    chosen = [c for c in CASES if not only or c[0] in only]
+    if not chosen:
+        raise SystemExit(f"DILUMEN_BENCH_PLAN_MATERIALS: none of {only} is one of {[c[0] for c in CASES]}")
+    left_out = [c[0] for c in CASES if c not in chosen]
+    cases = [_material(work, setup, *c, reuse=reuse) for c in chosen]
     if tmp is not None:
         tmp.cleanup()
     rows, verdicts, cameras = [], [], []
@@ -204,7 +211,7 @@ def run(work: Path | None = None) -> str:
 benchmark's photographs: Monte Carlo renders of {spp} paths per pixel, whose render noise
 the plan adds to the camera's, `fit.plan.render_noise`) on the default tank at
 {bench_multiple.RESOLUTION[0]}×{bench_multiple.RESOLUTION[1]}; the recommended and the published amounts rendered with all
-orders, {" or ".join(f"{c[-1]} ({c[0].lower()})" for c in CASES)} independent photographs of each (render and camera
+orders, {" or ".join(f"{c[-1]} ({c[0].lower()})" for c in chosen)} independent photographs of each (render and camera
 seeds, and the corrections' seeds), taken by the camera simulator, merged and fitted by `dilumen fit`. Plan: its expected std of σs / σt,
 worst channel (its multiple-scattering share); the plan's measure, the worst of σs's, σt's and
 g's over 1 − g relative errors, worst channel: the plan's expected / the corrected fits' (per
@@ -222,7 +229,10 @@ corrections.
 Planned for a camera alone (without --photo-spp; the grid of 128 paths alone, `--refine 0`), the plan recommends {", ".join(cameras)}:
 there a camera's photographs are as clean as at the published amount, this benchmark's are
 not (their render noise grows with multiple scattering: module docstring).
-"""
+""" + (f"""
+Not re-run this time (`DILUMEN_BENCH_PLAN_MATERIALS`): {", ".join(left_out)}; its last rows are
+in this file's git history.
+""" if left_out else "")
 
 
 if __name__ == "__main__":
