@@ -1,6 +1,12 @@
 """Dilution series with all orders of scattering (issues 6 and 7): `dilumen series` on Monte
-Carlo photographs of lowfat milk at six amounts in the default tank (96×96, HDR with the
-Monte Carlo variance), up to the published 16 ml in 23 l.
+Carlo photographs of lowfat milk at six amounts in the default tank (64×64, 8192 paths per
+pixel, as bench_multiple's, HDR with the Monte Carlo variance), up to the published 16 ml in 23 l.
+At 96×96 and 64 paths per pixel (stop 38's first run) the photographs' own render noise, which
+grows with multiple scattering, decided the strong members: corrected σs came out −9…+36 %
+at 3 ml and +54 % (R) at 16 ml, and the corrected series stopped at 3 ml as the single one did.
+
+With DILUMEN_BENCH_WORK the photographs are kept there and reused (the fits are run again;
+with DILUMEN_BENCH_REUSE=1 too, the fits as well).
 
 Each photograph is fitted twice by `dilumen fit`: with single scattering and its
 multiple-scattering check (issue 6), and with `--multiple-scattering correct` (issue 7).
@@ -12,6 +18,7 @@ that disagree with the more dilute ones at p < 0.001), and so end with a smaller
 from __future__ import annotations
 
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -23,6 +30,8 @@ from model.materials import find_material
 from model.scene import DEFAULT_SETUP_TOML, parse_setup
 
 VOLUMES = [0.1, 0.3, 1.0, 3.0, 10.0, 16.0]
+RESOLUTION = 64
+SPP = 8192
 
 
 def _member_row(v: float, fit: dict, ms_true: list, mat, channels) -> str:
@@ -53,25 +62,32 @@ def run() -> str:
     import tomllib
 
     data = tomllib.loads(DEFAULT_SETUP_TOML)
-    data["camera"]["resolution"] = [96, 96]
+    data["camera"]["resolution"] = [RESOLUTION, RESOLUTION]
     scene = parse_setup(data, "bench")
     channels = scene.channels
     mat = find_material("Lowfat Milk")
     rows, rows_c, fits, fits_c, notes = [], [], [], [], []
     start = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
+    keep = os.environ.get("DILUMEN_BENCH_WORK")
+    reuse = bool(os.environ.get("DILUMEN_BENCH_REUSE"))
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = Path(keep) / "series" if keep else Path(scratch)
+        tmp.mkdir(parents=True, exist_ok=True)
         (tmp / "setup.toml").write_text(scene_to_toml(scene))
         for i, v in enumerate(VOLUMES):
             folder = tmp / f"synth{i}"
-            truth = synthesize(folder, scene, mat.medium(v), 1e6, SynthOptions(spp=64, seed=10 + i, stack="none",
-                                                                            progress=False))
+            if (folder / "truth.json").exists() and keep:
+                truth = json.loads((folder / "truth.json").read_text())
+            else:
+                truth = synthesize(folder, scene, mat.medium(v), 1e6,
+                                   SynthOptions(spp=SPP, seed=10 + i, stack="none", progress=False))
             ms_true = [truth["render"]["glow"][ch]["multiple_scattering_fraction"] for ch in channels]
             base = ["fit", str(folder / "measurement"), "--reference", str(folder / "reference"), "--setup",
                     str(tmp / "setup.toml"), "--volume-ml", str(v), "--seed", str(i)]
             for mode, out, into, table in (("check", tmp / f"fit{i}", fits, rows),
                                            ("correct", tmp / f"fitc{i}", fits_c, rows_c)):
-                assert cli([*base, "--multiple-scattering", mode, "--out", str(out)]) == 0
+                if not (reuse and (out / "fit.json").exists()):
+                    assert cli([*base, "--multiple-scattering", mode, "--out", str(out)]) == 0
                 fit = json.loads((out / "fit.json").read_text())
                 into.append(str(out))
                 table.append(_member_row(v, fit, ms_true, mat, channels))
@@ -91,7 +107,7 @@ def run() -> str:
     return f"""## Dilution series with all orders of scattering (issues 6 and 7)
 
 Lowfat milk at {', '.join(f'{v:g}' for v in VOLUMES)} ml in 23 l (16 ml: the published
-dilution), Monte Carlo photographs with all orders of scattering (96×96, 64 paths per pixel,
+dilution), Monte Carlo photographs with all orders of scattering ({RESOLUTION}×{RESOLUTION}, {SPP} paths per pixel,
 HDR with its variance), each fitted with single scattering (`dilumen fit`, multiple-scattering
 check on) and with `dilumen fit --multiple-scattering correct`, then `dilumen series` on
 each set. Multiple-scattering share of the glow: the truth from the renderer and the fit's
