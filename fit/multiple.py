@@ -1178,8 +1178,10 @@ def _coords(q: np.ndarray, std: np.ndarray) -> np.ndarray:
     Where σ ≫ s this is log σ (up to a constant, which Anderson mixing ignores): the
     correction scales the glow, and σs, σt move by factors. Where σt is not told apart from 0
     (a faint photograph: lowfat milk at 0.1 ml in 23 l, σt 1e-8 ± 2e-5 /mm, σa < 0 unconstrained),
-    it is linear in σt: in log σt, with σt clipped at 1e-300 below 0, the mixing had thrown
-    the estimate 550-760 std away and the iteration never settled."""
+    it is linear in σt: in log σt a σt within its std of 0 lies ever so many units from one a
+    std away, so that a mixing step of a fraction of a std could move it by decades (and σt ≤ 0
+    has no log). The non-convergence seen there came from the start (``_start``): with these
+    coordinates and the old start it was unchanged."""
     sigma = np.stack([q[:, 1], q[:, 0] + q[:, 1]], axis=-1)
     return np.concatenate([np.arcsinh(sigma / std), q[:, 2:3]], axis=-1)
 
