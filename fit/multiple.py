@@ -1182,8 +1182,7 @@ def _coords(q: np.ndarray, std: np.ndarray) -> np.ndarray:
     std away, so that a mixing step of a fraction of a std could move it by decades (and σt ≤ 0
     has no log). The non-convergence seen there came from the start (``_start``): with these
     coordinates and the old start it was unchanged."""
-    sigma = np.stack([q[:, 1], q[:, 0] + q[:, 1]], axis=-1)
-    return np.concatenate([np.arcsinh(sigma / std), q[:, 2:3]], axis=-1)
+    return np.concatenate([np.arcsinh(_physical(q)[:, :2] / std), q[:, 2:3]], axis=-1)
 
 
 def _from_coords(x: np.ndarray, like: np.ndarray, std: np.ndarray) -> np.ndarray:
@@ -1444,8 +1443,9 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         pool_prev = pool
         if scale is None:  # the coordinates (``_coords``) and their stds, fixed for the whole iteration
             s0 = np.maximum(physical_std(lsq.cov, lsq.q)[:, :2], 1e-300)
-            sigma = np.abs(np.stack([lsq.q[:, 1], lsq.q[:, 0] + lsq.q[:, 1]], axis=-1))
-            scale = np.concatenate([s0 / np.hypot(sigma, s0), np.sqrt(lsq.cov[:, 2, 2])[:, None]], axis=-1)
+            # a fit's σs and σt are > 0 (the solver's coordinates are their logs)
+            scale = np.concatenate([s0 / np.hypot(_physical(lsq.q)[:, :2], s0), np.sqrt(lsq.cov[:, 2, 2])[:, None]],
+                                   axis=-1)
         xs.append(_coords(at, s0) / scale)
         fs.append(_coords(lsq.q, s0) / scale)
         at = _from_coords(anderson_step(xs, fs, settings.mixing) * scale, lsq.q, s0)
