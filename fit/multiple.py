@@ -300,6 +300,15 @@ step from the converged fit), and the covariance of the estimate from r̄, the m
 batches, is that of the δq_b over the number of batches. It is added to the Laplace
 covariance and reported as ``mc_std``.
 
+The map's noise also pulls the fit (stop 39): least squares against a model that carries a
+noisy map is biased toward the parameters that shrink the noise term, σs low by an amount
+∝ 1/N with the map's N batches (errors in variables). That, not a gain of the iteration,
+was the approach from below where multiple scattering dominates (lowfat milk at 8.39 ml:
+R's σs −5.7, −4.4, −3.0, −2.7, −2.0 % as the pool grew from 8 to 72 batches; fits from maps at
+the truth −4.9 % at 6 batches, −2.3 % at 12, −1.6 % at 24). Every corrected fit's estimate is
+its optimum less that pull to second order (``map_noise_bias``, ``MsSettings.debias``); the
+jackknife's estimate of the rest is reported beside it (``jackknife_bias``).
+
 The linear response holds the fit's weights and takes one Gauss–Newton step; the fit does
 more (it re-weighs the pixels by the map's spread, and where multiple scattering dominates
 by its own residuals; the map's ring profile is a ratio of noisy sums), and its response
@@ -358,6 +367,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -367,12 +377,13 @@ from model.scene import image_symmetries, with_resolution
 
 from .lsq import (LsqResult, N_PRIORS, _jacobian_physical, _model_at, bulb_attenuation, fit_least_squares,
                   initial_guess, physical_std)
-from .problem import FitProblem, ms_growth
+from .problem import FitProblem, ms_growth, predict_q
 
 __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_correction", "pool_corrections",
            "corrected_problem", "fit_with_ms_correction", "anderson_step", "moved_by", "correction_summary", "mc_covariance",
            "similarity_start", "fixed_point_gain", "through_fixed_point", "widen_draws", "unphysical_channels",
            "borrowed_start", "borrowed_sigma_t", "dominant_settings", "dominant_correction", "jackknife_inflation",
+           "jackknife_refits", "jackknife_bias", "map_noise_bias",
            "fit_settings"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
@@ -401,6 +412,10 @@ class MsSettings:
     jackknife : groups of batches of the delete-a-group jackknife that measures how much the
         pooled map's noise reaches the fit beyond its linear response (``jackknife_inflation``;
         0: the linear response alone)
+    debias : subtract from every corrected fit the bias its map's Monte Carlo noise causes,
+        to second order (``map_noise_bias``; False: report it only)
+    jackknife_debias : subtract the bias that the jackknife finds left after that
+        (``jackknife_bias``; False: report it only)
     pool_within : the batches of every correction rendered within this many std (σs, σt, g)
         of the latest estimate are pooled into its map (0: the latest correction alone)
     weigh_noise : weigh the pixels by the correction's Monte Carlo noise too (``corrected_problem``)
@@ -441,6 +456,8 @@ class MsSettings:
     seed: int = 0
     mixing: int = 0
     jackknife: int = 4
+    debias: bool = True
+    jackknife_debias: bool = False
     pool_within: float = 4.0
     weigh_noise: bool = True
     derivatives: bool = False
@@ -515,15 +532,21 @@ class MsCorrection:
         return self.at[:, 0]
 
     @property
-    def model_variance(self) -> np.ndarray:
-        """(C, P) variance of the corrected glow due to the Monte Carlo noise of the ratio,
-        S² Var(r̄), Var(r̄) from the spread of the batches: per pixel, or with ``rings`` its
-        mean over the ring about the bulb's image that the pixel lies in (``_ring_means``)."""
+    def ratio_variance(self) -> np.ndarray:
+        """(C, P) Var(r̄), the Monte Carlo variance of the ratio, from the spread of the
+        batches: per pixel, or with ``rings`` its mean over the ring about the bulb's image
+        that the pixel lies in (``_ring_means``)."""
         b = len(self.batch_ratio)
         var_r = np.var(self.batch_ratio, axis=0, ddof=1) / b if b > 1 else np.zeros_like(self.ratio)
         if self.rings is not None:
             var_r = _ring_means(var_r, self.rings, self.single_glow > 0)
-        return self.single_glow**2 * var_r
+        return var_r
+
+    @property
+    def model_variance(self) -> np.ndarray:
+        """(C, P) variance of the corrected glow due to the Monte Carlo noise of the ratio,
+        S² Var(r̄) (``ratio_variance``)."""
+        return self.single_glow**2 * self.ratio_variance
 
     @property
     def terms(self) -> np.ndarray:
@@ -561,6 +584,23 @@ class MsFit:
     cov_one_fit: np.ndarray | None = None  # (C, 5, 5) the last fit's own covariance (its map fixed; ``widen_draws``)
     dominant: bool = False  # fitted by ``dominant_settings`` (the quick look found multiple scattering dominating)
     mc_inflation: np.ndarray | None = None  # (C,) ``jackknife_inflation`` of the last map (None: not measured)
+    # (C, 5) ``map_noise_bias`` of the last fit, and the ``jackknife_bias`` left after it (None:
+    # not measured); ``lsq.q`` is the fit's optimum less those subtracted (``debiased``,
+    # ``jackknife_debiased``: MsSettings), ``lsq.model`` the optimum's
+    mc_bias: np.ndarray | None = None
+    mc_bias_left: np.ndarray | None = None
+    debiased: bool = False
+    jackknife_debiased: bool = False
+
+    @property
+    def subtracted(self) -> np.ndarray:
+        """(C, 5) what was subtracted from the fit's optimum to give ``lsq.q``."""
+        out = np.zeros_like(self.lsq.q)
+        if self.debiased and self.mc_bias is not None:
+            out = out + self.mc_bias
+        if self.jackknife_debiased and self.mc_bias_left is not None:
+            out = out + self.mc_bias_left
+        return out
 
     @property
     def converged(self) -> bool:
@@ -1077,15 +1117,79 @@ def mc_covariance(problem: FitProblem, lsq: LsqResult, correction: MsCorrection)
     return np.einsum("bci,bcj->cij", dev, dev) / max(b - 1, 1) / b
 
 
+@eqx.filter_jit
+def _noise_term_gradient(geom, q, terms, w2_var_r, path):
+    """(C, 5) ∂/∂q Σ_p w² Var(r̄) (S·E)², S = σs L Ĝ the model's single-scattered glow and
+    E its excess's growth (``fit.problem.ms_growth``): the χ² that the map's noise adds."""
+    def one(q_c, terms_c, w2v_c):
+        def added(q_):
+            single = predict_q(geom, q_, jnp.zeros_like(path), path)  # σs L Ĝ: no bulb light
+            return jnp.sum(w2v_c * (single * ms_growth(q_, terms_c)) ** 2)
+
+        return jax.grad(added)(q_c)
+
+    return jax.lax.map(lambda a: one(*a), (q, terms, w2_var_r))
+
+
+def map_noise_bias(problem: FitProblem, lsq: LsqResult, correction: MsCorrection) -> np.ndarray:
+    """(C, 5) the bias of a corrected fit that the map's Monte Carlo noise causes, to second
+    order: δq = −(JᵀJ)⁻¹ ½ ∂/∂q Σ_p w² Var(r̄) (S·E)², at the fit's optimum and weights.
+
+    Errors in variables: the model S·(1 + r̄·E(q)) carries a noisy map r̄ = r + ε, and the
+    expected χ² of a fit against it is the noiseless χ² plus Σ w² (S·E)² Var(ε), which grows
+    with σs (as σs^(2 + 2 a_k), a_k the excess's slope): least squares shrinks the noise term
+    by lowering σs, by an amount ∝ Var(ε) ∝ 1/N with the N batches of the map. Measured on a
+    camera-simulated photograph of lowfat milk at 8.39 ml in 23 l (`dilumen plan`'s
+    recommendation, seed 41, 64×64, multiple scattering 38-70 %), fitted from maps at the
+    truth of N batches of 256 paths per pixel (disjoint subsets of 48): σs of R/G/B
+    −4.9/−4.1/−1.6 % at N = 6 (8 maps), −2.3/−2.7/−0.9 % at 12, −1.6/−2.0/−0.6 % at 24,
+    −0.0/−1.5/−0.5 % at 48, b/N with b ≈ −31/−17/−8 % × batch about an offset (the
+    photograph's own noise) of +0.3/−1.3/−0.3 %. This term accounts for −4.0/−1.9/−1.3 % at 6,
+    −1.6/−1.0/−0.7 % at 12 (−24/−12/−8.5 % × batch: 65-100 % of it), without noise of its own:
+    σs less it −1.1/−2.3/−0.3 % at 6, −0.7/−1.8/−0.2 % at 12, −0.9/−1.5/−0.3 % at 24 and
+    +0.4/−1.2/−0.3 % at 48, its spread over maps 1.4/1.9/0.4 % at 6 (1.7/2.1/0.4 % before)
+    and 0.5/0.8/0.3 % at 12 (0.6/0.9/0.3 %); σt −2.1/−2.1/−1.0 → −1.0/−1.4/−0.3 % at 12. The
+    rest, R's and G's, is the pixels' weights from the fit's own residuals, which the map's
+    noise reaches too (``jackknife_bias``, reported). On the stand-in of tests/test_multiple.py
+    (a white-noise map of 2 batches, 32×32) it predicts 80 % of a −19 % pull, 36 % of a −57 %
+    one: a second-order term, for pulls of a few per cent.
+    The iteration's approach from below, which the tallies' gain (~0) did not explain, was
+    this bias falling as the pool grew (R −5.7, −4.4, −3.0, −2.7, −2.0 % at 8, 24, 40, 56, 72
+    batches)."""
+    w2_var_r = np.asarray(lsq.weights) ** 2 * np.where(correction.single_glow > 0, correction.ratio_variance, 0.0)
+    grad = np.asarray(_noise_term_gradient(problem.geom, jnp.asarray(lsq.q), jnp.asarray(problem.ms_terms),
+                                           jnp.asarray(w2_var_r), jnp.asarray(problem.path)))
+    return -np.einsum("cij,cj->ci", lsq.cov_unscaled, 0.5 * grad)
+
+
+def jackknife_refits(correction: MsCorrection, refit: Callable[[MsCorrection], LsqResult],
+                     groups: int = 4) -> np.ndarray | None:
+    """(K, C, 5) q of the corrected fit repeated without each of ``groups`` groups of the
+    map's batches (dealt in turn, so that every correction of a pooled map is in every
+    group; ``refit``: map → fit), for ``jackknife_inflation`` and ``jackknife_bias``; None
+    with fewer than two batches per group."""
+    b = len(correction.batch_ratio)
+    if b < 2 * groups:
+        return None
+    estimates = []
+    for k in range(groups):
+        keep = np.arange(b) % groups != k
+        sub = dataclasses.replace(correction, batch_ratio=correction.batch_ratio[keep],
+                                  ratio=correction.batch_ratio[keep].mean(axis=0))
+        estimates.append(refit(sub).q)
+    return np.stack(estimates)
+
+
 def jackknife_inflation(lsq: LsqResult, correction: MsCorrection, cov_mc: np.ndarray,
-                        refit: Callable[[MsCorrection], LsqResult], groups: int = 4) -> np.ndarray:
+                        refit: Callable[[MsCorrection], LsqResult] | None = None, groups: int = 4,
+                        refits: np.ndarray | None = None) -> np.ndarray:
     """(C,) the factor by which the variance of σs, σt and g due to the map's Monte Carlo
     noise exceeds ``cov_mc`` (the linear response, ``mc_covariance``), by the delete-a-group
     jackknife of the whole corrected fit: the batches dealt into ``groups`` groups, the fit
-    repeated with the map of the batches outside each group (``refit``: map → fit),
-    v = (K − 1)/K Σ_k (q₋ₖ − q̄)² (Efron & Tibshirani 1993, §11.5); per channel the mean of
-    v / cov_mc over the three, at least 1 (K refits: with K = 4, three degrees of freedom
-    per parameter, so a noisy factor, but no longer a blind one).
+    repeated with the map of the batches outside each group (``jackknife_refits``, or
+    ``refits`` as it returned them), v = (K − 1)/K Σ_k (q₋ₖ − q̄)² (Efron & Tibshirani 1993,
+    §11.5); per channel the mean of v / cov_mc over the three, at least 1 (K refits: with
+    K = 4, three degrees of freedom per parameter, so a noisy factor, but no longer a blind one).
 
     Why: the linear response sees one Gauss–Newton step with the weights held, but the fit
     also re-weighs its pixels by the map's spread (and, where multiple scattering dominates,
@@ -1093,20 +1197,34 @@ def jackknife_inflation(lsq: LsqResult, correction: MsCorrection, cov_mc: np.nda
     milk's truth four independent maps of 16 batches scattered σs by 2.2/1.7/0.6 % against a
     linear-response std of 1.5/0.8/0.5 %; the halves of each map, fitted apart, gave
     2.1/1.3/0.7 % (rms of half their difference)."""
-    b = len(correction.batch_ratio)
-    if b < 2 * groups:
+    refits = jackknife_refits(correction, refit, groups) if refits is None else refits
+    if refits is None:
         return np.ones(len(lsq.q))
-    estimates = []
-    for k in range(groups):
-        keep = np.arange(b) % groups != k
-        sub = dataclasses.replace(correction, batch_ratio=correction.batch_ratio[keep],
-                                  ratio=correction.batch_ratio[keep].mean(axis=0))
-        estimates.append(_physical(refit(sub).q))
-    est = np.stack(estimates)  # (K, C, 3)
-    v = (groups - 1) / groups * np.sum((est - est.mean(axis=0)) ** 2, axis=0)
+    est = np.stack([_physical(q) for q in refits])  # (K, C, 3)
+    k = len(est)
+    v = (k - 1) / k * np.sum((est - est.mean(axis=0)) ** 2, axis=0)
     linear = physical_std(cov_mc, lsq.q) ** 2
     ratio = np.where(linear > 0, v / np.where(linear > 0, linear, 1.0), 1.0)
     return np.maximum(np.mean(ratio, axis=-1), 1.0)
+
+
+def jackknife_bias(q: np.ndarray, refits: np.ndarray) -> np.ndarray:
+    """(C, 5) the bias of the corrected fit q that the map's finite paths leave, by the
+    delete-a-group jackknife: (K − 1)(q̄₋ₖ − q), q₋ₖ the fits without each of K groups of
+    the map's batches (``jackknife_refits``; Quenouille 1956, Efron & Tibshirani 1993,
+    §10.5). A bias b/N, N the map's batches, is b/(N − N/K) in each refit, so this is b/N:
+    removed to first order, at the price of noise (K − 1 degrees of freedom).
+
+    Where the fits are taken less ``map_noise_bias`` (``MsSettings.debias``), this is what is
+    left of the pull: the part through the pixels' weights from each fit's own residuals.
+    It is reported, not subtracted (``MsSettings.jackknife_debias``), because it is noisy:
+    on the 8.39 ml lowfat photograph of ``map_noise_bias`` (maps at the truth), σs of R/G/B
+    less both came out +0.1/−1.0/−0.2 % at N = 8 (6 maps; less the pull alone −0.6/−1.8/−0.2 %),
+    +0.2/−1.5/−0.2 % at 12 (−0.7/−1.8/−0.2 %), but spread over the maps by 2.9/1.2/0.4 % and
+    2.4/1.1/0.3 % against 1.0/1.1/0.4 % and 0.5/0.8/0.3 %, and at N = 48 it moved R by +2.7 %
+    (σt +3.6 %)."""
+    k = len(refits)
+    return (k - 1) * (np.mean(refits, axis=0) - q)
 
 
 def _inflated(cov: np.ndarray, factor: np.ndarray) -> np.ndarray:
@@ -1154,20 +1272,22 @@ def _sqrtm(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (vec * root) @ vec.T, (vec * inv) @ vec.T
 
 
-def widen_draws(draws: dict, channels, cov_from: np.ndarray, cov_to: np.ndarray) -> dict:
+def widen_draws(draws: dict, channels, cov_from: np.ndarray, cov_to: np.ndarray,
+                shift: np.ndarray | None = None) -> dict:
     """Posterior draws of the last corrected fit (per channel (N, 5) of q), its map held
     fixed, carried to the fixed point's covariance: q ↦ q̄ + A (q − q̄), A = S_to S_from⁻¹ with
     S the symmetric square roots of ``cov_from`` (the fit's own, ``MsFit.cov_one_fit``) and
     ``cov_to`` (``MsFit.lsq.cov``: with the correction's Monte Carlo noise and gain), so that
     draws whose covariance is ``cov_from`` get ``cov_to`` and keep their shape otherwise
-    (the correction's part is Gaussian to first order)."""
+    (the correction's part is Gaussian to first order); with ``shift`` (C, 5), moved by it
+    too (``MsFit.mc_bias`` subtracted: the draws sample the fit's own optimum's posterior)."""
     out = dict(draws)
     for c, ch in enumerate(channels):
         d = np.asarray(draws[ch], float)
         _, inv_from = _sqrtm(cov_from[c])
         root_to, _ = _sqrtm(cov_to[c])
         mean = d.mean(axis=0)
-        out[ch] = mean + (d - mean) @ (root_to @ inv_from).T
+        out[ch] = mean + (0.0 if shift is None else shift[c]) + (d - mean) @ (root_to @ inv_from).T
     return out
 
 
@@ -1354,7 +1474,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         borrowed = np.zeros(len(at), bool)
     rendered = []  # (estimate it was rendered at, correction) of every iteration
 
-    def corrected_fit(correction: MsCorrection, q_start: np.ndarray) -> tuple[FitProblem, LsqResult]:
+    def corrected_fit(correction: MsCorrection, q_start: np.ndarray) -> tuple[FitProblem, LsqResult, np.ndarray]:
         # The first corrected fit weighs the pixels by its own residuals; the later ones keep
         # those weights, so that the iteration's map moves with the correction only (with
         # weights re-estimated from every fit's residuals it jittered by ~0.5 std).
@@ -1366,7 +1486,13 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # ``first`` as they are when it is called.)
         corrected = corrected_problem(problem, correction, settings.weigh_noise, settings.kappa_std,
                                       settings.absorption_floor)
-        return corrected, fit_least_squares(corrected, q0=_start(q_start), weights_of=None if dominant else first)
+        lsq = fit_least_squares(corrected, q0=_start(q_start), weights_of=None if dominant else first)
+        pull = map_noise_bias(corrected, lsq, correction)
+        if settings.debias:
+            # The estimate is the fit's optimum less the pull of the map's noise: the next map
+            # is rendered there, the moves are measured from it, the jackknife refits are too.
+            lsq = dataclasses.replace(lsq, q=lsq.q - pull)
+        return corrected, lsq, pull
 
     stopped_by = "max_iterations"
     converged_at = None  # the first correction whose move lay below tol or within its Monte Carlo noise
@@ -1400,18 +1526,23 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
                 and moved_by(q_c, at, cov_total) <= settings.pool_within]
         pool = near + [len(rendered) - 1]
         correction = pool_corrections([rendered[i][1] for i in pool])
-        fixed, lsq = corrected_fit(correction, at)
+        fixed, lsq, pull = corrected_fit(correction, at)
         first = lsq if first is None else first
         # Moves within the correction's own Monte Carlo noise mean nothing: the test is in
         # units of the whole standard deviation.
         cov_mc = mc_covariance(fixed, lsq, correction)
-        inflation_mc = None
+        inflation_mc = bias_left = None
         if settings.jackknife and len(pool) >= 2:
             # The pooled map's noise reaches the fit beyond its linear response (weights,
-            # profile): measured by refits with groups of its batches left out.
-            inflation_mc = jackknife_inflation(lsq, correction, cov_mc,
-                                               lambda sub, q=lsq.q: corrected_fit(sub, q)[1], settings.jackknife)
-            cov_mc = _inflated(cov_mc, inflation_mc)
+            # profile), and pulls it beyond ``map_noise_bias`` (``jackknife_bias``): both
+            # measured by refits with groups of its batches left out.
+            refits = jackknife_refits(correction, lambda sub, q=lsq.q: corrected_fit(sub, q)[1], settings.jackknife)
+            if refits is not None:
+                inflation_mc = jackknife_inflation(lsq, correction, cov_mc, refits=refits)
+                cov_mc = _inflated(cov_mc, inflation_mc)
+                bias_left = jackknife_bias(lsq.q, refits)
+                if settings.jackknife_debias:
+                    lsq = dataclasses.replace(lsq, q=lsq.q - bias_left)
         cov_total = lsq.cov + cov_mc
         moved.append(moved_by(lsq.q, at, cov_total))
         history.append(lsq.q)
@@ -1462,7 +1593,9 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
                  pooled=len(pool), seconds=time.perf_counter() - start,
                  derivatives=settings.derivatives, similarity=similarity, borrowed=borrowed, gain=gain,
                  std_inflation=inflation,
-                 cov_one_fit=cov_one_fit, dominant=dominant, mc_inflation=inflation_mc)
+                 cov_one_fit=cov_one_fit, dominant=dominant, mc_inflation=inflation_mc,
+                 mc_bias=pull, mc_bias_left=bias_left, debiased=settings.debias,
+                 jackknife_debiased=bias_left is not None and settings.jackknife_debias)
 
 
 def correction_summary(fit: MsFit, channels) -> dict:
@@ -1497,6 +1630,15 @@ def correction_summary(fit: MsFit, channels) -> dict:
                    "single_scattering": {"sigma_s": float(q0[c, 1]), "sigma_t": float(q0[c, 0] + q0[c, 1]),
                                          "g": float(np.tanh(q0[c, 2]))},
                    "seconds": float(fit.seconds)}
+        optimum = fit.lsq.q + fit.subtracted
+        for key, bias, subtracted in (("monte_carlo_bias", fit.mc_bias, fit.debiased),
+                                      ("monte_carlo_bias_jackknife", fit.mc_bias_left, fit.jackknife_debiased)):
+            if bias is not None:
+                # the pull of the map's noise on the fit (map_noise_bias), and what the jackknife
+                # finds left of it (jackknife_bias); "subtracted" from the estimate or not
+                b = _physical(optimum) - _physical(optimum - bias)
+                out[ch][key] = {"sigma_s": float(b[c, 0]), "sigma_t": float(b[c, 1]), "g": float(b[c, 2]),
+                                "subtracted": bool(subtracted)}
         if fit.mc_inflation is not None:
             # by how much the map's noise reaches σs, σt and g beyond the linear response, in variance
             out[ch]["monte_carlo_jackknife_factor"] = float(fit.mc_inflation[c])

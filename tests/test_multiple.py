@@ -18,7 +18,8 @@ import pytest
 
 from fit import build_problem, fit_least_squares
 from fit.multiple import (MsCorrection, MsSettings, _move_noise_factor, _smoothed, anderson_step, corrected_problem,
-                          correction_summary, fit_with_ms_correction, jackknife_inflation, mc_covariance,
+                          correction_summary, fit_with_ms_correction, jackknife_bias, jackknife_inflation,
+                          jackknife_refits, map_noise_bias, mc_covariance,
                           move_threshold, pool_corrections, render_correction)
 from model import Medium, prepare_render, render_components
 from model.bundle import Bundle
@@ -221,6 +222,67 @@ def test_the_jackknife_measures_how_far_a_maps_noise_reaches_the_fit():
     assert jackknife_inflation(SimpleNamespace(q=q0), make(np.zeros((6, 1, pixels))), cov_mc, refit, groups=4)[0] == 1.0
 
 
+def test_the_jackknife_removes_a_bias_that_goes_as_one_over_the_batches():
+    # A fit whose σs follows the square of the map's mean noise, as least squares against a
+    # noisy multiplicative model does to second order: biased by c·Var(mean) = c/N, which
+    # the delete-a-group jackknife estimates and removes; the removal costs noise, not bias.
+    rng = np.random.default_rng(11)
+    pixels, c = 8, -0.002
+    q0 = np.array([[1e-4, 0.01, np.arctanh(0.9), 0.0, 0.0]])
+
+    def refit(sub):
+        m = sub.ratio.mean()
+        return SimpleNamespace(q=q0 + np.array([[0.0, c * m**2 * pixels, 0.0, 0.0, 0.0]]))
+
+    for n_batches in (8, 32):
+        plain, debiased = [], []
+        for _ in range(2000):
+            br = rng.standard_normal((n_batches, 1, pixels))
+            corr = MsCorrection(at=np.array([[0.01, 0.0101, 0.9]]), ratio=br.mean(axis=0), batch_ratio=br,
+                                slopes=np.zeros((1, 3, pixels)), share=np.ones(1), seconds=0.0,
+                                single_glow=np.ones((1, pixels)))
+            q = refit(corr).q
+            refits = jackknife_refits(corr, refit, groups=4)
+            assert refits.shape == (4, 1, 5)
+            plain.append(q[0, 1] - q0[0, 1])
+            debiased.append((q - jackknife_bias(q, refits))[0, 1] - q0[0, 1])
+        bias = c / n_batches  # E[m²]·pixels with m the mean over N·pixels unit normals
+        assert np.mean(plain) == pytest.approx(bias, rel=0.1)
+        assert abs(np.mean(debiased)) < 0.12 * abs(bias)  # 3 standard errors of that mean
+    # too few batches for the groups: no refits
+    assert jackknife_refits(corr, refit, groups=8) is not None
+    few = dataclasses.replace(corr, batch_ratio=corr.batch_ratio[:6], ratio=corr.batch_ratio[:6].mean(axis=0))
+    assert jackknife_refits(few, refit, groups=4) is None
+
+
+def test_the_pull_of_the_maps_noise_on_the_fit_is_predicted():
+    # Least squares against a model that carries a noisy map, S·(1 + (r + ε)·E(q)), is biased
+    # toward the σs that shrinks the noise term (errors in variables): over maps of heavy
+    # noise the fits come out low against the fit from the noiseless map, by what
+    # ``map_noise_bias`` predicts from each map's own spread.
+    problem, medium = _ms_photos(resolution=32)
+    q = np.stack([np.asarray(medium.sigma_a), np.asarray(medium.sigma_s), np.arctanh(np.asarray(medium.g)),
+                  problem.log_source, np.zeros(problem.n_channels)], axis=-1)
+    settings = MsSettings(batches=2, size=32, symmetry=False, window=0.5)
+
+    def fitted(noise, seed):
+        corr = render_correction(problem, q, _stand_in(noise), settings, seed=seed)
+        fixed = corrected_problem(problem, corr, kappa_std=1e-6)
+        lsq = fit_least_squares(fixed, q0=q)
+        return lsq.q[:, 1], map_noise_bias(fixed, lsq, corr)[:, 1]
+
+    exact, _ = fitted(0.0, 0)
+    draws = np.array([fitted(NOISE_PULL, 10 * seed) for seed in range(12)])  # (draws, 2, C)
+    error, pull = draws[:, 0] / exact - 1, draws[:, 1] / exact
+    err_mean, err_se = error.mean(axis=0), error.std(axis=0, ddof=1) / np.sqrt(len(error))
+    assert np.all(err_mean < -3 * err_se)  # the pull is there, well beyond the draws' noise
+    # and predicted: the mean error less the mean predicted pull within 3 standard errors
+    assert np.all(np.abs(err_mean - pull.mean(axis=0)) < 3 * err_se + 0.1 * np.abs(err_mean))
+
+
+NOISE_PULL = 1.0
+
+
 def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
     scene = make_scene(**{"camera.resolution": [48, 48]})
     setup = write_setup(tmp_path / "setup.toml", scene)
@@ -241,6 +303,11 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
         assert corr["monte_carlo_std"]["sigma_s"] > 0
         # measured only once a map pools two or more corrections; a factor on the variance, at least 1
         assert corr.get("monte_carlo_jackknife_factor", 1.0) >= 1.0
+        # the pull of the map's noise, subtracted (fit.multiple.map_noise_bias); the
+        # jackknife's estimate of the rest, reported only, once a map pools corrections
+        pull = corr["monte_carlo_bias"]
+        assert pull["subtracted"] is True and all(np.isfinite(pull[k]) for k in ("sigma_s", "sigma_t", "g"))
+        assert corr.get("monte_carlo_bias_jackknife", {"subtracted": False})["subtracted"] is False
         assert corr["multiple_scattering_fraction"] > 0
         assert corr["image_pixels"] == [24, 24]
         assert set(corr["single_scattering"]) == {"sigma_s", "sigma_t", "g"}
