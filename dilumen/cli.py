@@ -412,9 +412,11 @@ def cmd_fit(args) -> int:
             # covariance); the draws are then widened to the fixed point's (fit.multiple.widen_draws)
             from fit.multiple import widen_draws
 
-            mcmc = run_mcmc(problem, dataclasses.replace(lsq, cov=fitted.cov_one_fit), mcmc_settings)
+            # (at the fit's own optimum: the draws are then moved by the jackknife's bias, as the estimate was)
+            shift = -fitted.subtracted
+            mcmc = run_mcmc(problem, dataclasses.replace(lsq, q=lsq.q - shift, cov=fitted.cov_one_fit), mcmc_settings)
             mcmc = dataclasses.replace(mcmc, draws=widen_draws(mcmc.draws, problem.channels, fitted.cov_one_fit,
-                                                               lsq.cov))
+                                                               lsq.cov, shift))
             for ch in problem.channels:
                 correction[ch]["mcmc_draws_widened"] = True
     result, warnings = fit_summary(problem, lsq, mcmc=mcmc, ms_fraction=ms, concentration=concentration,
