@@ -302,12 +302,15 @@ covariance and reported as ``mc_std``.
 
 The map's noise also pulls the fit (stop 39): least squares against a model that carries a
 noisy map is biased toward the parameters that shrink the noise term, σs low by an amount
-∝ 1/N with the map's N batches (errors in variables). That, not a gain of the iteration,
-was the approach from below where multiple scattering dominates (lowfat milk at 8.39 ml:
+∝ 1/N with the map's N batches (errors in variables). That was part of the approach from
+below where multiple scattering dominates (lowfat milk at 8.39 ml:
 R's σs −5.7, −4.4, −3.0, −2.7, −2.0 % as the pool grew from 8 to 72 batches; fits from maps at
 the truth −4.9 % at 6 batches, −2.3 % at 12, −1.6 % at 24). Every corrected fit's estimate is
 its optimum less that pull to second order (``map_noise_bias``, ``MsSettings.debias``); the
-jackknife's estimate of the rest is reported beside it (``jackknife_bias``).
+jackknife's estimate of the rest is reported beside it (``jackknife_bias``). Not all of it:
+with the pull subtracted R's σs still sits 1.4–4.5 % low at 8.39 ml over four photographs,
+and on one of them, allowed 9 corrections, it plateaued at −3.1…−4.5 % from the 2nd to the
+6th: the iteration's fixed point lies below the fit from a map at the truth (README).
 
 The linear response holds the fit's weights and takes one Gauss–Newton step; the fit does
 more (it re-weighs the pixels by the map's spread, and where multiple scattering dominates
@@ -1153,9 +1156,9 @@ def map_noise_bias(problem: FitProblem, lsq: LsqResult, correction: MsCorrection
     noise reaches too (``jackknife_bias``, reported). On the stand-in of tests/test_multiple.py
     (a white-noise map of 2 batches, 32×32) it predicts 80 % of a −19 % pull, 36 % of a −57 %
     one: a second-order term, for pulls of a few per cent.
-    The iteration's approach from below, which the tallies' gain (~0) did not explain, was
-    this bias falling as the pool grew (R −5.7, −4.4, −3.0, −2.7, −2.0 % at 8, 24, 40, 56, 72
-    batches)."""
+    Part of the iteration's approach from below, which the tallies' gain (~0) did not explain,
+    was this bias falling as the pool grew (R −5.7, −4.4, −3.0, −2.7, −2.0 % at 8, 24, 40, 56,
+    72 batches); with it subtracted, R still plateaus low there (module docstring)."""
     w2_var_r = np.asarray(lsq.weights) ** 2 * np.where(correction.single_glow > 0, correction.ratio_variance, 0.0)
     grad = np.asarray(_noise_term_gradient(problem.geom, jnp.asarray(lsq.q), jnp.asarray(problem.ms_terms),
                                            jnp.asarray(w2_var_r), jnp.asarray(problem.path)))
