@@ -1183,14 +1183,12 @@ def jackknife_refits(correction: MsCorrection, refit: Callable[[MsCorrection], L
     return np.stack(estimates)
 
 
-def jackknife_inflation(lsq: LsqResult, correction: MsCorrection, cov_mc: np.ndarray,
-                        refit: Callable[[MsCorrection], LsqResult] | None = None, groups: int = 4,
-                        refits: np.ndarray | None = None) -> np.ndarray:
+def jackknife_inflation(lsq: LsqResult, cov_mc: np.ndarray, refits: np.ndarray | None) -> np.ndarray:
     """(C,) the factor by which the variance of σs, σt and g due to the map's Monte Carlo
     noise exceeds ``cov_mc`` (the linear response, ``mc_covariance``), by the delete-a-group
-    jackknife of the whole corrected fit: the batches dealt into ``groups`` groups, the fit
-    repeated with the map of the batches outside each group (``jackknife_refits``, or
-    ``refits`` as it returned them), v = (K − 1)/K Σ_k (q₋ₖ − q̄)² (Efron & Tibshirani 1993,
+    jackknife of the whole corrected fit: the batches dealt into K groups, the fit repeated
+    with the map of the batches outside each group (``refits``, as ``jackknife_refits``
+    returns them; None: 1), v = (K − 1)/K Σ_k (q₋ₖ − q̄)² (Efron & Tibshirani 1993,
     §11.5); per channel the mean of v / cov_mc over the three, at least 1 (K refits: with
     K = 4, three degrees of freedom per parameter, so a noisy factor, but no longer a blind one).
 
@@ -1200,7 +1198,6 @@ def jackknife_inflation(lsq: LsqResult, correction: MsCorrection, cov_mc: np.nda
     milk's truth four independent maps of 16 batches scattered σs by 2.2/1.7/0.6 % against a
     linear-response std of 1.5/0.8/0.5 %; the halves of each map, fitted apart, gave
     2.1/1.3/0.7 % (rms of half their difference)."""
-    refits = jackknife_refits(correction, refit, groups) if refits is None else refits
     if refits is None:
         return np.ones(len(lsq.q))
     est = np.stack([_physical(q) for q in refits])  # (K, C, 3)
@@ -1541,7 +1538,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
             # measured by refits with groups of its batches left out.
             refits = jackknife_refits(correction, lambda sub, q=lsq.q: corrected_fit(sub, q)[1], settings.jackknife)
             if refits is not None:
-                inflation_mc = jackknife_inflation(lsq, correction, cov_mc, refits=refits)
+                inflation_mc = jackknife_inflation(lsq, cov_mc, refits)
                 cov_mc = _inflated(cov_mc, inflation_mc)
                 bias_left = jackknife_bias(lsq.q, refits)
                 if settings.jackknife_debias:

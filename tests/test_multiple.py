@@ -214,12 +214,14 @@ def test_the_jackknife_measures_how_far_a_maps_noise_reaches_the_fit():
             q = q0 + k * m * np.array([[slope[1], slope[0], slope[2], 0.0, 0.0]])
             return SimpleNamespace(q=q)
 
-        factors[k] = [jackknife_inflation(SimpleNamespace(q=q0), make(rng.standard_normal((n_batches, 1, pixels))),
-                                          cov_mc, refit, groups=4)[0] for _ in range(400)]
+        factors[k] = [jackknife_inflation(SimpleNamespace(q=q0), cov_mc,
+                                          jackknife_refits(make(rng.standard_normal((n_batches, 1, pixels))), refit,
+                                                           groups=4))[0] for _ in range(400)]
     assert np.mean(factors[2.0]) == pytest.approx(4.0, rel=0.15)
     assert min(factors[1.0]) >= 1.0 and np.median(factors[1.0]) <= 1.1
     # too few batches for the groups: no measurement, the linear response stands
-    assert jackknife_inflation(SimpleNamespace(q=q0), make(np.zeros((6, 1, pixels))), cov_mc, refit, groups=4)[0] == 1.0
+    assert jackknife_inflation(SimpleNamespace(q=q0), cov_mc,
+                               jackknife_refits(make(np.zeros((6, 1, pixels))), refit, groups=4))[0] == 1.0
 
 
 def test_the_jackknife_removes_a_bias_that_goes_as_one_over_the_batches():
