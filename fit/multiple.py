@@ -312,6 +312,23 @@ with the pull subtracted R's σs still sits 1.4–4.5 % low at 8.39 ml over four
 and on one of them, allowed 9 corrections, it plateaued at −3.1…−4.5 % from the 2nd to the
 6th: the iteration's fixed point lies below the fit from a map at the truth (README).
 
+Stop 40 measured F itself there (photograph seed 41; maps of 16 batches, 4 with the tallies,
+rendered at the truth with σs scaled, σa kept, from the same seeds). R's σs came out −3.3 /
+−2.2 / −1.6 % at 0.97 / 1.00 / 1.03 σs, a gain of 0.29 (G 0.10, B 0.01; with the tallies in
+all 16 batches 0.32 / 0.12 / 0.0); at 0.9 and 1.1 σs over four other map seeds 0.10-0.19 in R,
+−0.03…+0.08 in G and B. ``fixed_point_gain`` reports 0 there, for the model's slopes are the
+tallies'. Most of that gain is the weights from the fit's own residuals: with the truth map's
+weights kept, R's gain was −0.02, and the maps' change through fixed weights
+(``_linear_response``) gives 0.09. And F at the truth is low by the map's paths: less the pull,
+R / G / B −0.9 / −2.0 / −0.5 % over four maps of 16 batches (R −2.3…+0.8 %), +0.5 / −0.4 /
++0.0 % from the one map of all 64 (the pull took away two thirds; the ratio's radial profile,
+estimated from the same batches, −0.3…−0.4 points of the rest). So R's plateau is F's map
+bias at the late maps' 16-32 batches, through a gain of 0.1-0.3 that the reported std does
+not carry. Tried and dropped: the excess noise measured as the residuals' scatter about their
+local mean (the smooth misfit left out of the weights): R's gain fell to 0.05, but in the
+iteration lowfat milk at 16 ml came out R −4.3 % and −12.5 % ± 5.7 % on two photographs (−1.7
+and −1.2 % before): the misfit's weights hold R in the valley where σs and σt move together.
+
 The linear response holds the fit's weights and takes one Gauss–Newton step; the fit does
 more (it re-weighs the pixels by the map's spread, and where multiple scattering dominates
 by its own residuals; the map's ring profile is a ratio of noisy sums), and its response
