@@ -328,6 +328,11 @@ not carry. Tried and dropped: the excess noise measured as the residuals' scatte
 local mean (the smooth misfit left out of the weights): R's gain fell to 0.05, but in the
 iteration lowfat milk at 16 ml came out R −4.3 % and −12.5 % ± 5.7 % on two photographs (−1.7
 and −1.2 % before): the misfit's weights hold R in the valley where σs and σt move together.
+More paths in the late maps (corrections of 4, 8, 16, 32, 64 batches, the late pool 96
+against 32; an experiment): bench_plan's eight photographs gave at 8.39 ml rms σs / σt / g
+0.8 % / 0.6 % / 0.0011 (R −0.5…−2.3 %, 12 / 12 / 11 of 12 within their 90 % intervals) and at
+16 ml 0.8 % / 0.8 % / 0.0014 (12 / 12 / 9), in 406-561 s per 64×64 image on a machine where the
+default schedule (``dominant_batches``) took 243-310 s (README).
 
 The linear response holds the fit's weights and takes one Gauss–Newton step; the fit does
 more (it re-weighs the pixels by the map's spread, and where multiple scattering dominates
