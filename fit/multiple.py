@@ -321,8 +321,8 @@ tallies'. Most of that gain is the weights from the fit's own residuals: with th
 weights kept, R's gain was −0.02, and the maps' change through fixed weights
 (``_linear_response``) gives 0.09. And F at the truth is low by the map's paths: less the pull,
 R / G / B −0.9 / −2.0 / −0.5 % over four maps of 16 batches (R −2.3…+0.8 %), +0.5 / −0.4 /
-+0.0 % from the one map of all 64 (the pull took away two thirds; the ratio's radial profile,
-estimated from the same batches, −0.3…−0.4 points of the rest). So R's plateau is F's map
++0.0 % from the one map of all 64 (the pull took away 71 / 35 / 54 % of it; the ratio's radial
+profile, estimated from the same batches, −0.3 / −0.3 / −0.1 points of the rest). So R's plateau is F's map
 bias at the late maps' 16-32 batches, through a gain of 0.1-0.3 that the reported std does
 not carry. Tried and dropped: the excess noise measured as the residuals' scatter about their
 local mean (the smooth misfit left out of the weights): R's gain fell to 0.05, but in the
