@@ -54,7 +54,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_multiple  # noqa: E402
-from dilumen.cli import DOMINANT_SPP  # noqa: E402
+from dilumen.cli import DOMINANT_BATCHES, DOMINANT_SPP  # noqa: E402
 from dilumen.cli import main as dilumen  # noqa: E402
 from model import scene_to_toml  # noqa: E402
 from model.imageio import write_exr  # noqa: E402
@@ -178,11 +178,18 @@ def run(work: Path | None = None) -> str:
         return "## Fits of Mitsuba 3 photographs (issue 7)\n\nMitsuba 3 is not installed: skipped.\n"
     if work is None and os.environ.get("DILUMEN_BENCH_WORK"):
         work = Path(os.environ["DILUMEN_BENCH_WORK"])  # keep the photographs for a rerun
+    # DILUMEN_BENCH_MITSUBA_CASES="lowfat milk": re-run only these labels (comma-separated); the
+    # section then says which were left out
+    only = [m.strip() for m in os.environ.get("DILUMEN_BENCH_MITSUBA_CASES", "").split(",") if m.strip()]
+    chosen = [c for c in CASES if not only or c[0] in only]
+    if not chosen:
+        raise SystemExit(f"DILUMEN_BENCH_MITSUBA_CASES: none of {only} is one of {[c[0] for c in CASES]}")
+    left_out = [c[0] for c in CASES if c not in chosen]
     if work is None:
         with tempfile.TemporaryDirectory(prefix="dilumen-mitsuba-") as tmp:
-            cases = [_case(Path(tmp), *c) for c in CASES]
+            cases = [_case(Path(tmp), *c) for c in chosen]
     else:
-        cases = [_case(work, *c) for c in CASES]
+        cases = [_case(work, *c) for c in chosen]
     lines, counts = [], []
     for c in cases:
         within = total = 0
@@ -209,7 +216,7 @@ Mitsuba 3 (scalar_rgb, volpath) renders the reference and the measurement
 ({RESOLUTION[0]}×{RESOLUTION[1]}, {SEEDS} seeds × {SPP} paths per pixel, the same seeds for both,
 variance from the seeds' spread); `dilumen fit` with the single-scattering model and with
 `--multiple-scattering correct` ({MS_SPP} paths per pixel of our renderer per correction; where
-multiple scattering dominates, "(dominant)", 4, 8, 16, 16, ... batches of {DOMINANT_SPP} paths, fit.multiple).
+multiple scattering dominates, "(dominant)", {DOMINANT_BATCHES.replace(",", ", ")} batches of {DOMINANT_SPP} paths, fit.multiple).
 Errors of σs / σt (relative) / g (absolute); MS the share the correction found; "σs, ¼" the
 single-scattering fit's σs on the mean of the first {SEEDS // 4} seeds alone, which shows
 how far Mitsuba's heavy-tailed pixels are from converged (module docstring); "other
@@ -224,7 +231,8 @@ Channel-runs within 3 % in σs and σt and 0.02 in g: {"; ".join(counts)}.
 
 Times: {times}. Mitsuba renders 7–11 s a seed here ({SEEDS} seeds a case, and {SEEDS} of the
 clear water, the same scene and seeds for every case, rendered for the first).
-"""
+{f"{chr(10)}Not re-run this time (`DILUMEN_BENCH_MITSUBA_CASES`): {', '.join(left_out)}; its last rows are in this "
+  f"file's git history.{chr(10)}" if left_out else ""}"""
 
 
 if __name__ == "__main__":

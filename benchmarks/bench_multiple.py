@@ -24,7 +24,7 @@ import time
 import tomllib
 from pathlib import Path
 
-from dilumen.cli import DOMINANT_SPP, FIT_SPP
+from dilumen.cli import DOMINANT_BATCHES, DOMINANT_SPP, FIT_SPP
 from dilumen.cli import main as dilumen
 from model import DEFAULT_SETUP_TOML, parse_setup, scene_to_toml
 
@@ -157,8 +157,8 @@ single-scattering fit) and `--multiple-scattering correct` ({MS_SPP} Monte Carlo
 pixel per correction in 8 seeds, averaged over the tank's 8 mirror symmetries; the
 corrections within 4 std of the latest estimate pooled; κ, the glow's own extinction, held at
 0 since stop 35, "κ in the corrected fit"). Where `dilumen fit`'s quick look finds
-multiple scattering above 50 % of the glow ("dominant": the milks), the corrections are 4, 8,
-16, 16, ... batches of {DOMINANT_SPP} paths instead, with the excess's slopes from the derivative tallies
+multiple scattering above 50 % of the glow ("dominant": the milks), the corrections are
+{DOMINANT_BATCHES.replace(",", ", ")} batches of {DOMINANT_SPP} paths instead, with the excess's slopes from the derivative tallies
 (rendered in 4 batches of each correction, `fit.multiple.DOMINANT_TALLY_BATCHES`)
 and σa ≥ 0 (`fit.multiple.dominant_settings`). Default tank, {resolution[0]}×{resolution[1]} pixels, the published
 dilutions. Errors of σs / σt (relative) / g (absolute), ± the reported std (data and the

@@ -4,8 +4,8 @@ For lowfat milk and espresso in the default tank (bench_multiple's resolution): 
 plan --photo-spp N`, planned for the corrected fit and for this benchmark's photographs —
 Monte Carlo renders of N paths per pixel, whose render noise `dilumen plan` adds to the
 camera's (fit.plan.render_noise) — picks an amount; photographs at that amount and at the
-published one (all orders, the camera simulator, `dilumen measure`), each in 4 (lowfat milk)
-or 6 (espresso) independent renders, are fitted by `dilumen fit`, single scattering and corrected (at the
+published one (all orders, the camera simulator, `dilumen measure`), each in 6
+independent renders, are fitted by `dilumen fit`, single scattering and corrected (at the
 published amount the first replicate's photographs are bench_multiple's case, reused when there).
 The recommendation should be at least as accurate as the published dilution: the rms of
 its errors over channels and replicates, and the std its fits report, no larger; the ratio
@@ -45,8 +45,8 @@ from dilumen.cli import main as dilumen  # noqa: E402
 # folder prefix, the plans' JSON for this benchmark's photographs and for a camera, photographs
 # of each amount: espresso's recommendation was not the published amount, and with five each
 # g's rms errors, of 15 values, 0.0015 and 0.0011, differed by about their own sampling error;
-# 7 until stop 35, 6 since, and lowfat milk's 3 then 4)
-CASES = [("Lowfat Milk", "lowfat milk", 25, "planned milk", "plan_photos.json", "plan.json", 4),
+# 7 until stop 35, 6 since, and lowfat milk's 3, then 4, 6 since stop 41: with 4 a tie)
+CASES = [("Lowfat Milk", "lowfat milk", 25, "planned milk", "plan_photos.json", "plan.json", 6),
          ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json", 6)]
 PLANNED_SEED = 41
 # The fit planned for and run: `dilumen fit`'s default paths per correction (stop 34 and

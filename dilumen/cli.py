@@ -23,9 +23,13 @@ EXIT_OK, EXIT_INTERNAL, EXIT_INPUT = 0, 1, 2
 # 1.2-1.3 % and B +0.2 / −0.5 % (benchmarks/RESULTS.md, "Beyond single scattering").
 FIT_SPP = 2048
 # `dilumen fit --ms-dominant-spp`: where multiple scattering dominates, the corrections are
-# 4, 8, 16, 16, ... batches of this many paths per pixel (1024 growing to 4096, as 1024 / 4 was
-# before --ms-spp went to 2048: the milks' 5 minutes leave no room to double them).
+# --ms-dominant-batches (fit.multiple.DOMINANT_BATCHES: 4, 8, 16, 32, 64) batches of this many
+# paths per pixel (1024 growing to 16384; 1024 / 4 was the batch before --ms-spp went to 2048).
 DOMINANT_SPP = 256
+# --ms-dominant-batches' default, as written: fit.multiple.DOMINANT_BATCHES (a test keeps them
+# one; the parser does not import jax)
+DOMINANT_BATCHES = "4,8,16,32,64"
+MAX_CORRECTIONS = 5  # fit.multiple.MsSettings.max_iterations: a schedule no longer than the iteration
 
 
 class UsageError(Exception):
@@ -359,6 +363,7 @@ def cmd_fit(args) -> int:
         raise UsageError(f"--model-error: must be at least 0, got {args.model_error}")
     _at_least("--ms-spp", args.ms_spp, 8)
     _at_least("--ms-dominant-spp", args.ms_dominant_spp, 1)
+    dominant_batches = _batches("--ms-dominant-batches", args.ms_dominant_batches)
     _at_least("--ms-size", args.ms_size, 8, " pixels")
     if args.mcmc and (args.walkers < 8 or args.steps < 1):  # before the fit, not after it
         raise UsageError(f"--walkers must be at least 8 and --steps at least 1 (got {args.walkers}, {args.steps})")
@@ -392,7 +397,7 @@ def cmd_fit(args) -> int:
             from data_synthetic.montecarlo import render_glow_orders
             from fit.multiple import correction_summary, fit_settings, fit_with_ms_correction
 
-            settings = fit_settings(args.ms_spp, args.ms_size, args.seed, args.ms_dominant_spp)
+            settings = fit_settings(args.ms_spp, args.ms_size, args.seed, args.ms_dominant_spp, dominant_batches)
             # With the derivative tallies (1.8-1.9x the Monte Carlo time): the fixed point's gain (fit.multiple)
             render = functools.partial(render_glow_orders, tallies=True)
             fitted = fit_with_ms_correction(problem, render, settings, single=lsq,
@@ -489,6 +494,21 @@ def _at_least(option: str, value: int, least: int, unit: str = "") -> None:
         raise UsageError(f"{option}: must be at least {least}{unit}, got {value}")
 
 
+def _batches(option: str, text: str | None) -> tuple[int, ...]:
+    """A comma-separated list of positive integers (a schedule of batches; None: the default,
+    ``DOMINANT_BATCHES``), or a usage error."""
+    text = DOMINANT_BATCHES if text is None else text
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"{option}: a comma-separated list of whole numbers, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise UsageError(f"{option}: every batch count must be at least 1, got {text!r}")
+    if len(values) > MAX_CORRECTIONS:
+        raise UsageError(f"{option}: at most {MAX_CORRECTIONS} corrections (the iteration's), got {text!r}")
+    return values
+
+
 def cmd_plan(args) -> int:
     import json
 
@@ -532,6 +552,7 @@ def cmd_plan(args) -> int:
 
     _at_least("--ms-spp", args.ms_spp, 8)
     _at_least("--fit-ms-spp", args.fit_ms_spp, 8)
+    dominant_batches = _batches("--fit-ms-dominant-batches", args.fit_ms_dominant_batches)
     _at_least("--refine-spp", args.refine_spp, 8)
     _at_least("--refine", args.refine, 0)
     _at_least("--ms-size", args.ms_size, 8, " pixels")
@@ -555,7 +576,7 @@ def cmd_plan(args) -> int:
 
     # the corrections the plan renders at every amount, and the fit it plans for (`dilumen fit`'s)
     render = functools.partial(render_glow_orders, tallies=True)
-    settings = fit_settings(args.fit_ms_spp, args.ms_size, args.seed, DOMINANT_SPP)
+    settings = fit_settings(args.fit_ms_spp, args.ms_size, args.seed, DOMINANT_SPP, dominant_batches)
     with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), transient=True) as bar:
         task = bar.add_task("planning", total=None)
         plan = plan_dilution(scene, natural, share, total_ml=args.total_ml, electrons=args.electrons, fit=args.fit,
@@ -769,8 +790,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"Monte Carlo paths per pixel of each correction (default {FIT_SPP}), except where "
                    "multiple scattering dominates the glow (above 50 %%)")
     p.add_argument("--ms-dominant-spp", type=int, default=DOMINANT_SPP,
-                   help="where multiple scattering dominates the glow, the corrections are 4, 8, 16, 16, ... "
+                   help="where multiple scattering dominates the glow, the corrections are --ms-dominant-batches "
                    f"batches of this many paths per pixel (default {DOMINANT_SPP})")
+    p.add_argument("--ms-dominant-batches",
+                   help="where multiple scattering dominates, the batches of each correction, the last repeated "
+                   f"(default {DOMINANT_BATCHES}; 4,8,16,16,16 takes 0.6x the time, and left lowfat milk's "
+                   "sigma_s up to 4.5 %% low)")
     p.add_argument("--ms-size", type=int, default=64,
                    help="pixels across of the correction image, at most the photo's (default 64): a wider "
                    "photo gets a coarser correction, with less noise per pixel for the same paths")
@@ -852,6 +877,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "rendered at every amount (of the multiple-scattering share for --fit single; default 128)")
     p.add_argument("--fit-ms-spp", type=int, default=FIT_SPP, help="paths per pixel of the corrections of the "
                    f"fit planned for (dilumen fit --ms-spp; default {FIT_SPP})")
+    p.add_argument("--fit-ms-dominant-batches",
+                   help=f"dilumen fit --ms-dominant-batches of the fit planned for (default {DOMINANT_BATCHES})")
     p.add_argument("--ms-size", type=int, default=64, help="pixels across of the correction image (dilumen fit "
                    "--ms-size; default 64)")
     p.add_argument("--refine", type=int, default=3, help="planned again as finalists, with --refine-spp paths: "

@@ -224,9 +224,9 @@ Where multiple scattering dominates (stop 28; the bench's lowfat-milk photograph
 when the quick look finds multiple scattering above ``dominant_above`` (50 %) of the glow in
 a channel, every channel is fitted by ``dominant_settings``: the excess's slopes from the
 derivative tallies, κ = 0, σa ≥ 0 (``absorption_floor``), the window 0.7, the pixels'
-weights from every fit's own residuals, and corrections of 4, 8, 16, 16, ... batches of
-256 paths (``dominant_batches``, `dilumen fit --ms-dominant-spp`: 1024 paths per correction,
-growing to 4096). Why each:
+weights from every fit's own residuals, and corrections of 4, 8, 16, 32, 64 batches of
+256 paths (``dominant_batches``, `dilumen fit --ms-dominant-batches`, ``--ms-dominant-spp``: 1024
+paths per correction, growing to 16384; 4, 8, 16, 16, 16 until stop 41, below). Why each:
 - σs's scaling alone (the default below 50 %) is right at the truth's map (σs +3.5/−1.9/
   +1.9 % from one of 16384 paths) but the iteration's gain is 0.4-1.3 there: the fixed point
   is not pinned, and σs's std was 7-58 %. The tally slopes make the gain ~0 (from a map at
@@ -269,7 +269,7 @@ growing to 4096). Why each:
   bench's lowfat photo (5.2 s a batch of 256 paths per pixel at 64×64). That schedule gave
   σs −1.6/−1.1/−0.1 % there in 316 s, regular milk −0.2/+0.3/−0.2 % in 196 s (3
   corrections); without pooling (``pool_within`` 1) lowfat wandered by the 12-batch maps'
-  noise, R −9.8 %. The default stays 4, 8, 16: the accuracy is the pooled paths'.
+  noise, R −9.8 %. The default stayed 4, 8, 16 (16, 16): the accuracy is the pooled paths'.
 - The quick look sees the share at the single-scattering estimate, which is low where the
   share is high (its σs is): espresso at 18.5 ml (`dilumen plan`'s recommendation, 58–64 %
   at the truth) looked below 50 %, and fitted in the σs scaling came out σs +15/+23/+8 %
@@ -329,10 +329,10 @@ local mean (the smooth misfit left out of the weights): R's gain fell to 0.05, b
 iteration lowfat milk at 16 ml came out R −4.3 % and −12.5 % ± 5.7 % on two photographs (−1.7
 and −1.2 % before): the misfit's weights hold R in the valley where σs and σt move together.
 More paths in the late maps (corrections of 4, 8, 16, 32, 64 batches, the late pool 96
-against 32; an experiment): bench_plan's eight photographs gave at 8.39 ml rms σs / σt / g
+against 32; the default since stop 41, ``DOMINANT_BATCHES``): bench_plan's eight photographs gave at 8.39 ml rms σs / σt / g
 0.8 % / 0.6 % / 0.0011 (R −0.5…−2.3 %, 12 / 12 / 11 of 12 within their 90 % intervals) and at
 16 ml 0.8 % / 0.8 % / 0.0014 (12 / 12 / 9), in 406-561 s per 64×64 image on a machine where the
-default schedule (``dominant_batches``) took 243-310 s (README).
+schedule before (4, 8, 16, 16, 16) took 243-310 s (README).
 
 The linear response holds the fit's weights and takes one Gauss–Newton step; the fit does
 more (it re-weighs the pixels by the map's spread, and where multiple scattering dominates
@@ -420,6 +420,11 @@ RenderAllOrders = Callable[[Scene, Medium, np.ndarray, int, int], tuple]
 
 
 KAPPA_FIXED = 1e-6  # κ's prior std in the corrected fit: κ = 0 (module docstring)
+# Where multiple scattering dominates, the batches of the k-th correction: cheap early maps
+# carry the estimate near the answer, the late ones (pooled, 96 batches) measure it. Since
+# stop 41; 4, 8, 16, 16, 16 before, whose late pool of 32 batches left lowfat milk's R
+# 1.4-4.5 % low at 8.39 ml (the map's bias through the fit's weights, module docstring).
+DOMINANT_BATCHES = (4, 8, 16, 32, 64)
 
 
 @dataclass(frozen=True)
@@ -464,7 +469,7 @@ class MsSettings:
         this, every channel is fitted by ``dominant_settings`` (None: never)
     dominant_batches : there, the batches of the k-th correction (the last repeated), each of
         ``dominant_batch_spp`` paths per pixel (None: ``spp`` over the first's batches, so the
-        corrections grow from ``spp`` to 4×; `dilumen fit` sets 256, ``fit_settings``: 1024 → 4096), so that
+        corrections grow from ``spp`` to 16×; `dilumen fit` sets 256, ``fit_settings``: 1024 → 16384), so that
         cheap early maps carry the estimate near the answer and the pooled late ones measure it
     tally_batches : batches of each correction rendered with the derivative tallies, which
         take 1.8-1.9× the time (the slopes, ratios of ring sums, need fewer paths than the
@@ -493,7 +498,7 @@ class MsSettings:
     variance: str = "rings"
     absorption_floor: float | None = None
     dominant_above: float | None = 0.5
-    dominant_batches: tuple[int, ...] = (4, 8, 16)
+    dominant_batches: tuple[int, ...] = DOMINANT_BATCHES
     dominant_batch_spp: int | None = None
     tally_batches: int | None = None
 
@@ -514,12 +519,15 @@ def dominant_settings(settings: MsSettings) -> MsSettings:
                                tally_batches=tally)
 
 
-def fit_settings(spp: int, size: int, seed: int, dominant_batch_spp: int) -> MsSettings:
+def fit_settings(spp: int, size: int, seed: int, dominant_batch_spp: int,
+                 dominant_batches: tuple[int, ...] = DOMINANT_BATCHES) -> MsSettings:
     """The settings of `dilumen fit --multiple-scattering correct` (``--ms-spp``, ``--ms-size``,
-    ``--seed``, ``--ms-dominant-spp``; defaults in dilumen.cli), and of the fit `dilumen plan`
-    plans for: corrections of ``spp`` paths per pixel in 8 batches; where multiple scattering
-    dominates, 4, 8, 16, 16, ... batches of ``dominant_batch_spp`` (``dominant_correction``)."""
-    return MsSettings(spp=spp, size=size, seed=seed, dominant_batch_spp=dominant_batch_spp)
+    ``--seed``, ``--ms-dominant-spp``, ``--ms-dominant-batches``; defaults in dilumen.cli), and
+    of the fit `dilumen plan` plans for: corrections of ``spp`` paths per pixel in 8 batches;
+    where multiple scattering dominates, ``dominant_batches`` (4, 8, 16, 32, 64, the last
+    repeated) batches of ``dominant_batch_spp`` (``dominant_correction``)."""
+    return MsSettings(spp=spp, size=size, seed=seed, dominant_batch_spp=dominant_batch_spp,
+                      dominant_batches=tuple(dominant_batches))
 
 
 def dominant_correction(settings: MsSettings, it: int) -> MsSettings:

@@ -338,6 +338,9 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
     assert rc == 2 and "--ms-spp" in err and len(err.splitlines()) == 1
     rc, err = run_cli(capsys, "fit", *base, "--ms-dominant-spp", "0", "--out", str(tmp_path / "bad"))
     assert rc == 2 and "--ms-dominant-spp" in err and len(err.splitlines()) == 1
+    for schedule in ("4,8,x", "4,0,16", "", "1,2,3,4,5,6"):
+        rc, err = run_cli(capsys, "fit", *base, "--ms-dominant-batches", schedule, "--out", str(tmp_path / "bad"))
+        assert rc == 2 and "--ms-dominant-batches" in err and len(err.splitlines()) == 1, (schedule, err)
     rc, err = run_cli(capsys, "fit", *base, "--multiple-scattering", "correct", "--ms-size", "4", "--out",
                       str(tmp_path / "bad"))
     assert rc == 2 and "--ms-size" in err and len(err.splitlines()) == 1
@@ -539,6 +542,8 @@ def test_plan_for_either_fit_and_bad_requests(tmp_path, capsys):
                        (["--material", "Lowfat Milk", "--fit", "both"], "--fit"),
                        (["--material", "Lowfat Milk", "--ms-spp", "4"], "--ms-spp"),
                        (["--material", "Lowfat Milk", "--fit-ms-spp", "0"], "--fit-ms-spp"),
+                       (["--material", "Lowfat Milk", "--fit-ms-dominant-batches", "4,-8"],
+                        "--fit-ms-dominant-batches"),
                        (["--material", "Lowfat Milk", "--refine", "-1"], "--refine"),
                        (["--material", "Lowfat Milk", "--refine-spp", "4"], "--refine-spp"),
                        (["--material", "Lowfat Milk", "--ms-size", "4"], "--ms-size"),
@@ -1114,14 +1119,22 @@ def test_the_first_correction_can_switch_to_the_dominant_regime():
 
 def test_fit_settings_keep_the_dominant_corrections_apart_from_ms_spp():
     """`dilumen fit`'s settings: --ms-spp sets the corrections where multiple scattering does
-    not dominate; where it does, 4, 8, 16, 16 batches of --ms-dominant-spp paths, whatever
-    --ms-spp (the milks' corrections 1024 → 4096 at the defaults, as before --ms-spp became 2048)."""
-    from dilumen.cli import DOMINANT_SPP, FIT_SPP
-    from fit.multiple import dominant_correction, fit_settings
+    not dominate; where it does, --ms-dominant-batches (4, 8, 16, 32, 64, the last repeated)
+    batches of --ms-dominant-spp paths, whatever --ms-spp (the milks' corrections 1024 → 16384
+    at the defaults); the command line's default schedule is fit.multiple's."""
+    from dilumen.cli import DOMINANT_BATCHES, DOMINANT_SPP, FIT_SPP, MAX_CORRECTIONS, _batches
+    from fit.multiple import DOMINANT_BATCHES as FIT_DOMINANT_BATCHES
+    from fit.multiple import MsSettings, dominant_correction, fit_settings
 
+    assert _batches("--ms-dominant-batches", None) == FIT_DOMINANT_BATCHES
+    assert _batches("--ms-dominant-batches", DOMINANT_BATCHES) == FIT_DOMINANT_BATCHES
+    assert MAX_CORRECTIONS == MsSettings().max_iterations
     for spp in (FIT_SPP, 1024, 64):
         s = fit_settings(spp, 48, 3, DOMINANT_SPP)
         assert (s.spp, s.size, s.seed) == (spp, 48, 3)
-        assert [dominant_correction(s, it).spp for it in (1, 2, 3, 4)] == [1024, 2048, 4096, 4096]
-        assert [dominant_correction(s, it).batches for it in (1, 2, 3, 4)] == [4, 8, 16, 16]
+        assert [dominant_correction(s, it).spp for it in (1, 2, 3, 4, 5, 6)] == [1024, 2048, 4096, 8192, 16384,
+                                                                                16384]
+        assert [dominant_correction(s, it).batches for it in (1, 2, 3, 4, 5)] == [4, 8, 16, 32, 64]
+    fast = fit_settings(FIT_SPP, 64, 0, DOMINANT_SPP, _batches("--ms-dominant-batches", "4,8,16"))
+    assert [dominant_correction(fast, it).batches for it in (1, 2, 3, 4, 5)] == [4, 8, 16, 16, 16]
     assert [dominant_correction(fit_settings(FIT_SPP, 64, 0, 64), it).spp for it in (1, 3)] == [256, 1024]
