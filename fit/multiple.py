@@ -332,7 +332,12 @@ More paths in the late maps (corrections of 4, 8, 16, 32, 64 batches, the late p
 against 32; the default since stop 41, ``DOMINANT_BATCHES``): bench_plan's eight photographs gave at 8.39 ml rms σs / σt / g
 0.8 % / 0.6 % / 0.0011 (R −0.5…−2.3 %, 12 / 12 / 11 of 12 within their 90 % intervals) and at
 16 ml 0.8 % / 0.8 % / 0.0014 (12 / 12 / 9), in 406-561 s per 64×64 image on a machine where the
-schedule before (4, 8, 16, 16, 16) took 243-310 s (README).
+schedule before (4, 8, 16, 16, 16) took 243-310 s (README). Two more photographs of each
+(stop 41): R's σs +0.6 and −3.6 % at 8.39 ml (2.1 std: R over the six −3.6…+0.6 %, mean −1.2 %),
+−1.7 and −0.7 % at 16 ml (mean −0.9 %): R, the channel of least share in the regime, is still
+low by about 1 %, ~0.6 std, with the late pool of 96 batches. Where the schedule is gone through
+needlessly: regular milk (197-304 %) took five corrections, 516 s, for what three gave in 206 s
+(σs within 0.5 % either way).
 
 The linear response holds the fit's weights and takes one Gauss–Newton step; the fit does
 more (it re-weighs the pixels by the map's spread, and where multiple scattering dominates

@@ -58,7 +58,12 @@ published dilution"), espresso gets 8.67 ml (expected 1.25 % in the plan's measu
 0.9 % / 0.9 % / 0.0011 against 0.7 % / 1.1 % / 0.0009). Lowfat milk gets 8.39 ml (1.60 %,
 against 2.26 % at 16 ml); four photographs of each, fitted: 2.01 % against 1.97 % (rms
 1.5 % / 1.1 % / 0.0013 against 1.3 % / 1.2 % / 0.0010), a tie, and the plan's expected errors
-there off by +26 and −13 %. At these amounts the optimum is flat (espresso's
+there off by +26 and −13 %. Planned for the fit of stop 41 (late corrections of 32 and 64
+batches), still 8.39 ml (1.31 % against 1.70 %); six photographs of each: 2.94 % against
+2.00 % (rms 1.1 % / 1.1 % / 0.0012 against 0.9 % / 0.9 % / 0.0014), again not told apart,
+and R's expected std of σs 1.21 % against the 1.71 % the fits report (1.42 and 1.65 % at
+16 ml): the fits scale their covariance by the reduced χ² left after the reweighting, 1.5–1.9
+in R at 8.39 ml, 1.1–1.7 at 16 ml, and the plan, fitting a noiseless photograph, takes it as 1. At these amounts the optimum is flat (espresso's
 finalists at 8–27 ml expect 1.25–1.65 %).
 
 Noise model of the photographs: an HDR merge of a bracket spaced by 2 stops exposes
