@@ -34,7 +34,9 @@ Its 128 seeds took 20 minutes (7–10 s a seed). The single-scattering fit is 41
 σs on them, as on our renderer's photograph (43–51 %). The corrected fit (our renderer's
 map) gives σs −1.7 / −0.7 / −0.6 % and σt −1.2 / −0.2 / −0.3 %; at correction seed 5021,
 σs −0.7 / −1.0 / −0.3 %. So the correction where multiple scattering dominates is not an
-error shared by our two renderers. The quarter's single fit of R fell into the channel's
+error shared by our two renderers. With the late corrections of 32 and 64 batches (stop 41,
+fit.multiple.DOMINANT_BATCHES; mitsuba 3.9.1): σs +0.1 / −0.5 / −0.5 %, σt +0.1 / −0.4 / −0.2 %,
+g within 0.002 (455 s); at seed 5021 σs −0.2 / −0.8 / −0.0 %, σt −0.2 / −0.6 / +0.3 %. The quarter's single fit of R fell into the channel's
 unphysical minimum (σs +73 %, g −1.8): the heavy tail again.
 
 Run: ``python benchmarks/bench_mitsuba_fit.py [WORKDIR]`` (needs ``pip install mitsuba``).
