@@ -421,11 +421,19 @@ def test_expected_std_of_the_corrected_fit_in_its_limits():
     assert not few.dominant and np.all((few.multiple_scattering > 0.1) & (few.multiple_scattering < 0.3))
     mc_var = [e.std["sigma_s"] ** 2 - e.data_std["sigma_s"] ** 2 for e in (few, many)]
     assert np.all(mc_var[0] > 0) and np.all(np.abs(mc_var[0] / mc_var[1] / 4 - 1) < 0.15), mc_var
-    # Above the dominant threshold the fit's regime is planned for: its last corrections'
-    # paths (16 batches of a quarter of --ms-spp), and it needs the tallies' slopes.
+    # Above the dominant threshold the fit's regime is planned for: its last correction's
+    # paths (the schedule's last batches, 64 by default, of a quarter of --ms-spp), and it
+    # needs the tallies' slopes.
     dom = expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3),
                                  MsSettings(size=32, spp=256, dominant_above=0.1), spp=16)
-    assert dom.dominant and dom.fit_spp == 16 * 64
+    assert dom.dominant and dom.fit_spp == 64 * 64
+    short = expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3),
+                                   MsSettings(size=32, spp=256, dominant_above=0.1, dominant_batches=(4, 8, 16)),
+                                   spp=16)
+    assert short.dominant and short.fit_spp == 16 * 64
+    # the Monte Carlo part of the variance falls as 1 / (the last correction's paths)
+    dom_var, short_var = (e.std["sigma_s"] ** 2 - e.data_std["sigma_s"] ** 2 for e in (dom, short))
+    assert np.all(np.abs(short_var / dom_var / 4 - 1) < 0.15), (short_var, dom_var)
     # Synthetic photographs of few paths per pixel (photo_spp) carry their render's noise,
     # which the plan adds to the camera's: the photo's part of the std grows, and goes
     # back to the camera's alone as the paths grow without bound.
