@@ -182,11 +182,7 @@ def run(work: Path | None = None) -> str:
         work = Path(os.environ["DILUMEN_BENCH_WORK"])  # keep the photographs for a rerun
     # DILUMEN_BENCH_MITSUBA_CASES="lowfat milk": re-run only these labels (comma-separated); the
     # section then says which were left out
-    only = [m.strip() for m in os.environ.get("DILUMEN_BENCH_MITSUBA_CASES", "").split(",") if m.strip()]
-    chosen = [c for c in CASES if not only or c[0] in only]
-    if not chosen:
-        raise SystemExit(f"DILUMEN_BENCH_MITSUBA_CASES: none of {only} is one of {[c[0] for c in CASES]}")
-    left_out = [c[0] for c in CASES if c not in chosen]
+    chosen, left_out = bench_multiple.chosen_cases("DILUMEN_BENCH_MITSUBA_CASES", CASES)
     if work is None:
         with tempfile.TemporaryDirectory(prefix="dilumen-mitsuba-") as tmp:
             cases = [_case(Path(tmp), *c) for c in chosen]

@@ -104,6 +104,17 @@ def _case(work: Path, label: str, material: str, volume: float, spp: int, seed: 
     return out
 
 
+def chosen_cases(variable: str, cases: list) -> tuple[list, list]:
+    """The ``cases`` (tuples, named by their first item) that the environment variable
+    ``variable`` names, comma-separated (unset or empty: all), and the names of the others,
+    so that a benchmark's section can say which it left out; none of them named: SystemExit."""
+    only = [m.strip() for m in os.environ.get(variable, "").split(",") if m.strip()]
+    chosen = [c for c in cases if not only or c[0] in only]
+    if not chosen:
+        raise SystemExit(f"{variable}: none of {only} is one of {[c[0] for c in cases]}")
+    return chosen, [c[0] for c in cases if c not in chosen]
+
+
 def _meets(r: dict) -> bool:
     corr = r.get("correction")
     converged = corr is None or (bool(corr.get("converged")) and corr.get("converged_at", 0) <= 5)

@@ -157,11 +157,7 @@ def run(work: Path | None = None) -> str:
     setup.write_text(scene_to_toml(parse_setup(data, "benchmark setup")))
     # DILUMEN_BENCH_PLAN_MATERIALS="Lowfat Milk": re-run only these (comma-separated); the
     # section then says which were left out
-    only = [m.strip() for m in os.environ.get("DILUMEN_BENCH_PLAN_MATERIALS", "").split(",") if m.strip()]
-    chosen = [c for c in CASES if not only or c[0] in only]
-    if not chosen:
-        raise SystemExit(f"DILUMEN_BENCH_PLAN_MATERIALS: none of {only} is one of {[c[0] for c in CASES]}")
-    left_out = [c[0] for c in CASES if c not in chosen]
+    chosen, left_out = bench_multiple.chosen_cases("DILUMEN_BENCH_PLAN_MATERIALS", CASES)
     cases = [_material(work, setup, *c, reuse=reuse) for c in chosen]
     if tmp is not None:
         tmp.cleanup()
