@@ -31,10 +31,19 @@ equation by path tracing (Veach 1997, ch. 3 and 9; Pharr, Jakob & Humphreys, *PB
 - end at the black walls, at the (black) bulb, or by Russian roulette from the second
   scattering on (survival q = min(1, β/β₀), weight 1/q: unbiased).
 
-Every path carries one channel. ``max_order = k`` keeps only paths with at most k
-scattering events (mirror bounces do not count); with all orders, the part of every
-path's contribution due to exactly one scattering event is tallied on the side, so one
-run gives the single-scattering image and the full one from the same paths.
+Every path carries one channel. (All channels on one path — each distance and direction
+drawn for a channel picked at random and weighted by the channels' mean density, the
+balance heuristic of Wilkie et al. 2014's hero wavelength sampling — was tried at stop 42
+and dropped: on lowfat milk, 256 paths per pixel, a run at 64×64 took 0.83-0.93 of the
+time (0.76-0.85 with the derivative tallies), but the median pixel's variance rose
+1.04-1.28× at 32×32, the most in R, whose g of 0.93 lies farthest from the mean of the
+three: no gain in variance per second. The geometry a path shares is not where the time
+goes.)
+
+``max_order = k`` keeps only paths with at most k scattering events (mirror bounces do
+not count); with all orders, the part of every path's contribution due to exactly one
+scattering event is tallied on the side, so one run gives the single-scattering image and
+the full one from the same paths.
 
 The implementation keeps a fixed pool of path slots and starts a new path in a slot as
 soon as its path ends, so every iteration of the jitted loop works on live paths. The
