@@ -65,8 +65,10 @@ from model.scene import default_scene  # noqa: E402
 
 # (label, material, ml in 23 l, the correction's seeds (`dilumen fit --seed`): the first the
 # table's, the others show how far the correction's Monte Carlo noise alone moves σs on the
-# same photographs; two for lowfat milk, whose corrected fits take 6-9 minutes each)
-CASES = [("espresso", "Espresso", 8.0, (0, 5021, 6021, 7021)), ("lowfat milk", "Lowfat Milk", 16.0, (0, 5021))]
+# same photographs; two for espresso and lowfat milk, one for regular milk: the milks' corrected
+# fits take 7-9 minutes each, and each case's Mitsuba seeds about 20)
+CASES = [("espresso", "Espresso", 8.0, (0, 5021)), ("regular milk", "Regular Milk", 15.0, (0,)),
+         ("lowfat milk", "Lowfat Milk", 16.0, (0, 5021))]
 RESOLUTION = (64, 64)
 SPP, SEEDS = 512, 128  # Mitsuba paths per pixel per seed, and seeds (module docstring)
 SEED0 = 5000
