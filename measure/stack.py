@@ -200,6 +200,13 @@ def _parse_manifest(folder: Path) -> dict:
             raise InputError(f"{path}: frame {f['file']!r}: missing exposure")
         if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) or e <= 0:
             raise InputError(f"{path}: frame {f['file']!r}: exposure must be a positive number of seconds, got {e!r}")
+    # one file is one exposure: listed twice it would count its photons twice (or with two times)
+    seen = set()
+    for f in frames:
+        name = Path(f["file"]).as_posix()
+        if name in seen:
+            raise InputError(f"{path}: frame {f['file']!r} is listed more than once")
+        seen.add(name)
     return data
 
 

@@ -289,6 +289,10 @@ def test_bad_stacks_exit_2_naming_the_file(tmp_path, capsys):
     _tiny_frames(tmp_path / "missing")
     (tmp_path / "missing" / "stack.toml").write_text('[[frame]]\nfile = "nope.tif"\nexposure = 0.1\n')
     cases["missing"] = "nope.tif"
+    _tiny_frames(tmp_path / "twice")
+    (tmp_path / "twice" / "stack.toml").write_text('[[frame]]\nfile = "f0.tif"\nexposure = 0.01\n'
+                                                   '[[frame]]\nfile = "./f0.tif"\nexposure = 0.04\n')
+    cases["twice"] = "'./f0.tif' is listed more than once"
     # Every frame clipped everywhere.
     folder = tmp_path / "clipped"
     folder.mkdir()
