@@ -46,6 +46,7 @@ __all__ = ["FitProblem", "build_problem", "to_physical", "to_theta", "glow_shape
            "ms_factor", "ms_growth", "MS_TERMS", "BULB_FLUX_ACCURACY", "inside_tank"]
 
 BULB_FLUX_ACCURACY = 0.005  # relative; the model's sub-pixel bulb flux (tests/test_render.py)
+NO_LIGHT_SNR = 5.0  # a measurement channel whose tank pixels sum to less than this many std holds no light
 # Rows of a multiple-scattering correction (``ms_factor``): r₀, a_k, a_L, a_g per pixel and
 # log σs₀, σt₀, g₀ of the estimate it was rendered at.
 MS_TERMS = 7
@@ -227,6 +228,16 @@ def build_problem(scene: Scene, meas: Bundle, ref: Bundle, model_error: float = 
         log_l_std[ch] = max(np.hypot(stat, flux_accuracy), 1e-9)
     if not mask.any():
         raise InputError(f"{meas.source or 'measurement'}: no pixel is valid in both images")
+    for ch in range(c):
+        # A channel with no light above its noise (a lens cap, a wrong file, a medium that
+        # lets nothing through) holds no evidence: the fit would wander to any σt and report
+        # it with warnings, so it is refused as input.
+        use = mask[ch]
+        signal, noise = m[ch][use].sum(), np.sqrt(vm[ch][use].sum())
+        if not signal > NO_LIGHT_SNR * noise:
+            raise InputError(f"{meas.source or 'measurement'}: no light in channel {meas.channels[ch]} (the tank's "
+                             f"pixels sum to {signal:.3g}, {signal / noise:.2g} times their noise): not a "
+                             "photograph of the lit tank")
     return FitProblem(scene=scene, geom=geom, channels=tuple(scene.channels), shape=(h, w),
                       measurement=np.where(mask, m, 0.0), var_measurement=np.where(mask, vm, np.inf),
                       reference=np.where(usable_r, r, 0.0), var_reference=np.where(usable_r, vr, 0.0), mask=mask,

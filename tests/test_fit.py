@@ -230,11 +230,18 @@ def test_fit_bad_inputs_exit_2(milk_mc, tmp_path, capsys):
     write_exr(zero, np.ones((96, 96, 3), np.float32), scene.channels, {})
     zero_var = tmp_path / "zero_var.exr"
     write_exr(zero_var, np.zeros((96, 96, 3), np.float32), scene.channels, {})
+    # a black frame in one channel: noise about 0, no light (a lens cap, a wrong file)
+    black = np.ones((96, 96, 3), np.float32)
+    black[..., 1] = np.random.default_rng(0).normal(0.0, 1.0, (96, 96))
+    write_exr(tmp_path / "black.exr", black, scene.channels, {})
+    write_exr(tmp_path / "black_var.exr", np.ones((96, 96, 3), np.float32), scene.channels, {})
     cases = [
         (("fit", meas, "--reference", ref, "--setup", str(other)), "resolution"),
         (("fit", meas, "--reference", str(dark), "--setup", str(setup)), "no bulb"),
         (("fit", str(zero), "--variance", str(zero_var), "--reference", ref, "--setup", str(setup)), "zero or negative"),
         (("fit", str(tmp_path / "missing"), "--reference", ref, "--setup", str(setup)), "missing"),
+        (("fit", str(tmp_path / "black.exr"), "--variance", str(tmp_path / "black_var.exr"), "--reference", ref,
+          "--setup", str(setup)), "no light in channel G"),
         (("fit", meas, "--reference", ref, "--setup", str(setup), "--volume-ml", "-1"), "--volume-ml"),
     ]
     for argv, needle in cases:
