@@ -130,6 +130,19 @@ def _gaussian_draws(mean: np.ndarray, cov: np.ndarray, rng, n: int) -> np.ndarra
     return x
 
 
+def _check_estimate(path: Path, ch: str, est: dict) -> None:
+    """The physical range of one channel's estimates: finite values and stds, σa, σs and
+    the stds ≥ 0, |g| < 1 (an exported medium with g = 1.5 is no medium)."""
+    for k in PARAMS:
+        value, std = float(est[k]["value"]), float(est[k].get("std", 0.0))
+        if not (np.isfinite(value) and np.isfinite(std)) or std < 0:
+            raise InputError(f"{path}: estimates.{ch}.{k}: value and std must be finite and the std ≥ 0, "
+                             f"got {value!r} ± {std!r}")
+        if (k == "g" and not -1.0 < value < 1.0) or (k != "g" and value < 0):
+            raise InputError(f"{path}: estimates.{ch}.{k}.value {value!r} is outside its physical range "
+                             f"({'-1 < g < 1' if k == 'g' else '≥ 0'})")
+
+
 def _from_json(path: Path, seed: int) -> MediumEstimate:
     if not path.is_file():
         raise InputError(f"{path}: no such file")
@@ -139,6 +152,8 @@ def _from_json(path: Path, seed: int) -> MediumEstimate:
         raise InputError(f"{path}: not a readable JSON file ({exc.__class__.__name__})") from None
     if not isinstance(data, dict) or not isinstance(data.get("estimates"), dict) or "channels" not in data:
         raise InputError(f"{path}: not a dilumen fit.json or prediction (no 'channels' and 'estimates')")
+    if data.get("units", "1/mm") != "1/mm":
+        raise InputError(f"{path}: units must be '1/mm', got {data['units']!r}")
     channels = tuple(data["channels"])
     rng = np.random.default_rng(seed)
     npz = path.parent / "posterior.npz"
@@ -148,6 +163,7 @@ def _from_json(path: Path, seed: int) -> MediumEstimate:
         for ch in channels:
             est = data["estimates"][ch]
             values.append([float(est[k]["value"]) for k in PARAMS])
+            _check_estimate(path, ch, est)
             if stored is not None and ch in stored:
                 d = np.asarray(stored[ch], float)
                 d = d[rng.choice(len(d), N_DRAWS)] if len(d) != N_DRAWS else d
@@ -158,20 +174,38 @@ def _from_json(path: Path, seed: int) -> MediumEstimate:
                                                                                for k in PARAMS])
                 d = _gaussian_draws(mean, cov, rng, N_DRAWS)
             draws.append(d)
+    except InputError:
+        raise
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{path}: missing or malformed estimate ({exc})") from None
     conc = data.get("concentration")
     fraction = None
     if isinstance(conc, dict):
-        fraction = float(conc["volume_ml"]) / float(conc["total_ml"])
+        try:
+            volume, total = float(conc["volume_ml"]), float(conc["total_ml"])
+        except (KeyError, TypeError, ValueError):
+            raise InputError(f"{path}: concentration needs numbers volume_ml and total_ml, got {conc!r}") from None
+        if not (np.isfinite(volume) and np.isfinite(total) and 0 < volume <= total):
+            raise InputError(f"{path}: concentration: volume_ml {volume!r} must be positive and at most "
+                             f"total_ml {total!r}")
+        fraction = volume / total
     lobe_w = lobe_g = None
     if isinstance(data.get("phase"), dict):
-        lobes = [data["phase"][ch] for ch in channels]
-        k = max(len(x) for x in lobes)
-        lobe_w, lobe_g = np.zeros((len(channels), k)), np.zeros((len(channels), k))
+        try:
+            lobes = [list(data["phase"][ch]) for ch in channels]
+            k = max(len(x) for x in lobes)
+            lobe_w, lobe_g = np.zeros((len(channels), k)), np.zeros((len(channels), k))
+            for c, x in enumerate(lobes):
+                for j, lobe in enumerate(x):
+                    lobe_w[c, j], lobe_g[c, j] = float(lobe["weight"]), float(lobe["g"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"{path}: malformed phase (HG lobes of weight and g per channel: {exc!r})") from None
         for c, x in enumerate(lobes):
-            for j, lobe in enumerate(x):
-                lobe_w[c, j], lobe_g[c, j] = float(lobe["weight"]), float(lobe["g"])
+            # weights written with three digits (1/3 as 0.333) still sum to 1 within 1e-3
+            if not (x and np.all(lobe_w[c] >= 0) and abs(lobe_w[c].sum() - 1.0) < 1e-3
+                    and np.all(np.abs(lobe_g[c]) < 1)):
+                raise InputError(f"{path}: phase.{channels[c]}: HG lobes need weights ≥ 0 that sum to 1 and "
+                                 f"-1 < g < 1, got {x!r}")
     name = data.get("name") or (data.get("material") or {}).get("name") or path.parent.name or path.stem
     return MediumEstimate(name=str(name), channels=channels, draws=np.stack(draws), fraction=fraction,
                           concentration=conc if isinstance(conc, dict) else None, lobe_weights=lobe_w, lobe_g=lobe_g,

@@ -314,3 +314,30 @@ def test_export_of_a_four_channel_fit_is_refused(tmp_path, capsys):
                                             "estimates": {c: est for c in "ABCD"}}))
     assert main(["export", str(d), "--format", "mitsuba"]) == 2
     assert "three channels" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d: d.update(units="1/m"), "units must be '1/mm'"),
+    (lambda d: d["estimates"]["G"]["g"].update(value=1.5), "estimates.G.g.value 1.5 is outside"),
+    (lambda d: d["estimates"]["R"]["sigma_s"].update(value=-1e-3), "estimates.R.sigma_s.value"),
+    (lambda d: d["estimates"]["B"]["sigma_a"].update(std=-1e-4), "estimates.B.sigma_a"),
+    (lambda d: d["estimates"]["B"]["sigma_a"].update(std=float("nan")), "estimates.B.sigma_a"),
+    (lambda d: d["concentration"].update(volume_ml=0.0), "concentration: volume_ml"),
+    (lambda d: d["concentration"].update(volume_ml=3e4), "concentration: volume_ml"),
+    (lambda d: d.update(phase={c: [{"weight": 0.5, "g": 0.9}] for c in "RGB"}), "phase.R: HG lobes"),
+    (lambda d: d.update(phase={c: [{"weight": 1.0}] for c in "RGB"}), "malformed phase"),
+])
+def test_a_fit_file_outside_its_physical_range_exits_2(change, message, tmp_path, capsys):
+    """A fit.json or prediction that no fit could write (a medium with g = 1.5, negative
+    coefficients or stds, another unit, an impossible concentration or phase) is refused
+    by every command that reads one, naming the key, and nothing is written."""
+    folder = fake_fit(tmp_path / "f", [[1e-5, 1e-3, 0.9]] * 3, [[1e-6, 1e-5, 0.01]] * 3)
+    data = json.loads((folder / "fit.json").read_text())
+    change(data)
+    (folder / "fit.json").write_text(json.dumps(data))
+    for argv in (["table", str(folder), "--format", "md"], ["export", str(folder), "--format", "mitsuba", "--out",
+                                                                str(tmp_path / "m.xml")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and "\n" not in err, err
+    assert not (tmp_path / "m.xml").exists()
