@@ -54,7 +54,8 @@ from model.render import restrict_to_pixels
 from .problem import FitProblem, glow_shape, predict_q, to_physical, to_theta
 
 __all__ = ["LsqResult", "bulb_attenuation", "initial_guess", "fit_least_squares", "laplace_draws", "summarize_q",
-           "to_q", "physical_std", "G_SCAN", "sample_pixels", "estimate_excess_noise", "stated_variance", "local_mean"]
+           "to_q", "physical_std", "G_SCAN", "sample_pixels", "estimate_excess_noise", "stated_variance", "local_mean",
+           "bulb_transmittance"]
 
 N_PARAMS = 5  # per channel: σa, σs, g, L and the glow's extinction ratio κ (fit.problem.predict_q)
 N_PRIORS = 3  # residual rows after the pixels: the priors on log L and on κ, the floor σa ≥ 0
@@ -241,6 +242,28 @@ def bulb_attenuation(problem: FitProblem) -> np.ndarray:
             if 0 < t < 1:
                 sigma_t[ch] = max(-np.log(t) / centre_path, 1e-6)
     return sigma_t
+
+
+def bulb_transmittance(problem: FitProblem) -> tuple[np.ndarray, np.ndarray]:
+    """T = Σ measurement / Σ reference over the bulb's core pixels and its std (C,) each; where
+    the bulb's image is too small to cover a pixel wholly (64×64 of the default setup), the
+    pixel it covers most, if at least half; NaN where neither is valid. The medium only
+    attenuates the bulb and the glow in front of it adds less than the attenuation takes
+    (its radiance cannot exceed the bulb's; in a half-covered pixel it would need to be a
+    tenth of the bulb's at T = 0.8), so T above 1 beyond its noise means the two photographs
+    do not belong together: swapped, or the bulb's power or the exposure changed between them."""
+    c = problem.n_channels
+    t, std = np.full(c, np.nan), np.full(c, np.nan)
+    coverage = np.asarray(problem.geom.bulb_coverage).ravel()
+    pixels = problem.bulb_core if problem.bulb_core.any() else (coverage == coverage.max()) & (coverage >= 0.5)
+    for ch in range(c):
+        core = pixels & problem.mask[ch]
+        ref = problem.reference[ch][core].sum()
+        if core.any() and ref > 0:
+            t[ch] = problem.measurement[ch][core].sum() / ref
+            var = problem.var_measurement[ch][core].sum() + t[ch] ** 2 * problem.var_reference[ch][core].sum()
+            std[ch] = np.sqrt(var) / ref
+    return t, std
 
 
 def initial_guess(problem: FitProblem) -> np.ndarray:

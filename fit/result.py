@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .lsq import LsqResult, laplace_draws, summarize_q
+from .lsq import LsqResult, bulb_transmittance, laplace_draws, summarize_q
 from .problem import FitProblem
 
 __all__ = ["fit_summary", "natural_estimates", "posterior_samples", "physical_draws", "CHI2_WARN", "MS_WARN"]
 
 CHI2_WARN = 2.0  # reduced χ² above which the model misses something the noise does not explain
+BULB_DRIFT = 0.02  # the bulb's power and the exposure may differ this much (relative) between the two photographs
 MS_WARN = 0.05  # multiple-scattering share of the glow above which single scattering is not enough
 GAIN_WARN = 0.5  # fixed-point gain of the correction above which the fit says so (fit.multiple.fixed_point_gain)
 # the Monte Carlo ratio correction scaled with σs was shown at 20-25 %, failed at 100-300 %;
@@ -64,6 +65,7 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
     samples = posterior_samples(problem, lsq, seed=seed) if laplace else draws
     phys = physical_draws(samples)
     estimates, diagnostics, warnings, covariance = {}, {}, [], {}
+    transmittance, transmittance_std = bulb_transmittance(problem)
     for c, ch in enumerate(problem.channels):
         # the Laplace summary is centred on the least-squares point, an MCMC one on the median
         est = summarize_q(samples[ch], lsq.q[c] if laplace else None)
@@ -93,7 +95,13 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                 # the glow's fall-off as an extinction, over the bulb's σt (1 for single scattering)
                 "glow_extinction_ratio": {"value": float(np.exp(kappa)), "std": float(np.exp(kappa) * kappa_std)},
                 "multiple_scattering_fraction": None if ms_fraction is None else ms_fraction.get(ch)}
+        t, t_std = transmittance[c], transmittance_std[c]
+        diag["bulb_transmittance"] = None if np.isnan(t) else {"value": float(t), "std": float(t_std)}
         diagnostics[ch] = diag
+        if t > 1 + BULB_DRIFT + 3 * t_std:
+            warnings.append(f"{ch}: the bulb is {t:.3f}x as bright in the measurement as in the reference "
+                            f"(+/- {t_std:.2g}), where a medium can only dim it: are the two photographs swapped, or "
+                            f"did the bulb's power or the exposure change between them?")
         if not diag["converged"]:
             warnings.append(f"{ch}: the least-squares fit did not converge in {diag['steps']} steps")
         if diag["excess_noise_reweighted"] and diag["chi2_reduced_stated_variance"] > CHI2_WARN:

@@ -217,6 +217,47 @@ def check_report(page: str, result: dict, n_channels: int) -> None:
         assert f"{result['estimates'][ch]['sigma_s']['value']:.5g}" in text
 
 
+def test_the_bulbs_transmittance_and_a_swapped_pair(milk_mc, tmp_path, capsys):
+    """The bulb through the medium, Σ measurement / Σ reference over its core, lies between
+    Beer–Lambert's exp(−σt L) (the glow in front of it adds light) and 1 (the glow's
+    radiance cannot exceed the bulb's); photographs given the other way round come out
+    above 1, and the fit says so."""
+    from fit.lsq import bulb_transmittance
+    from fit.problem import build_problem
+    from model.bundle import read_bundle
+
+    scene, folder, truth = milk_mc
+    meas, ref = read_bundle(str(folder / "measurement")), read_bundle(str(folder / "reference"))
+    problem = build_problem(scene, meas, ref)
+    t, t_std = bulb_transmittance(problem)
+    assert not problem.bulb_core.any()  # 96×96: the pixel the bulb covers most (fit.lsq.bulb_transmittance)
+    path = float(np.max(problem.path))
+    beer = np.exp(-(truth["sigma_a"] + truth["sigma_s"]) * path)
+    assert np.all(t_std < 0.01) and np.all(beer - 3 * t_std < t) and np.all(t < 1), (t, t_std, beer)
+    swapped, _ = bulb_transmittance(build_problem(scene, ref, meas))
+    np.testing.assert_allclose(swapped, 1 / t, rtol=1e-9)
+    # At 0.3 ml the bulb is dimmed by 2 %, within the drift allowed (fit.result.BULB_DRIFT):
+    # the fit's warning is shown on a denser medium (σt 2.2e-3 /mm: T ≈ 0.8), the model's photos.
+    geom = prepare_render(scene)
+    names = {}
+    for name, (sa, ss) in {"clear": (0.0, 0.0), "medium": (2e-4, 2e-3)}.items():
+        glow, bulb = render_components(geom, Medium.hg([sa] * 3, [ss] * 3, [0.9] * 3))
+        photo = np.asarray(glow + bulb, np.float64)
+        names[name] = tmp_path / name
+        write_bundle(names[name], photo, (1e-3 * photo) ** 2 + (1e-6 * photo.max()) ** 2, scene.channels, {})
+    for order, bright in (((names["medium"], names["clear"]), False), ((names["clear"], names["medium"]), True)):
+        out = tmp_path / f"fit_{bright}"
+        rc, err = run_cli(capsys, "fit", str(order[0]), "--reference", str(order[1]), "--setup",
+                          str(folder / "setup.toml"), "--no-ms-check", "--out", str(out))
+        assert rc == 0, err
+        result = json.loads((out / "fit.json").read_text())
+        warned = [any(w.startswith(f"{ch}: the bulb is") and "swapped" in w for w in result["warnings"])
+                  for ch in scene.channels]
+        assert warned == [bright] * 3, result["warnings"]
+        for ch in scene.channels:
+            assert (result["diagnostics"][ch]["bulb_transmittance"]["value"] > 1.1) == bright
+
+
 def test_fit_bad_inputs_exit_2(milk_mc, tmp_path, capsys):
     scene, folder, _ = milk_mc
     setup = folder / "setup.toml"
