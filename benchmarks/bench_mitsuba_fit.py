@@ -39,6 +39,13 @@ fit.multiple.DOMINANT_BATCHES; mitsuba 3.9.1): σs +0.1 / −0.5 / −0.5 %, σt
 g within 0.002 (455 s); at seed 5021 σs −0.2 / −0.8 / −0.0 %, σt −0.2 / −0.6 / +0.3 %. The quarter's single fit of R fell into the channel's
 unphysical minimum (σs +73 %, g −1.8): the heavy tail again.
 
+Regular milk at 15 ml (stop 42; 196–300 % multiple scattering, the most of the table's five):
+single scattering σs −47.2 / −46.4 / −38.1 %, g −0.20 / −0.27 / −0.41; corrected (dominant regime)
+σs −0.3 / −0.0 / −0.8 %, σt −0.3 / +0.2 / −0.8 %, g within 0.002, converged at the fifth
+correction (moves 0.89, 1.47, 0.67 std after the second), against −0.2 / +0.5 / −0.1 % on our
+renderer's photograph (bench_multiple). Espresso with stop 41's fit: σs −0.0 / +1.0 / −0.4 %
+(−0.2 / −0.7 / −0.7 % at seed 5021).
+
 Run: ``python benchmarks/bench_mitsuba_fit.py [WORKDIR]`` (needs ``pip install mitsuba``).
 """
 
