@@ -217,7 +217,7 @@ def check_report(page: str, result: dict, n_channels: int) -> None:
         assert f"{result['estimates'][ch]['sigma_s']['value']:.5g}" in text
 
 
-def test_the_bulbs_transmittance_and_a_swapped_pair(milk_mc, tmp_path, capsys):
+def test_the_bulbs_transmittance_and_a_swapped_pair(milk_mc, milk_fit, tmp_path, capsys):
     """The bulb through the medium, Σ measurement / Σ reference over its core, lies between
     Beer–Lambert's exp(−σt L) (the glow in front of it adds light) and 1 (the glow's
     radiance cannot exceed the bulb's); photographs given the other way round come out
@@ -245,17 +245,23 @@ def test_the_bulbs_transmittance_and_a_swapped_pair(milk_mc, tmp_path, capsys):
         photo = np.asarray(glow + bulb, np.float64)
         names[name] = tmp_path / name
         write_bundle(names[name], photo, (1e-3 * photo) ** 2 + (1e-6 * photo.max()) ** 2, scene.channels, {})
-    for order, bright in (((names["medium"], names["clear"]), False), ((names["clear"], names["medium"]), True)):
-        out = tmp_path / f"fit_{bright}"
-        rc, err = run_cli(capsys, "fit", str(order[0]), "--reference", str(order[1]), "--setup",
-                          str(folder / "setup.toml"), "--no-ms-check", "--out", str(out))
-        assert rc == 0, err
-        result = json.loads((out / "fit.json").read_text())
-        warned = [any(w.startswith(f"{ch}: the bulb is") and "swapped" in w for w in result["warnings"])
-                  for ch in scene.channels]
-        assert warned == [bright] * 3, result["warnings"]
-        for ch in scene.channels:
-            assert (result["diagnostics"][ch]["bulb_transmittance"]["value"] > 1.1) == bright
+    right, _ = bulb_transmittance(build_problem(scene, read_bundle(str(names["medium"])),
+                                               read_bundle(str(names["clear"]))))
+    assert np.all((0.7 < right) & (right < 0.9)), right
+    out = tmp_path / "fit_swapped"
+    rc, err = run_cli(capsys, "fit", str(names["clear"]), "--reference", str(names["medium"]), "--setup",
+                      str(folder / "setup.toml"), "--no-ms-check", "--out", str(out))
+    assert rc == 0, err
+    result = json.loads((out / "fit.json").read_text())
+    assert all(any(w.startswith(f"{ch}: the bulb is") and "swapped" in w for w in result["warnings"])
+               for ch in scene.channels), result["warnings"]
+    for c, ch in enumerate(scene.channels):
+        assert result["diagnostics"][ch]["bulb_transmittance"]["value"] == pytest.approx(1 / right[c], rel=1e-6)
+    # the right way round (milk_fit: the same Monte Carlo pair as above) no such warning
+    ordinary = json.loads((milk_fit / "fit.json").read_text())
+    assert not any("swapped" in w for w in ordinary["warnings"])
+    for c, ch in enumerate(scene.channels):
+        assert ordinary["diagnostics"][ch]["bulb_transmittance"]["value"] == pytest.approx(t[c], rel=1e-9)
 
 
 def test_fit_bad_inputs_exit_2(milk_mc, tmp_path, capsys):
