@@ -230,18 +230,29 @@ def bulb_attenuation(problem: FitProblem) -> np.ndarray:
     over the bulb's core pixels (the water path L to its centre); NaN in a channel without
     valid core pixels (a bulb under about two pixels across has none) or whose ratio is not
     in (0, 1)."""
-    c = problem.n_channels
-    sigma_t = np.full(c, np.nan)
+    sigma_t = np.full(problem.n_channels, np.nan)
     if not problem.bulb_core.any():
         return sigma_t
     centre_path = float(np.max(problem.path[problem.bulb_core]))
-    for ch in range(c):
-        core = problem.bulb_core & problem.mask[ch]
-        if core.any():
-            t = problem.measurement[ch][core].sum() / max(problem.reference[ch][core].sum(), 1e-300)
-            if 0 < t < 1:
-                sigma_t[ch] = max(-np.log(t) / centre_path, 1e-6)
+    t, _ = _bulb_ratio(problem, problem.bulb_core)
+    inside = (t > 0) & (t < 1)  # NaN compares False
+    sigma_t[inside] = np.maximum(-np.log(t[inside]) / centre_path, 1e-6)
     return sigma_t
+
+
+def _bulb_ratio(problem: FitProblem, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Σ measurement / Σ reference over ``pixels`` (P,) of the bulb and its std, (C,) each;
+    NaN in a channel without a valid pixel there or without light in the reference."""
+    c = problem.n_channels
+    t, std = np.full(c, np.nan), np.full(c, np.nan)
+    for ch in range(c):
+        use = pixels & problem.mask[ch]
+        ref = problem.reference[ch][use].sum()
+        if use.any() and ref > 0:
+            t[ch] = problem.measurement[ch][use].sum() / ref
+            var = problem.var_measurement[ch][use].sum() + t[ch] ** 2 * problem.var_reference[ch][use].sum()
+            std[ch] = np.sqrt(var) / ref
+    return t, std
 
 
 def bulb_transmittance(problem: FitProblem) -> tuple[np.ndarray, np.ndarray]:
@@ -252,18 +263,9 @@ def bulb_transmittance(problem: FitProblem) -> tuple[np.ndarray, np.ndarray]:
     (its radiance cannot exceed the bulb's; in a half-covered pixel it would need to be a
     tenth of the bulb's at T = 0.8), so T above 1 beyond its noise means the two photographs
     do not belong together: swapped, or the bulb's power or the exposure changed between them."""
-    c = problem.n_channels
-    t, std = np.full(c, np.nan), np.full(c, np.nan)
     coverage = np.asarray(problem.geom.bulb_coverage).ravel()
     pixels = problem.bulb_core if problem.bulb_core.any() else (coverage == coverage.max()) & (coverage >= 0.5)
-    for ch in range(c):
-        core = pixels & problem.mask[ch]
-        ref = problem.reference[ch][core].sum()
-        if core.any() and ref > 0:
-            t[ch] = problem.measurement[ch][core].sum() / ref
-            var = problem.var_measurement[ch][core].sum() + t[ch] ** 2 * problem.var_reference[ch][core].sum()
-            std[ch] = np.sqrt(var) / ref
-    return t, std
+    return _bulb_ratio(problem, pixels)
 
 
 def initial_guess(problem: FitProblem) -> np.ndarray:

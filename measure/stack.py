@@ -187,6 +187,7 @@ def _parse_manifest(folder: Path) -> dict:
     frames = data.get("frame", [])
     if not isinstance(frames, list) or not frames:
         raise InputError(f"{path}: no [[frame]] entries")
+    seen = set()
     for k, f in enumerate(frames):
         if not isinstance(f, dict):
             raise InputError(f"{path}: frame {k} must be a table")
@@ -200,9 +201,7 @@ def _parse_manifest(folder: Path) -> dict:
             raise InputError(f"{path}: frame {f['file']!r}: missing exposure")
         if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) or e <= 0:
             raise InputError(f"{path}: frame {f['file']!r}: exposure must be a positive number of seconds, got {e!r}")
-    # one file is one exposure: listed twice it would count its photons twice (or with two times)
-    seen = set()
-    for f in frames:
+        # one file is one exposure: listed twice it would count its photons twice (or with two times)
         name = Path(f["file"]).as_posix()
         if name in seen:
             raise InputError(f"{path}: frame {f['file']!r} is listed more than once")
