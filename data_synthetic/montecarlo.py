@@ -159,7 +159,7 @@ class MCSettings:
     slots : number of path slots processed together (memory ∝ slots)
     iterations_per_call : loop iterations per jitted call (the progress bar's granularity)
     roulette_floor : smallest survival probability of Russian roulette
-    tallies : also tally the derivatives of every contribution (``_TALLIES``; 1.8-1.9× the time)
+    tallies : also tally the derivatives of every contribution (``_TALLIES``; 1.1-1.2× the time, 1.5-1.9× before stop 43)
     guide : share of the new directions drawn toward the bulb instead of from the phase
         function (``_direction_pdf``; 0: phase sampling alone)
     """
@@ -493,13 +493,13 @@ def _phase_score_g(mu, lobe_w, lobe_g):
     return jnp.sum(lobe_w * dhg, axis=-1) / jnp.maximum(jnp.sum(lobe_w * hg, axis=-1), 1e-30)
 
 
-def _add_tally(tally, c, order, length, score_g):
+def _tally_terms(c, order, length, score_g):
     """The derivative tallies (``_TALLIES``) of a contribution c of ``order`` scattering
-    events, water path ``length`` and phase score ``score_g``."""
+    events, water path ``length`` and phase score ``score_g``: five (slots,) arrays."""
     multiple = (order >= 2).astype(c.dtype) * c
     single = (order == 1).astype(c.dtype) * c
-    return tally + jnp.stack([multiple * order.astype(c.dtype), multiple * length, multiple * score_g,
-                              single * length, single * score_g], axis=-1)
+    return (multiple * order.astype(c.dtype), multiple * length, multiple * score_g, single * length,
+            single * score_g)
 
 
 ALL_ORDERS = 2**30  # the order limit that keeps all orders (``MCSettings.max_order`` None)
@@ -682,12 +682,15 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     # --- derivative tallies of every contribution of this event (``_TALLIES``)
     tally, score_new, length_x = st.tally, st.score_g, st.length + s
     if tallies:
-        tally = _add_tally(tally, emission, st.order, st.length + t_surf, st.score_g)
-        tally = _add_tally(tally, nee_eq, order_s, st.length + t_eq + ell_e,
-                           st.score_g + _phase_score_g(jnp.sum(w_e * w, axis=-1), lobe_w, lobe_g))
+        # Summed as five separate arrays and stacked once: a stack into the (slots, 5)
+        # tally per contribution cost 3 of the 4.3 s the tallies added to a 6.2 s run.
+        terms = [_tally_terms(emission, st.order, st.length + t_surf, st.score_g),
+                 _tally_terms(nee_eq, order_s, st.length + t_eq + ell_e,
+                              st.score_g + _phase_score_g(jnp.sum(w_e * w, axis=-1), lobe_w, lobe_g))]
         for c_k, ell_k, w_k in zip(nee_k, (ell0, ell1, ell2), (w0, w1, w2)):
-            tally = _add_tally(tally, c_k, order_s, length_x + ell_k,
-                               st.score_g + _phase_score_g(jnp.sum(w_k * w, axis=-1), lobe_w, lobe_g))
+            terms.append(_tally_terms(c_k, order_s, length_x + ell_k,
+                                      st.score_g + _phase_score_g(jnp.sum(w_k * w, axis=-1), lobe_w, lobe_g)))
+        tally = tally + jnp.stack([sum(parts) for parts in zip(*terms)], axis=-1)
         score_new = st.score_g + _phase_score_g(mu_new, lobe_w, lobe_g)
 
     # --- update
