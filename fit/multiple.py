@@ -477,8 +477,8 @@ class MsSettings:
         corrections grow from ``spp`` to 16×; `dilumen fit` sets 256, ``fit_settings``: 1024 → 16384), so that
         cheap early maps carry the estimate near the answer and the pooled late ones measure it
     tally_batches : batches of each correction rendered with the derivative tallies, which
-        take 1.1-1.2× the time (1.8-1.9× before stop 43) (the slopes, ratios of ring sums, need fewer paths than the
-        ratio's map); the rest without (None: all, and ``DOMINANT_TALLY_BATCHES`` in
+        take 1.1-1.2× the time (1.8-1.9× before stop 43; the slopes, ratios of ring sums, need
+        fewer paths than the ratio's map); the rest without (None: all, and ``DOMINANT_TALLY_BATCHES`` in
         ``dominant_settings``)
     """
 
