@@ -52,13 +52,23 @@ variance of those totals over the number of paths. Random numbers are a counter-
 hash of (seed, path, event, dimension) (``uniforms``): the same seed, scene and
 settings give the same image bit for bit; another number of slots changes it only by
 the rounding of differently vectorised float32 code.
+
+Every quantity of a path is a separate (slots,) array: positions and directions are
+``Vec``s of three arrays, the HG lobes and the random numbers tuples of arrays, the
+derivative tallies five arrays. (slots, 3) or (slots, k) arrays made XLA's CPU loops run
+along their short last axis, and a stack of the tallies inside the step drew the whole
+step into one fused loop run element by element; the structure of arrays runs a
+256-path batch of lowfat milk 1.5-1.8× faster (stop 44), to the same image within
+float32 rounding.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -71,7 +81,8 @@ from model.medium import Medium
 from model.optics import enter_water, fresnel_reflectance, pixel_directions
 from model.scene import Scene
 
-__all__ = ["MCSettings", "MCResult", "render_mc", "render_glow_orders", "fluence_mc", "sample_hg", "sample_cone", "uniforms"]
+__all__ = ["MCSettings", "MCResult", "Vec", "render_mc", "render_glow_orders", "fluence_mc", "sample_hg", "sample_cone",
+           "uniforms"]
 
 
 # ------------------------------------------------------------------------------ random numbers
@@ -86,21 +97,88 @@ def _lowbias32(x):
     return x ^ (x >> 16)
 
 
+def _uniform_columns(seed: int | Array, path, event, n: int, dtype=jnp.float32) -> tuple[Array, ...]:
+    """``uniforms`` as n separate arrays of the shape of ``path`` (the renderer's form)."""
+    # uint32 arithmetic wraps modulo 2³²: the same key as (seed·0x9E3779B1) & 0xFFFFFFFF on the host
+    seed = jnp.asarray(seed % 2**32 if isinstance(seed, int) else seed).astype(jnp.uint32)
+    key = _lowbias32(jnp.asarray(path).astype(jnp.uint32) ^ (seed * jnp.uint32(0x9E3779B1)))
+    key = _lowbias32(key + jnp.asarray(event).astype(jnp.uint32) * jnp.uint32(0x9E3779B9))
+    scale = jnp.asarray(2.0**-24, dtype)
+    return tuple((_lowbias32(key ^ jnp.uint32((k * 0x85EBCA6B + 0x27D4EB2F) % 2**32)) >> 8).astype(dtype) * scale
+                 for k in range(n))
+
+
 def uniforms(seed: int | Array, path, event, n: int, dtype=jnp.float32):
-    """n uniforms in [0, 1) for each (path, event): a counter-based generator.
+    """n uniforms in [0, 1) for each (path, event): a counter-based generator, shape
+    ``path.shape + (n,)``.
 
     Every number is a hash of (seed, global path index, event number, dimension), so a
     path's random numbers do not depend on how paths are scheduled, and the image for a
     seed is reproducible bit for bit on the same machine. (JAX's threefry costs 22 ns per
     number on this CPU, this 2 ns.)
     """
-    # uint32 arithmetic wraps modulo 2³²: the same key as (seed·0x9E3779B1) & 0xFFFFFFFF on the host
-    seed = jnp.asarray(seed % 2**32 if isinstance(seed, int) else seed).astype(jnp.uint32)
-    key = _lowbias32(jnp.asarray(path).astype(jnp.uint32) ^ (seed * jnp.uint32(0x9E3779B1)))
-    key = _lowbias32(key + jnp.asarray(event).astype(jnp.uint32) * jnp.uint32(0x9E3779B9))
-    dims = jnp.arange(n, dtype=jnp.uint32) * jnp.uint32(0x85EBCA6B) + jnp.uint32(0x27D4EB2F)
-    h = _lowbias32(key[..., None] ^ dims)
-    return (h >> 8).astype(dtype) * jnp.asarray(2.0**-24, dtype)
+    return jnp.stack(_uniform_columns(seed, path, event, n, dtype), axis=-1)
+
+
+# ------------------------------------------------------------------------------ vectors
+
+
+class Vec(NamedTuple):
+    """A 3-vector per path slot as three arrays x, y, z (a structure of arrays), in mm or
+    as a unit direction, in DESIGN.md's tank frame.
+
+    Why not (slots, 3) arrays: XLA's CPU loops run along the last axis, which for those
+    is the three components; with each component a contiguous (slots,) array every
+    operation runs on full vector lanes (sampling the bulb's cone 200 times for 16384
+    slots: 0.069 s against 0.139 s). Multiply by a scalar array as ``v * s``
+    (``s * v`` is a TypeError: JAX refuses tuples as operands).
+    """
+
+    x: Array
+    y: Array
+    z: Array
+
+    @classmethod
+    def of(cls, a) -> "Vec":
+        """From a (..., 3) array."""
+        a = jnp.asarray(a)
+        return cls(a[..., 0], a[..., 1], a[..., 2])
+
+    def array(self) -> Array:
+        """As a (..., 3) array."""
+        return jnp.stack(self, axis=-1)
+
+    def astype(self, dtype) -> "Vec":
+        return Vec(*(jnp.asarray(c).astype(dtype) for c in self))
+
+    def __add__(self, o):
+        return Vec(self.x + o.x, self.y + o.y, self.z + o.z)
+
+    def __sub__(self, o):
+        return Vec(self.x - o.x, self.y - o.y, self.z - o.z)
+
+    def __mul__(self, s):
+        return Vec(self.x * s, self.y * s, self.z * s)
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, s):
+        return Vec(self.x / s, self.y / s, self.z / s)
+
+    def dot(self, o) -> Array:
+        return self.x * o.x + self.y * o.y + self.z * o.z
+
+    def cross(self, o) -> "Vec":
+        return Vec(self.y * o.z - self.z * o.y, self.z * o.x - self.x * o.z, self.x * o.y - self.y * o.x)
+
+    def mirrored(self) -> "Vec":
+        """The mirror image in the plane z = 0 (the front wall's inner face)."""
+        return Vec(self.x, self.y, -self.z)
+
+
+def _where(mask, a, b):
+    """``jnp.where`` over arrays or ``Vec``s alike."""
+    return jax.tree_util.tree_map(lambda u, v: jnp.where(mask, u, v), a, b)
 
 
 # ------------------------------------------------------------------------------ sampling
@@ -115,30 +193,30 @@ def sample_hg(u: Array, g: Array) -> Array:
     return jnp.clip(jnp.where(small, 1.0 - 2.0 * u, mu), -1.0, 1.0)
 
 
-def _onb(n: Array) -> tuple[Array, Array]:
+def _onb(n: Vec) -> tuple[Vec, Vec]:
     """Two unit vectors completing n to an orthonormal basis (Duff et al. 2017, branchless)."""
-    x, y, z = n[..., 0], n[..., 1], n[..., 2]
-    sign = jnp.where(z >= 0, 1.0, -1.0)
-    a = -1.0 / (sign + z)
-    b = x * y * a
-    b1 = jnp.stack([1.0 + sign * x * x * a, sign * b, -sign * x], axis=-1)
-    b2 = jnp.stack([b, sign + y * y * a, -y], axis=-1)
-    return b1, b2
+    sign = jnp.where(n.z >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + n.z)
+    b = n.x * n.y * a
+    return Vec(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x), Vec(b, sign + n.y * n.y * a, -n.y)
 
 
-def _around(axis: Array, cos_t: Array, u_phi: Array) -> Array:
+def _around(axis: Vec, cos_t: Array, u_phi: Array) -> Vec:
     """The unit vector at angle acos(cos_t) from ``axis``, azimuth 2π u_phi."""
     phi = 2.0 * jnp.pi * u_phi - jnp.pi  # in [−π, π) for the bounded polynomials
     sin_t = jnp.sqrt(jnp.maximum(1.0 - cos_t * cos_t, 0.0))
     b1, b2 = _onb(axis)
-    return (sin_t * cos_bounded(phi))[..., None] * b1 + (sin_t * sin_bounded(phi))[..., None] * b2 + cos_t[
-        ..., None] * axis
+    return b1 * (sin_t * cos_bounded(phi)) + b2 * (sin_t * sin_bounded(phi)) + axis * cos_t
 
 
-def sample_cone(u1: Array, u2: Array, axis: Array, one_minus_cos_max: Array) -> tuple[Array, Array]:
-    """Direction uniform within a cone; returns (direction, cos of its angle to the axis)."""
+def sample_cone(u1: Array, u2: Array, axis, one_minus_cos_max: Array):
+    """Direction uniform within a cone; returns (direction, cos of its angle to the axis).
+
+    ``axis`` a ``Vec`` or a (..., 3) array of unit vectors; the direction is of the same kind."""
     cos_t = 1.0 - u1 * one_minus_cos_max
-    return _around(axis, cos_t, u2), cos_t
+    if isinstance(axis, Vec):
+        return _around(axis, cos_t, u2), cos_t
+    return _around(Vec.of(axis), cos_t, u2).array(), cos_t
 
 
 def _hg(mu, g):
@@ -219,6 +297,15 @@ class _Geometry(eqx.Module):
     has_wall: bool = eqx.field(static=True)
     ar_coated: bool = eqx.field(static=True)
 
+    @property
+    def bulb(self) -> Vec:
+        """The bulb's centre."""
+        return Vec.of(self.center)
+
+    def on_wall(self, x, y):
+        """Whether (x, y) lies within the front wall."""
+        return (jnp.abs(x) <= self.half[0]) & (jnp.abs(y) <= self.half[1])
+
 
 def _geometry(scene: Scene) -> _Geometry:
     t = scene.tank
@@ -229,20 +316,22 @@ def _geometry(scene: Scene) -> _Geometry:
                      has_wall=bool(t.wall > 0), ar_coated=bool(t.ar_coated))
 
 
-def _box_exit(p, w, geo: _Geometry):
+def _box_exit(p: Vec, w: Vec, geo: _Geometry):
     """Distance to the black walls (sides, floor, lid, back); the front wall is handled apart."""
     big = 1e30
-    safe = jnp.where(w[..., :2] == 0, 1.0, w[..., :2])
-    target = jnp.where(w[..., :2] > 0, geo.half, -geo.half)
-    t_xy = jnp.where(w[..., :2] == 0, big, (target - p[..., :2]) / safe)
-    t_back = jnp.where(w[..., 2] < 0, (-geo.depth - p[..., 2]) / jnp.where(w[..., 2] < 0, w[..., 2], -1.0), big)
-    return jnp.maximum(jnp.minimum(jnp.min(t_xy, axis=-1), t_back), 0.0)
+
+    def across(pc, wc, half):  # to the wall at ±half ahead along one axis
+        return jnp.where(wc == 0, big, (jnp.where(wc > 0, half, -half) - pc) / jnp.where(wc == 0, 1.0, wc))
+
+    t_back = jnp.where(w.z < 0, (-geo.depth - p.z) / jnp.where(w.z < 0, w.z, -1.0), big)
+    t_xy = jnp.minimum(across(p.x, w.x, geo.half[0]), across(p.y, w.y, geo.half[1]))
+    return jnp.maximum(jnp.minimum(t_xy, t_back), 0.0)
 
 
-def _sphere_hit(p, w, geo: _Geometry):
-    oc = p - geo.center
-    t0 = -jnp.sum(oc * w, axis=-1)
-    b2 = jnp.sum(oc * oc, axis=-1) - t0 * t0
+def _sphere_hit(p: Vec, w: Vec, geo: _Geometry):
+    oc = p - geo.bulb
+    t0 = -oc.dot(w)
+    b2 = oc.dot(oc) - t0 * t0
     h2 = geo.radius**2 - b2
     hit = (h2 > 0) & (t0 > 0)
     return jnp.where(hit, t0 - jnp.sqrt(jnp.maximum(h2, 0.0)), 1e30)
@@ -283,7 +372,7 @@ class CameraRays(eqx.Module):
         col = (pix % self.width).astype(float) + u2 + self.offset[1]
         d = pixel_directions(self.scene.camera, row, col)
         wr = enter_water(self.scene.camera.position, d, self.scene.tank, self.scene.medium_ior)
-        return wr.origin, wr.direction, wr.radiance_factor, pix
+        return Vec.of(wr.origin), Vec.of(wr.direction), wr.radiance_factor, pix
 
 
 class ProbeRays(eqx.Module):
@@ -294,16 +383,17 @@ class ProbeRays(eqx.Module):
 
     def __call__(self, slot, u1, u2):
         cos_t = 1.0 - 2.0 * u1
-        direction = _around(jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), (slot.shape[0], 3)), cos_t, u2)
-        return self.points[slot], direction, jnp.full(slot.shape, 4.0 * jnp.pi), slot
+        zero = jnp.zeros_like(cos_t)
+        direction = _around(Vec(zero, zero, zero + 1.0), cos_t, u2)
+        return Vec.of(self.points[slot]), direction, jnp.full(slot.shape, 4.0 * jnp.pi), slot
 
 
 # ------------------------------------------------------------------------------ the loop
 
 
 class _State(eqx.Module):
-    pos: Array
-    dir: Array
+    pos: Vec
+    dir: Vec
     beta: Array
     beta0: Array
     order: Array  # scattering events so far
@@ -318,7 +408,7 @@ class _State(eqx.Module):
     direct: Array  # ... from no scattering event
     length: Array  # water path length of the path so far, mm (the derivative tallies)
     score_g: Array  # Σ ∂ log p(μ_i) / ∂g over its sampled directions so far
-    tally: Array  # (slots, 5) derivative tallies of this path's contribution (``_TALLIES``)
+    tally: tuple  # five (slots,) arrays: the derivative tallies of this path's contribution (``_TALLIES``)
     channel: Array
     pixel: Array
     alive: Array
@@ -378,25 +468,25 @@ def _start_paths(st: _State, mask, rays, n_paths, n_channels, n_sources):
     channel = (index % n_channels).astype(jnp.int32)
     sample = index // n_channels
     source = sample % n_sources
+    dtype = st.beta.dtype
     if rays.stratified:
-        u = _stratified_start(st.seed, source, sample // n_sources, st.pos.dtype)
+        u = _stratified_start(st.seed, source, sample // n_sources, dtype)
     else:
-        u = uniforms(st.seed, index, jnp.zeros_like(index), 2, st.pos.dtype)
+        u = uniforms(st.seed, index, jnp.zeros_like(index), 2, dtype)
     o, d, w, pix = rays(source, u[:, 0], u[:, 1])
-    dtype = st.pos.dtype
     zero = jnp.zeros_like(st.beta)
     fresh = dict(pos=o.astype(dtype), dir=d.astype(dtype), beta=w.astype(dtype),
                  beta0=jnp.maximum(w.astype(dtype), 1e-30), order=jnp.zeros_like(st.order),
                  mirror=jnp.zeros_like(st.mirror), mirror_prob=zero, pdf_phase=zero, pdf_direct=zero,
                  pdf_mirror1=zero, pdf_mirror2=zero, total=zero, single=zero, direct=zero, length=zero,
-                 score_g=zero, tally=jnp.zeros_like(st.tally), channel=channel,
+                 score_g=zero, tally=tuple(zero for _ in st.tally), channel=channel,
                  pixel=pix.astype(jnp.int32), alive=w > 0, path_id=index.astype(st.path_id.dtype),
                  event=jnp.ones_like(st.event))
 
     def pick(name):
         new, old = fresh[name], getattr(st, name)
-        m = start.reshape(start.shape + (1,) * (old.ndim - 1))
-        return jnp.where(m, new, old)
+        return jax.tree_util.tree_map(lambda n, o: jnp.where(start.reshape(start.shape + (1,) * (o.ndim - 1)), n, o),
+                                      new, old)
 
     st = eqx.tree_at(lambda t: tuple(getattr(t, n) for n in _RESET), st, tuple(pick(n) for n in _RESET))
     return eqx.tree_at(lambda t: t.next_path, st, st.next_path + jnp.sum(start))
@@ -407,34 +497,34 @@ def _finish_paths(st: _State, ending):
     glow = st.total - st.direct
     vals = jnp.stack([st.total, st.total**2, st.single, st.single**2, st.direct, glow * glow], axis=-1)
     if st.acc.shape[-1] > vals.shape[-1]:  # the derivative tallies too
-        vals = jnp.concatenate([vals, st.tally], axis=-1)
+        vals = jnp.concatenate([vals, jnp.stack(st.tally, axis=-1)], axis=-1)
     vals = jnp.where(ending[:, None], vals, 0.0)
     acc = st.acc.at[st.pixel, st.channel].add(vals.astype(st.acc.dtype))
     return eqx.tree_at(lambda s: s.acc, st, acc)
 
 
-def _cone(x, center, radius):
+def _cone(x: Vec, center: Vec, radius):
     """Axis, 1 − cos(half-angle) and solid angle of the cone a sphere subtends from x."""
     rel = center - x
-    d = jnp.sqrt(jnp.sum(rel * rel, axis=-1))
+    d = jnp.sqrt(rel.dot(rel))
     sin2 = jnp.minimum((radius / d) ** 2, 1.0)
     one_minus_cos = sin2 / (1.0 + jnp.sqrt(1.0 - sin2))
-    return rel / d[:, None], one_minus_cos, 2.0 * jnp.pi * one_minus_cos, d
+    return rel / d, one_minus_cos, 2.0 * jnp.pi * one_minus_cos, d
 
 
-def _cone_pdf(direction, axis, one_minus_cos, solid):
-    inside = jnp.sum(direction * axis, axis=-1) >= 1.0 - one_minus_cos
+def _cone_pdf(direction: Vec, axis: Vec, one_minus_cos, solid):
+    inside = direction.dot(axis) >= 1.0 - one_minus_cos
     return jnp.where(inside & (solid > 0), 1.0 / jnp.maximum(solid, 1e-30), 0.0)
 
 
-def _outer_face_axis(x, geo: _Geometry):
+def _outer_face_axis(x: Vec, geo: _Geometry):
     """Direction from x whose path through the glass, reflected at its outer face, meets the
     bulb's centre; and the water path length along it (Newton on sin θ, convex: from above)."""
-    c = geo.center
-    z_sum = -x[:, 2] - c[2]
-    horiz = c[:2] - x[:, :2]
-    rho = jnp.sqrt(jnp.sum(horiz * horiz, axis=-1))
-    h_dir = horiz / jnp.maximum(rho, 1e-12)[:, None]
+    c = geo.bulb
+    z_sum = -x.z - c.z
+    hx, hy = c.x - x.x, c.y - x.y
+    rho = jnp.sqrt(hx * hx + hy * hy)
+    rho_safe = jnp.maximum(rho, 1e-12)
     k = geo.n_water / geo.n_glass
     s = rho / jnp.sqrt(rho * rho + z_sum * z_sum)
     for _ in range(6):
@@ -444,53 +534,53 @@ def _outer_face_axis(x, geo: _Geometry):
         df = z_sum / cw**3 + 2.0 * geo.wall * k / cg**3
         s = jnp.clip(s - f / df, 0.0, 1.0 - 1e-7)
     cw = jnp.sqrt(1.0 - s * s)
-    axis = jnp.concatenate([s[:, None] * h_dir, cw[:, None]], axis=-1)
-    return axis, z_sum / cw
+    return Vec(s * (hx / rho_safe), s * (hy / rho_safe), cw), z_sum / cw
 
 
-def _via_wall(x, omega, face, geo: _Geometry):
+def _via_wall(x: Vec, omega: Vec, face, geo: _Geometry):
     """Trace x → front wall → (inner face 1 or outer face 2) → back into the water → bulb.
 
     Returns (reaches_bulb, water path length, reflectance of that bounce).
     """
-    up = omega[:, 2] > 1e-9
-    t1 = -x[:, 2] / jnp.where(up, omega[:, 2], 1.0)
-    p1 = x + t1[:, None] * omega
-    cos_w = jnp.clip(omega[:, 2], 0.0, 1.0)
+    up = omega.z > 1e-9
+    t1 = -x.z / jnp.where(up, omega.z, 1.0)
+    p1 = x + omega * t1
+    cos_w = jnp.clip(omega.z, 0.0, 1.0)
     r_b, r_a, cos_g = _wall_reflection(cos_w, geo)
     if face == 1:
-        p3 = p1
+        p3x, p3y = p1.x, p1.y
         refl = r_b
         ok = up
     else:
         k = geo.n_water / geo.n_glass
         tan_g = k * jnp.sqrt(jnp.maximum(1.0 - cos_w**2, 0.0)) / jnp.maximum(cos_g, 1e-12)
-        horiz = omega[:, :2] / jnp.maximum(jnp.sqrt(jnp.sum(omega[:, :2] ** 2, axis=-1)), 1e-30)[:, None]
-        p2_xy = p1[:, :2] + (geo.wall * tan_g)[:, None] * horiz
-        p3_xy = p1[:, :2] + (2.0 * geo.wall * tan_g)[:, None] * horiz
-        p3 = jnp.concatenate([p3_xy, jnp.zeros_like(p3_xy[:, :1])], axis=-1)
+        h = jnp.maximum(jnp.sqrt(omega.x**2 + omega.y**2), 1e-30)
+        hx, hy = omega.x / h, omega.y / h
+        shift = geo.wall * tan_g
+        p3x, p3y = p1.x + (2.0 * shift) * hx, p1.y + (2.0 * shift) * hy
         refl = (1.0 - r_b) ** 2 * r_a
-        ok = up & jnp.all(jnp.abs(p2_xy) <= geo.half, axis=-1) & (geo.wall > 0)
-    ok = ok & jnp.all(jnp.abs(p1[:, :2]) <= geo.half, axis=-1) & jnp.all(jnp.abs(p3[:, :2]) <= geo.half, axis=-1)
+        ok = up & geo.on_wall(p1.x + shift * hx, p1.y + shift * hy) & (geo.wall > 0)
+    ok = ok & geo.on_wall(p1.x, p1.y) & geo.on_wall(p3x, p3y)
     ok = ok & (_sphere_hit(x, omega, geo) >= t1)  # the bulb does not stand in the way
-    down = omega * jnp.asarray([1.0, 1.0, -1.0], omega.dtype)
-    t3 = _sphere_hit(p3, down, geo)
+    t3 = _sphere_hit(Vec(p3x, p3y, jnp.zeros_like(p3x)), omega.mirrored(), geo)
     hits = ok & (t3 < 1e29)
     return hits, t1 + jnp.where(hits, t3, 0.0), refl
 
 
 def _phase(mu, lobe_w, lobe_g):
-    return jnp.sum(lobe_w * _hg(mu[:, None], lobe_g), axis=-1)
+    """The HG mixture at cos θ = mu; ``lobe_w``, ``lobe_g`` tuples of (slots,) arrays, one per lobe."""
+    return sum(w * _hg(mu, g) for w, g in zip(lobe_w, lobe_g))
 
 
 def _phase_score_g(mu, lobe_w, lobe_g):
     """∂ log p(μ) / ∂g, every lobe's g moved together: for one HG lobe
     −2g / (1 − g²) − 3 (g − μ) / (1 + g² − 2gμ)."""
-    g = lobe_g
-    d = 1.0 + g * g - 2.0 * g * mu[:, None]
-    hg = _hg(mu[:, None], g)
-    dhg = hg * (-2.0 * g / jnp.maximum(1.0 - g * g, 1e-12) - 3.0 * (g - mu[:, None]) / d)
-    return jnp.sum(lobe_w * dhg, axis=-1) / jnp.maximum(jnp.sum(lobe_w * hg, axis=-1), 1e-30)
+    value, slope = 0.0, 0.0
+    for w, g in zip(lobe_w, lobe_g):
+        hg = _hg(mu, g)
+        value = value + w * hg
+        slope = slope + w * (hg * (-2.0 * g / jnp.maximum(1.0 - g * g, 1e-12) - 3.0 * (g - mu) / (1.0 + g * g - 2.0 * g * mu)))
+    return slope / jnp.maximum(value, 1e-30)
 
 
 def _tally_terms(c, order, length, score_g):
@@ -506,7 +596,7 @@ ALL_ORDERS = 2**30  # the order limit that keeps all orders (``MCSettings.max_or
 GUIDE_ANGLE = 0.5 * np.pi  # the widest angle from the bulb of a guided direction
 
 
-def _direction_pdf(direction, phase_pdf, axis, guide: float):
+def _direction_pdf(direction: Vec, phase_pdf, axis: Vec, guide: float):
     """Solid-angle pdf of a new direction drawn from the phase function (pdf ``phase_pdf``)
     with probability 1 − ``guide`` and toward the bulb (``axis``) with probability ``guide``:
     the angle ψ from the axis uniform in [0, GUIDE_ANGLE], density 1 / (2π GUIDE_ANGLE sin ψ).
@@ -516,8 +606,9 @@ def _direction_pdf(direction, phase_pdf, axis, guide: float):
     makes h small only rarely (density ∝ h): the excess of multiple scattering then rides
     on rare near misses with an estimate whose variance grows as log(1/radius). A density
     ∝ 1 / ψ ∝ 1 / h cancels that 1 / h."""
-    cos_psi = jnp.sum(direction * axis, axis=-1)
-    sin_psi = jnp.maximum(jnp.linalg.norm(jnp.cross(direction, axis), axis=-1), 1e-7)  # exact near ψ = 0
+    cos_psi = direction.dot(axis)
+    normal = direction.cross(axis)
+    sin_psi = jnp.maximum(jnp.sqrt(normal.dot(normal)), 1e-7)  # exact near ψ = 0
     toward = jnp.where(cos_psi >= np.cos(GUIDE_ANGLE) - 1e-7, 1.0 / (2.0 * np.pi * GUIDE_ANGLE * sin_psi), 0.0)
     return (1.0 - guide) * phase_pdf + guide * toward
 
@@ -525,12 +616,13 @@ def _direction_pdf(direction, phase_pdf, axis, guide: float):
 def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: float, tallies: bool = False,
           guide: float = 0.0):
     """One event for every live path."""
-    u = uniforms(st.seed, st.path_id, st.event, 17, st.pos.dtype)
+    u = _uniform_columns(st.seed, st.path_id, st.event, 17, st.beta.dtype)
     c = st.channel
     sigma_t = par.sigma_t[c]
     albedo = par.albedo[c]
-    lobe_w = par.lobe_w[c]
-    lobe_g = par.lobe_g[c]
+    lobes = range(par.lobe_w.shape[-1])
+    lobe_w = tuple(par.lobe_w[:, k][c] for k in lobes)
+    lobe_g = tuple(par.lobe_g[:, k][c] for k in lobes)
     radiance = par.radiance[c]
     p, w = st.pos, st.dir
     alive = st.alive
@@ -538,8 +630,8 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     # Nearest surface: black walls, the bulb, or the front wall (only when heading to it).
     t_box = _box_exit(p, w, geo)
     t_bulb = _sphere_hit(p, w, geo)
-    to_front = w[:, 2] > 0
-    t_front = jnp.where(to_front, -p[:, 2] / jnp.where(to_front, w[:, 2], 1.0), 1e30)
+    to_front = w.z > 0
+    t_front = jnp.where(to_front, -p.z / jnp.where(to_front, w.z, 1.0), 1e30)
     t_surf = jnp.minimum(jnp.minimum(t_box, t_bulb), t_front)
     at_front = to_front & (t_front <= jnp.minimum(t_box, t_bulb))
     at_bulb = (t_bulb <= jnp.minimum(t_box, t_front)) & ~at_front
@@ -562,9 +654,9 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     # toward the front wall, or no scattering at all once max_order is reached.
     forced = can_scatter & ~at_front
     one_minus_t = -jnp.expm1(-sigma_t * t_surf)
-    s_forced = jnp.where(sigma_t > 0, -jnp.log1p(-u[:, 0] * one_minus_t) / jnp.where(sigma_t > 0, sigma_t, 1.0),
-                         u[:, 0] * t_surf)
-    s_free = -jnp.log1p(-u[:, 0]) / jnp.maximum(sigma_t, 1e-30)
+    s_forced = jnp.where(sigma_t > 0, -jnp.log1p(-u[0] * one_minus_t) / jnp.where(sigma_t > 0, sigma_t, 1.0),
+                         u[0] * t_surf)
+    s_free = -jnp.log1p(-u[0]) / jnp.maximum(sigma_t, 1e-30)
     scatters = alive & jnp.where(forced, one_minus_t > 0, can_scatter & (s_free < t_surf))
     s = jnp.where(forced, s_forced, s_free)
     beta = jnp.where(forced, st.beta * one_minus_t, jnp.where(can_scatter, st.beta, st.beta * transmit))
@@ -577,22 +669,22 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
         dens = sigma_t * jnp.exp(-sigma_t * t)
         return jnp.where(forced, dens / jnp.maximum(one_minus_t, 1e-30), dens)
 
-    rel_c = geo.center - p
-    t0_eq = jnp.sum(rel_c * w, axis=-1)
-    s_eq = jnp.sqrt(jnp.maximum(jnp.sum(rel_c * rel_c, axis=-1) - t0_eq**2, 0.0) + geo.radius**2)
+    rel_c = geo.bulb - p
+    t0_eq = rel_c.dot(w)
+    s_eq = jnp.sqrt(jnp.maximum(rel_c.dot(rel_c) - t0_eq**2, 0.0) + geo.radius**2)
     chi_a = atan_fast(-t0_eq / s_eq)
     chi_b = atan_fast((jnp.minimum(t_surf, 1e7) - t0_eq) / s_eq)
-    chi = chi_a + u[:, 13] * (chi_b - chi_a)
+    chi = chi_a + u[13] * (chi_b - chi_a)
     t_eq = jnp.clip(t0_eq + s_eq * sin_bounded(chi) / cos_bounded(chi), 0.0, t_surf)
 
     def pdf_equiangular(t):
         return s_eq / jnp.maximum((chi_b - chi_a) * (s_eq**2 + (t - t0_eq) ** 2), 1e-30)
 
-    x_eq = p + t_eq[:, None] * w
-    axis_e, omc_e, cone_e, d_e = _cone(x_eq, geo.center, geo.radius)
-    w_e, cos_e = sample_cone(u[:, 14], u[:, 15], axis_e, omc_e)
+    x_eq = p + w * t_eq
+    axis_e, omc_e, cone_e, d_e = _cone(x_eq, geo.bulb, geo.radius)
+    w_e, cos_e = sample_cone(u[14], u[15], axis_e, omc_e)
     ell_e = d_e * cos_e - jnp.sqrt(jnp.maximum(geo.radius**2 - d_e * d_e * (1.0 - cos_e * cos_e), 0.0))
-    p_e = _phase(jnp.sum(w_e * w, axis=-1), lobe_w, lobe_g)
+    p_e = _phase(w_e.dot(w), lobe_w, lobe_g)
     pe_eq, pe_col = pdf_equiangular(t_eq), pdf_collision(t_eq)
     dir_e = _direction_pdf(w_e, p_e, axis_e, guide)
     weight_e = pe_eq / jnp.maximum(pe_col * (1.0 + cone_e * dir_e) + pe_eq, 1e-30)
@@ -601,29 +693,28 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     nee_eq = jnp.where(alive & can_scatter & (one_minus_t > 0) & (albedo > 0), nee_eq, 0.0)
 
     # --- scattering vertex: three light-sampling strategies, each MIS-weighted against phase sampling.
-    x = p + s[:, None] * w
+    x = p + w * s
     beta_s = beta * albedo
     order_s = st.order + 1
     rho_eq = pdf_equiangular(s) / jnp.maximum(pdf_collision(s), 1e-30)
-    axis0, omc0, cone0, d0 = _cone(x, geo.center, geo.radius)
-    w0, cos0 = sample_cone(u[:, 1], u[:, 2], axis0, omc0)
+    axis0, omc0, cone0, d0 = _cone(x, geo.bulb, geo.radius)
+    w0, cos0 = sample_cone(u[1], u[2], axis0, omc0)
     ell0 = d0 * cos0 - jnp.sqrt(jnp.maximum(geo.radius**2 - d0 * d0 * (1.0 - cos0 * cos0), 0.0))
-    p0 = _phase(jnp.sum(w0 * w, axis=-1), lobe_w, lobe_g)
+    p0 = _phase(w0.dot(w), lobe_w, lobe_g)
     light0 = p0 * cone0 * jnp.exp(-sigma_t * ell0) / ((1.0 + rho_eq) + cone0 * _direction_pdf(w0, p0, axis0, guide))
-    image1 = geo.center * jnp.asarray([1.0, 1.0, -1.0], x.dtype)
-    axis1, omc1, cone1, _ = _cone(x, image1, geo.radius)
-    w1, _ = sample_cone(u[:, 7], u[:, 8], axis1, omc1)
+    axis1, omc1, cone1, _ = _cone(x, geo.bulb.mirrored(), geo.radius)
+    w1, _ = sample_cone(u[7], u[8], axis1, omc1)
     hit1, ell1, refl1 = _via_wall(x, w1, 1, geo)
-    p1 = _phase(jnp.sum(w1 * w, axis=-1), lobe_w, lobe_g)
+    p1 = _phase(w1.dot(w), lobe_w, lobe_g)
     light1 = jnp.where(hit1, p1 * refl1 * cone1 * jnp.exp(-sigma_t * ell1)
                        / (1.0 + cone1 * _direction_pdf(w1, p1, axis0, guide) * refl1), 0.0)
     axis2, path2 = _outer_face_axis(x, geo)
     sin2 = jnp.minimum((1.25 * geo.radius / path2) ** 2, 1.0)
     omc2 = sin2 / (1.0 + jnp.sqrt(1.0 - sin2))
     cone2 = jnp.where(geo.wall > 0, 2.0 * jnp.pi * omc2, 0.0)
-    w2, _ = sample_cone(u[:, 9], u[:, 10], axis2, omc2)
+    w2, _ = sample_cone(u[9], u[10], axis2, omc2)
     hit2, ell2, refl2 = _via_wall(x, w2, 2, geo)
-    p2 = _phase(jnp.sum(w2 * w, axis=-1), lobe_w, lobe_g)
+    p2 = _phase(w2.dot(w), lobe_w, lobe_g)
     light2 = jnp.where(hit2 & (cone2 > 0),
                        p2 * refl2 * cone2 * jnp.exp(-sigma_t * ell2)
                        / (1.0 + cone2 * _direction_pdf(w2, p2, axis0, guide) * refl2), 0.0)
@@ -632,65 +723,65 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     # New direction: from the HG mixture (pick a lobe, then its cos θ) or, with probability
     # ``guide``, toward the bulb (``_direction_pdf``); the pdfs of all strategies for it are
     # kept for the MIS weight of a later hit.
-    cum = jnp.cumsum(lobe_w, axis=-1)
-    lobe = jnp.sum(u[:, 3:4] * cum[:, -1:] > cum, axis=-1)
-    g_pick = jnp.take_along_axis(lobe_g, jnp.minimum(lobe, lobe_g.shape[-1] - 1)[:, None], axis=-1)[:, 0]
-    mu_hg = sample_hg(u[:, 4], g_pick)
+    cum = list(itertools.accumulate(lobe_w))
+    g_pick = lobe_g[-1]
+    for k in reversed(lobes[:-1]):  # the first lobe whose cumulative weight reaches u
+        g_pick = jnp.where(u[3] * cum[-1] <= cum[k], lobe_g[k], g_pick)
+    mu_hg = sample_hg(u[4], g_pick)
     # (``guide`` is traced, so runs with and without guiding share the compiled loop; at 0 the
     # mixture is the phase function's own sampling.)
-    guided = u[:, 16] < guide
-    w_new = jnp.where(guided[:, None], _around(axis0, cos_bounded(u[:, 4] * GUIDE_ANGLE), u[:, 5]),
-                      _around(w, mu_hg, u[:, 5]))
-    mu_new = jnp.clip(jnp.sum(w_new * w, axis=-1), -1.0, 1.0)
+    guided = u[16] < guide
+    w_new = _where(guided, _around(axis0, cos_bounded(u[4] * GUIDE_ANGLE), u[5]), _around(w, mu_hg, u[5]))
+    mu_new = jnp.clip(w_new.dot(w), -1.0, 1.0)
     phase_new = _phase(mu_new, lobe_w, lobe_g)
-    pdf_new = _direction_pdf(w_new, phase_new / cum[:, -1], axis0, guide)
+    pdf_new = _direction_pdf(w_new, phase_new / cum[-1], axis0, guide)
     beta_s = beta_s * phase_new / jnp.maximum(pdf_new, 1e-30)
     pdf_c0 = _cone_pdf(w_new, axis0, omc0, cone0) * (1.0 + rho_eq)
     pdf_c1 = _cone_pdf(w_new, axis1, omc1, cone1)
     pdf_c2 = _cone_pdf(w_new, axis2, omc2, cone2)
     # Russian roulette from the second scattering on.
     q = jnp.clip(beta_s / st.beta0, roulette_floor, 1.0)
-    survive = (order_s < 2) | (u[:, 6] < q)
+    survive = (order_s < 2) | (u[6] < q)
     beta_s = jnp.where(order_s < 2, beta_s, beta_s / q)
 
     # --- front wall reached without scattering: reflect (slab) or leave
-    cos_w = jnp.clip(w[:, 2], 0.0, 1.0)
+    cos_w = jnp.clip(w.z, 0.0, 1.0)
     r_b, r_a, cos_g = _wall_reflection(cos_w, geo)
     t_b = 1.0 - r_b
     p_second = t_b * t_b * r_a / jnp.maximum(1.0 - r_a * r_b, 1e-30)
-    u_r = u[:, 11]
+    u_r = u[11]
     first = u_r < r_b
     second = ~first & (u_r < r_b + p_second)
     ratio = jnp.clip(r_a * r_b, 1e-30, 1.0 - 1e-12)
-    passes = 1.0 + jnp.floor(jnp.log(jnp.maximum(u[:, 12], 1e-30)) / jnp.log(ratio))
+    passes = 1.0 + jnp.floor(jnp.log(jnp.maximum(u[12], 1e-30)) / jnp.log(ratio))
     passes = jnp.where(r_a * r_b > 1e-30, passes, 1.0)
     k_glass = geo.n_water / geo.n_glass
     tan_g = k_glass * jnp.sqrt(jnp.maximum(1.0 - cos_w**2, 0.0)) / jnp.maximum(cos_g, 1e-12)
-    horiz = w[:, :2] / jnp.maximum(jnp.sqrt(jnp.sum(w[:, :2] ** 2, axis=-1)), 1e-30)[:, None]
-    wall_point = p + t_front[:, None] * w
-    on_wall = jnp.all(jnp.abs(wall_point[:, :2]) <= geo.half, axis=-1)
-    inner_xy = wall_point[:, :2] + (geo.wall * tan_g)[:, None] * horiz
-    inner_ok = jnp.all(jnp.abs(inner_xy) <= geo.half, axis=-1)
-    wall_xy = wall_point[:, :2] + jnp.where(second, 2.0 * geo.wall * passes * tan_g, 0.0)[:, None] * horiz
-    inside = on_wall & jnp.all(jnp.abs(wall_xy) <= geo.half, axis=-1) & (first | inner_ok)
+    h = jnp.maximum(jnp.sqrt(w.x**2 + w.y**2), 1e-30)
+    hx, hy = w.x / h, w.y / h
+    wall_point = p + w * t_front
+    on_wall = geo.on_wall(wall_point.x, wall_point.y)
+    inner_ok = geo.on_wall(wall_point.x + (geo.wall * tan_g) * hx, wall_point.y + (geo.wall * tan_g) * hy)
+    shift = jnp.where(second, 2.0 * geo.wall * passes * tan_g, 0.0)
+    wall_pos = Vec(wall_point.x + shift * hx, wall_point.y + shift * hy, jnp.zeros_like(shift))
+    inside = on_wall & geo.on_wall(wall_pos.x, wall_pos.y) & (first | inner_ok)
     reflects = alive & ~scatters & at_front & (first | second) & inside
-    wall_pos = jnp.concatenate([wall_xy, jnp.zeros_like(wall_xy[:, :1])], axis=-1)
-    wall_dir = w * jnp.asarray([1.0, 1.0, -1.0], w.dtype)
+    wall_dir = w.mirrored()
     kind = jnp.where(first, 1, jnp.where(passes == 1, 2, 3)).astype(st.mirror.dtype)
     kind_prob = jnp.where(first, r_b, t_b * t_b * r_a)
 
     # --- derivative tallies of every contribution of this event (``_TALLIES``)
     tally, score_new, length_x = st.tally, st.score_g, st.length + s
     if tallies:
-        # Summed as five separate arrays and stacked once: a stack into the (slots, 5)
-        # tally per contribution cost 3 of the 4.3 s the tallies added to a 6.2 s run.
+        # Five separate (slots,) arrays, never stacked in the step: XLA fuses the terms'
+        # whole computation into a stack, then runs it element by element.
         terms = [_tally_terms(emission, st.order, st.length + t_surf, st.score_g),
                  _tally_terms(nee_eq, order_s, st.length + t_eq + ell_e,
-                              st.score_g + _phase_score_g(jnp.sum(w_e * w, axis=-1), lobe_w, lobe_g))]
+                              st.score_g + _phase_score_g(w_e.dot(w), lobe_w, lobe_g))]
         for c_k, ell_k, w_k in zip(nee_k, (ell0, ell1, ell2), (w0, w1, w2)):
             terms.append(_tally_terms(c_k, order_s, length_x + ell_k,
-                                      st.score_g + _phase_score_g(jnp.sum(w_k * w, axis=-1), lobe_w, lobe_g)))
-        tally = tally + jnp.stack([sum(parts) for parts in zip(*terms)], axis=-1)
+                                      st.score_g + _phase_score_g(w_k.dot(w), lobe_w, lobe_g)))
+        tally = tuple(t + sum(parts) for t, parts in zip(tally, zip(*terms)))
         score_new = st.score_g + _phase_score_g(mu_new, lobe_w, lobe_g)
 
     # --- update
@@ -702,9 +793,7 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     new_alive = alive & (cont | reflects)
 
     def choose(on_scatter, on_reflect, otherwise):
-        cs = cont.reshape(cont.shape + (1,) * (jnp.ndim(on_scatter) - 1))
-        rf = reflects.reshape(cs.shape)
-        return jnp.where(cs, on_scatter, jnp.where(rf, on_reflect, otherwise))
+        return _where(cont, on_scatter, _where(reflects, on_reflect, otherwise))
 
     updates = dict(
         pos=choose(x, wall_pos, p), dir=choose(w_new, wall_dir, w), beta=choose(beta_s, beta, 0.0 * beta),
@@ -774,11 +863,11 @@ def _trace(scene: Scene, medium: Medium, radiance, rays, n_sources: int, n_pixel
     geo = _geometry(scene)
     par = _params(medium, radiance, dtype)
     zeros = jnp.zeros(slots, dtype)
-    st = _State(pos=jnp.zeros((slots, 3), dtype), dir=jnp.zeros((slots, 3), dtype), beta=zeros, beta0=zeros + 1,
+    st = _State(pos=Vec(zeros, zeros, zeros), dir=Vec(zeros, zeros, zeros), beta=zeros, beta0=zeros + 1,
                 order=jnp.zeros(slots, jnp.int32), mirror=jnp.zeros(slots, jnp.int32), mirror_prob=zeros,
                 pdf_phase=zeros, pdf_direct=zeros, pdf_mirror1=zeros, pdf_mirror2=zeros,
                 total=zeros, single=zeros, direct=zeros, length=zeros, score_g=zeros,
-                tally=jnp.zeros((slots, len(_TALLIES)), dtype), channel=jnp.zeros(slots, jnp.int32),
+                tally=tuple(zeros for _ in _TALLIES), channel=jnp.zeros(slots, jnp.int32),
                 pixel=jnp.zeros(slots, jnp.int32), alive=jnp.zeros(slots, bool), path_id=jnp.zeros(slots, jnp.int64),
                 event=jnp.zeros(slots, jnp.int32), next_path=jnp.array(0, jnp.int64),
                 seed=jnp.asarray(int(settings.seed) % 2**32, jnp.uint32),
