@@ -59,6 +59,7 @@ def _mitsuba_case(sigma_a, sigma_s, g, spp_ours, spp_mi, seeds=16):
     medium = Medium.hg(sigma_a, sigma_s, g)
     scene = default_scene(resolution=(64, 64))
     scene = dataclasses.replace(scene, channels=tuple(f"C{i}" for i in range(medium.n_channels)))
+    render_mc(scene, medium, settings=MCSettings(spp=1, progress=False))  # compile: the speed below without it
     ours = render_mc(scene, medium, settings=MCSettings(spp=spp_ours, seed=5, progress=False))
     imgs, t_mi = [], 0.0
     for s in range(seeds):

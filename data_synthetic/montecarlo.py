@@ -57,9 +57,10 @@ Every quantity of a path is a separate (slots,) array: positions and directions 
 ``Vec``s of three arrays, the HG lobes and the random numbers tuples of arrays, the
 derivative tallies five arrays. (slots, 3) or (slots, k) arrays made XLA's CPU loops run
 along their short last axis, and a stack of the tallies inside the step drew the whole
-step into one fused loop run element by element; the structure of arrays runs a
-256-path batch of lowfat milk 1.5-1.8× faster (stop 44), to the same image within
-float32 rounding.
+step into one fused loop run element by element. The structure of arrays (stop 44) renders
+lowfat milk at 64×64, 128 paths per pixel, in 2.1-3.3 s against 4.1-5.4 s (3.1-4.6 against
+4.2-7.4 s with the tallies; runs alternating), the isotropic medium of bench_montecarlo
+1.8-2.8× faster, to the same image within float32 rounding (2e-5 of its largest pixel).
 """
 
 from __future__ import annotations
@@ -130,8 +131,8 @@ class Vec(NamedTuple):
     Why not (slots, 3) arrays: XLA's CPU loops run along the last axis, which for those
     is the three components; with each component a contiguous (slots,) array every
     operation runs on full vector lanes (sampling the bulb's cone 200 times for 16384
-    slots: 0.069 s against 0.139 s). Multiply by a scalar array as ``v * s``
-    (``s * v`` is a TypeError: JAX refuses tuples as operands).
+    slots: 0.069 s against 0.139 s). Multiply by a JAX array as ``v * s``: ``s * v`` is a
+    TypeError (JAX refuses tuples as operands).
     """
 
     x: Array
@@ -237,7 +238,8 @@ class MCSettings:
     slots : number of path slots processed together (memory ∝ slots)
     iterations_per_call : loop iterations per jitted call (the progress bar's granularity)
     roulette_floor : smallest survival probability of Russian roulette
-    tallies : also tally the derivatives of every contribution (``_TALLIES``; 1.1-1.2× the time, 1.5-1.9× before stop 43)
+    tallies : also tally the derivatives of every contribution (``_TALLIES``; 1.3-1.45× the time since
+        stop 44, whose structure of arrays made the rest faster; 1.1-1.2× at stop 43, 1.5-1.9× before)
     guide : share of the new directions drawn toward the bulb instead of from the phase
         function (``_direction_pdf``; 0: phase sampling alone)
     """

@@ -398,7 +398,7 @@ def cmd_fit(args) -> int:
             from fit.multiple import correction_summary, fit_settings, fit_with_ms_correction
 
             settings = fit_settings(args.ms_spp, args.ms_size, args.seed, args.ms_dominant_spp, dominant_batches)
-            # With the derivative tallies (1.1-1.2x the Monte Carlo time): the fixed point's gain (fit.multiple)
+            # With the derivative tallies (1.3-1.45x the Monte Carlo time): the fixed point's gain (fit.multiple)
             render = functools.partial(render_glow_orders, tallies=True)
             fitted = fit_with_ms_correction(problem, render, settings, single=lsq,
                                             progress=lambda text: bar.update(task, description=text))

@@ -371,8 +371,8 @@ which that widens the std of σs, σt and g is reported (``std_inflation``) with
 |eigenvalue| (``fixed_point_gain``; fit.result warns above 0.5). G comes from the
 renderer's derivative tallies, which say how the map moves with q₀ (∂ log r = a_k
 ∂ log σs₀ − a_L ∂σt₀ + a_g ∂g₀, in rings), minus what the model's own slopes already
-follow, through the fit's linear response; `dilumen fit` renders with the tallies (1.1-1.2×
-the Monte Carlo time since stop 43, 1.8-1.9× before: a batch of 256 paths per pixel at 64×64, warm, took 5.8 s with them
+follow, through the fit's linear response; `dilumen fit` renders with the tallies (1.3-1.45×
+the Monte Carlo time since stop 44, 1.1-1.2× at stop 43, 1.8-1.9× before: a batch of 256 paths per pixel at 64×64, warm, took 5.8 s with them
 and 3.0 s without on lowfat milk, 4.4 and 2.4 s on espresso; stop 31). Checked against
 the corrected fits from maps rendered at the truth and at 0.9 σs with σt kept (the same seeds, the weights kept): F's σs moved by −1.3/−1.9/−1.2 %
 on espresso, −1.1/−2.0/−1.8 % predicted; by −11.6/−9.3/−8.9 % on regular milk, −12.6/−11.2/
@@ -477,7 +477,7 @@ class MsSettings:
         corrections grow from ``spp`` to 16×; `dilumen fit` sets 256, ``fit_settings``: 1024 → 16384), so that
         cheap early maps carry the estimate near the answer and the pooled late ones measure it
     tally_batches : batches of each correction rendered with the derivative tallies, which
-        take 1.1-1.2× the time (1.8-1.9× before stop 43; the slopes, ratios of ring sums, need
+        take 1.3-1.45× the time (stop 44; 1.1-1.2× at stop 43, 1.8-1.9× before; the slopes, ratios of ring sums, need
         fewer paths than the ratio's map); the rest without (None: all, and ``DOMINANT_TALLY_BATCHES`` in
         ``dominant_settings``)
     """
@@ -515,7 +515,7 @@ def dominant_settings(settings: MsSettings) -> MsSettings:
     """The correction's settings where multiple scattering dominates the glow (module
     docstring, "Where multiple scattering dominates"): the excess's slopes from the
     derivative tallies, κ = 0, σa ≥ 0, the narrow window."""
-    # The tallies (1.1-1.2x a batch's time; 1.8-1.9x at stop 31) in 4 batches of each correction: lowfat milk's bench
+    # The tallies (1.3-1.45x a batch's time since stop 44; 1.8-1.9x at stop 31) in 4 batches of each correction: lowfat milk's bench
     # photograph, 4, 8, 16, 16, 16 batches, came out as with them in all (σs −0.8/−1.2/−0.5 %,
     # converged at the 4th), in 335 s against 373 s (stop 31).
     tally = DOMINANT_TALLY_BATCHES if settings.tally_batches is None else settings.tally_batches

@@ -9,7 +9,7 @@ from scipy import stats
 from scipy.integrate import quad
 from scipy.optimize import brentq
 
-from data_synthetic.montecarlo import MCSettings, fluence_mc, render_mc, sample_hg, uniforms
+from data_synthetic.montecarlo import MCSettings, Vec, fluence_mc, render_mc, sample_cone, sample_hg, uniforms
 from model import Medium, prepare_render, render_components
 from tests.conftest import make_scene
 
@@ -71,6 +71,26 @@ def test_mixture_sampling_and_uniform_generator():
     assert abs(u.mean() - 0.5) < 3e-3 and abs(u.var() - 1 / 12) < 2e-3
     assert abs(np.corrcoef(u[:, 0], u[:, 1])[0, 1]) < 0.01 and abs(np.corrcoef(u[:-1, 0], u[1:, 0])[0, 1]) < 0.01
     assert stats.kstest(u[:, 2], "uniform").pvalue > 1e-3
+
+
+def test_cone_sampling_is_uniform_within_the_cone():
+    """Directions of the bulb's cone: unit vectors, cos θ to the axis uniform in [1 − ω, 1]
+    (uniform in solid angle), azimuth uniform about the axis; the renderer's Vec form and the
+    (N, 3) array form give the same directions."""
+    n, omc = 200_000, 0.3
+    u = uniforms(5, jnp.arange(n), jnp.zeros(n, jnp.int32), 2, jnp.float64)
+    axis = np.array([0.48, -0.6, 0.64])  # unit length
+    axes = np.broadcast_to(axis, (n, 3))
+    w, cos_t = sample_cone(u[:, 0], u[:, 1], axes, jnp.full(n, omc))
+    w = np.asarray(w)
+    w_vec, _ = sample_cone(u[:, 0], u[:, 1], Vec.of(axes), jnp.full(n, omc))
+    np.testing.assert_allclose(np.asarray(w_vec.array()), w, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(w, axis=-1), 1.0, atol=1e-7)
+    np.testing.assert_allclose(w @ axis, np.asarray(cos_t), atol=1e-7)
+    assert stats.kstest((1.0 - w @ axis) / omc, "uniform").pvalue > 1e-3
+    # azimuth: the component off the axis averages to zero in every direction
+    off = w - np.outer(w @ axis, axis)
+    assert np.abs(off.mean(axis=0)).max() < 5 * np.sqrt(omc / n)
 
 
 def _point_source_scene(radius):
