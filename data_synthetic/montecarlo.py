@@ -497,10 +497,10 @@ def _start_paths(st: _State, mask, rays, n_paths, n_channels, n_sources):
 def _finish_paths(st: _State, ending):
     """Add the totals of ending paths to the per-pixel accumulators."""
     glow = st.total - st.direct
-    vals = jnp.stack([st.total, st.total**2, st.single, st.single**2, st.direct, glow * glow], axis=-1)
-    if st.acc.shape[-1] > vals.shape[-1]:  # the derivative tallies too
-        vals = jnp.concatenate([vals, jnp.stack(st.tally, axis=-1)], axis=-1)
-    vals = jnp.where(ending[:, None], vals, 0.0)
+    vals = [st.total, st.total**2, st.single, st.single**2, st.direct, glow * glow]
+    if st.acc.shape[-1] > len(vals):  # the derivative tallies too
+        vals += list(st.tally)
+    vals = jnp.where(ending[:, None], jnp.stack(vals, axis=-1), 0.0)
     acc = st.acc.at[st.pixel, st.channel].add(vals.astype(st.acc.dtype))
     return eqx.tree_at(lambda s: s.acc, st, acc)
 
@@ -539,6 +539,14 @@ def _outer_face_axis(x: Vec, geo: _Geometry):
     return Vec(s * (hx / rho_safe), s * (hy / rho_safe), cw), z_sum / cw
 
 
+def _glass_offset(omega: Vec, cos_w, cos_g, geo: _Geometry):
+    """tan θ in the glass and the unit horizontal direction (hx, hy) of ``omega``: a pass
+    through the slab and back shifts the point on the wall by 2 · wall · tan θ along it."""
+    tan_g = geo.n_water / geo.n_glass * jnp.sqrt(jnp.maximum(1.0 - cos_w**2, 0.0)) / jnp.maximum(cos_g, 1e-12)
+    h = jnp.maximum(jnp.sqrt(omega.x**2 + omega.y**2), 1e-30)
+    return tan_g, omega.x / h, omega.y / h
+
+
 def _via_wall(x: Vec, omega: Vec, face, geo: _Geometry):
     """Trace x → front wall → (inner face 1 or outer face 2) → back into the water → bulb.
 
@@ -554,10 +562,7 @@ def _via_wall(x: Vec, omega: Vec, face, geo: _Geometry):
         refl = r_b
         ok = up
     else:
-        k = geo.n_water / geo.n_glass
-        tan_g = k * jnp.sqrt(jnp.maximum(1.0 - cos_w**2, 0.0)) / jnp.maximum(cos_g, 1e-12)
-        h = jnp.maximum(jnp.sqrt(omega.x**2 + omega.y**2), 1e-30)
-        hx, hy = omega.x / h, omega.y / h
+        tan_g, hx, hy = _glass_offset(omega, cos_w, cos_g, geo)
         shift = geo.wall * tan_g
         p3x, p3y = p1.x + (2.0 * shift) * hx, p1.y + (2.0 * shift) * hy
         refl = (1.0 - r_b) ** 2 * r_a
@@ -757,10 +762,7 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     ratio = jnp.clip(r_a * r_b, 1e-30, 1.0 - 1e-12)
     passes = 1.0 + jnp.floor(jnp.log(jnp.maximum(u[12], 1e-30)) / jnp.log(ratio))
     passes = jnp.where(r_a * r_b > 1e-30, passes, 1.0)
-    k_glass = geo.n_water / geo.n_glass
-    tan_g = k_glass * jnp.sqrt(jnp.maximum(1.0 - cos_w**2, 0.0)) / jnp.maximum(cos_g, 1e-12)
-    h = jnp.maximum(jnp.sqrt(w.x**2 + w.y**2), 1e-30)
-    hx, hy = w.x / h, w.y / h
+    tan_g, hx, hy = _glass_offset(w, cos_w, cos_g, geo)
     wall_point = p + w * t_front
     on_wall = geo.on_wall(wall_point.x, wall_point.y)
     inner_ok = geo.on_wall(wall_point.x + (geo.wall * tan_g) * hx, wall_point.y + (geo.wall * tan_g) * hy)
