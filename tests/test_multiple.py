@@ -286,7 +286,7 @@ NOISE_PULL = 1.0
 
 
 def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
-    scene = make_scene(**{"camera.resolution": [48, 48]})
+    scene = make_scene(**{"camera.resolution": [32, 32]})
     setup = write_setup(tmp_path / "setup.toml", scene)
     rc, err = run_cli(capsys, "synth", "--setup", str(setup), "--material", "Lowfat Milk", "--volume-ml", "1",
                       "--spp", "32", "--stack", "none", "--seed", "2", "--out", str(tmp_path / "s"))
@@ -294,7 +294,7 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
     base = [str(tmp_path / "s" / "measurement"), "--reference", str(tmp_path / "s" / "reference"), "--setup",
             str(setup)]
     # a correction image half the photo's width (``_Grids``)
-    rc, err = run_cli(capsys, "fit", *base, "--multiple-scattering", "correct", "--ms-spp", "32", "--ms-size", "24",
+    rc, err = run_cli(capsys, "fit", *base, "--multiple-scattering", "correct", "--ms-spp", "32", "--ms-size", "16",
                       "--out", str(tmp_path / "fit"))
     assert rc == 0, err
     result = json.loads((tmp_path / "fit" / "fit.json").read_text())
@@ -311,7 +311,7 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
         assert pull["subtracted"] is True and all(np.isfinite(pull[k]) for k in ("sigma_s", "sigma_t", "g"))
         assert corr.get("monte_carlo_bias_jackknife", {"subtracted": False})["subtracted"] is False
         assert corr["multiple_scattering_fraction"] > 0
-        assert corr["image_pixels"] == [24, 24]
+        assert corr["image_pixels"] == [16, 16]
         assert set(corr["single_scattering"]) == {"sigma_s", "sigma_t", "g"}
         assert corr["stopped_by"] in ("moved_below_tol", "moves_within_monte_carlo_noise", "max_iterations")
         # converged: a move below tol or within its Monte Carlo noise, at or before the stop
