@@ -18,7 +18,7 @@ demo: $(STAMP)
 	$(VENV)/bin/dilumen demo --out demo_out
 
 test: $(STAMP)
-	$(PY) -m pytest -n 2 -q
+	$(PY) -m pytest -n 2 -q -m "not bench"
 
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[test,bench]'

@@ -20,7 +20,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 RESULTS = HERE / "RESULTS.md"
-ORDER = ["render", "montecarlo", "measure", "fit", "accuracy", "series", "multiple", "kappa", "fine", "large", "mitsuba_fit", "plan"]
+ORDER = ["render", "montecarlo", "measure", "fit", "accuracy", "series", "multiple", "kappa", "fine", "large", "mitsuba_fit", "plan", "tests"]
 
 
 def _sections(text: str) -> dict[str, str]:
@@ -29,7 +29,7 @@ def _sections(text: str) -> dict[str, str]:
 
 def main(names: list[str]) -> int:
     names = names or ORDER
-    new = {}
+    new, failed = {}, []
     for name in names:
         module = importlib.import_module(f"bench_{name}")
         start = time.time()
@@ -37,6 +37,8 @@ def main(names: list[str]) -> int:
         body = module.run()
         stamp = f"_{time.strftime('%Y-%m-%d')}, {time.time() - start:.0f} s, {platform.processor() or platform.machine()}_"
         new[name] = f"<!-- bench:{name} -->\n{body.strip()}\n\n{stamp}\n<!-- /bench:{name} -->"
+        if getattr(module, "failed", False):  # a section that asserts (bench_tests) and failed
+            failed.append(name)
     # read only now: another partial run may have written its sections meanwhile
     old = _sections(RESULTS.read_text()) if RESULTS.exists() else {}
     merged = {**old, **new}
@@ -45,7 +47,9 @@ def main(names: list[str]) -> int:
             "measured and against what. Machine: 2 cores, no GPU.\n")
     RESULTS.write_text(head + "\n" + "\n\n".join(merged[k] for k in order if k in merged) + "\n")
     print(f"wrote {RESULTS}")
-    return 0
+    if failed:
+        print(f"failed: {', '.join(failed)}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

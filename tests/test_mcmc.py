@@ -92,6 +92,7 @@ def test_mcmc_agrees_with_laplace_and_resumes(small, tmp_path):
     assert not any("last correction" in w for w in said)
 
 
+@pytest.mark.bench  # 80-90 s; bench:fit checks the same over 200 draws
 def test_laplace_intervals_are_calibrated_over_noise_draws(small):
     """20 noise draws × 3 channels: each 90 % interval of σa, σs, σt and g holds the truth
     in 80-97 % of the 60 (binomial std 3.9 %), and the scatter of the estimates matches

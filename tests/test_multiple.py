@@ -257,6 +257,7 @@ def test_the_jackknife_removes_a_bias_that_goes_as_one_over_the_batches():
     assert jackknife_refits(few, refit, groups=4) is None
 
 
+@pytest.mark.bench  # 60-120 s: 13 fits; 12 draws are the fewest its bounds hold with (8: R 1.16x its bound)
 def test_the_pull_of_the_maps_noise_on_the_fit_is_predicted():
     # Least squares against a model that carries a noisy map, S·(1 + (r + ε)·E(q)), is biased
     # toward the σs that shrinks the noise term (errors in variables): over maps of heavy
