@@ -63,6 +63,8 @@ POLISH_TOL = 0.05  # standard deviations: Gauss–Newton stops when no parameter
 EXCESS_CHI2 = 1.5  # reduced χ² with the stated variances above which excess noise is estimated
 OUTLIER_Z = 30.0  # residuals beyond this many std of the neighbours' noise are weighed by their own (estimate_excess_noise)
 COLLAPSED_SIGMA_T = 100.0  # a first pass that divides a channel's σt by more than this left it on the σt → 0 plateau
+# (and one that multiplies it by more, on the plateau σt → ∞)
+MAX_OPTICAL_DEPTH = 50.0  # σt × the longest path: beyond it the bulb is dimmed by e^−50, no fit is measuring σt
 G_SCAN = np.array([-0.3, 0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.92, 0.94, 0.96, 0.975])
 
 
@@ -399,7 +401,9 @@ def _std_u(geom_sample, u, sample_args, w) -> np.ndarray:
     st, ss = np.exp(u[:, 0]), np.exp(u[:, 1])
     dq = np.zeros((len(u), N_PARAMS, N_PARAMS))
     dq[:, 0, 0], dq[:, 0, 1], dq[:, 1, 1], dq[:, 2, 2], dq[:, 3, 3], dq[:, 4, 4] = st, -ss, ss, 1.0, 1.0, 1.0
-    jac = np.einsum("cpi,cij->cpj", np.asarray(jac_q), dq)  # priors included: κ may be unconstrained
+    # priors included: κ may be unconstrained (a NaN Jacobian, from a σt no photograph
+    # measures, gives a channel no scale rather than no SVD)
+    jac = np.nan_to_num(np.einsum("cpi,cij->cpj", np.asarray(jac_q), dq), nan=0.0, posinf=0.0, neginf=0.0)
     share = np.sum(np.asarray(w_sample) ** 2, axis=1) / np.maximum(np.sum(np.asarray(w) ** 2, axis=1), 1e-300)
     cov = np.linalg.pinv(np.einsum("cpi,cpj->cij", jac, jac)) * share[:, None, None]
     return np.sqrt(np.maximum(np.einsum("cii->ci", cov), 1e-300))
@@ -476,6 +480,7 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
     u = q_to_u(q0)
     q = q0
     geom, path = problem.geom, jnp.asarray(problem.path)
+    path_max = max(float(np.max(problem.path)), 1e-300)  # mm, the longest path in the water
     m, r = jnp.asarray(problem.measurement), tuple(jnp.asarray(a) for a in problem.reference_terms)
     ll, ps = jnp.asarray(problem.log_source), jnp.asarray(problem.prior_std)
     converged = steps = None
@@ -518,8 +523,11 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
                 # longer depends on log σt and no later pass leaves it (lowfat milk at 0.3 ml,
                 # 96×96, channel G: σt 4e-9, χ² 11 above the optimum at 1.7e-4 that a start
                 # from there finds): such a channel starts the next pass from its start again.
-                collapsed = u[:, 0] < u_start[:, 0] - np.log(COLLAPSED_SIGMA_T)
-                u = np.where(collapsed[:, None], u_start, u)
+                # So does one it sent the other way, σt × 100 and up (a swapped pair, the clear
+                # water as the measurement: σt 2e26 /mm, where the Jacobian is NaN).
+                lost = ((np.abs(u[:, 0] - u_start[:, 0]) > np.log(COLLAPSED_SIGMA_T))
+                        | ~np.all(np.isfinite(u), axis=1) | (u[:, 0] > np.log(MAX_OPTICAL_DEPTH / path_max)))
+                u = np.where(lost[:, None], u_start, u)
             q = u_to_q(u)
             model, t = _model_at(problem, q)
             continue
@@ -562,6 +570,15 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
             u_gn = np.where(ok_gn[:, None], u_gn, u_lm)
             steps_gn = np.where(ok_gn, steps_gn, steps_gn + steps_lm)
             ok_gn = ok_gn | ok_lm
+            q_gn = u_to_q(u_gn)
+            model_gn, t_gn = _model_at(problem, q_gn)
+        # A channel the solvers carried past any measurable extinction (the bulb dimmed by
+        # e^−MAX_OPTICAL_DEPTH, or a non-finite u: a swapped pair walked σt to 1e21 /mm, where
+        # the Jacobian is NaN) keeps this pass's start and is reported not converged.
+        lost = ~np.all(np.isfinite(u_gn), axis=1) | (u_gn[:, 0] > np.log(MAX_OPTICAL_DEPTH / path_max))
+        if lost.any():
+            u_gn = np.where(lost[:, None], u, u_gn)
+            ok_gn = ok_gn & ~lost
             q_gn = u_to_q(u_gn)
             model_gn, t_gn = _model_at(problem, q_gn)
         u, q, converged, steps, model, t = u_gn, q_gn, ok_gn, steps_gn, model_gn, t_gn
