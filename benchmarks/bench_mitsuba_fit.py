@@ -72,9 +72,10 @@ from model.scene import default_scene  # noqa: E402
 
 # (label, material, ml in 23 l, the correction's seeds (`dilumen fit --seed`): the first the
 # table's, the others show how far the correction's Monte Carlo noise alone moves σs on the
-# same photographs; two for espresso and lowfat milk, one for regular milk: the milks' corrected
-# fits take 7-9 minutes each, and each case's Mitsuba seeds about 20)
-CASES = [("espresso", "Espresso", 8.0, (0, 5021)), ("regular milk", "Regular Milk", 15.0, (0,)),
+# same photographs; two for all but regular milk, one there: the milks' corrected fits take
+# 5-9 minutes each, and each case's Mitsuba seeds 10-20; bench_multiple's five materials since stop 47)
+CASES = [("apple juice", "Apple Juice", 1799.0, (0, 5021)), ("shampoo", "Head & Shoulders Shampoo", 240.0, (0, 5021)),
+         ("espresso", "Espresso", 8.0, (0, 5021)), ("regular milk", "Regular Milk", 15.0, (0,)),
          ("lowfat milk", "Lowfat Milk", 16.0, (0, 5021))]
 RESOLUTION = (64, 64)
 SPP, SEEDS = 512, 128  # Mitsuba paths per pixel per seed, and seeds (module docstring)
