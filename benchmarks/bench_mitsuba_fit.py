@@ -46,6 +46,11 @@ correction (moves 0.89, 1.47, 0.67 std after the second), against −0.2 / +0.5 
 renderer's photograph (bench_multiple). Espresso with stop 41's fit: σs −0.0 / +1.0 / −0.4 %
 (−0.2 / −0.7 / −0.7 % at seed 5021).
 
+Apple juice at 1799 ml (1–2 % multiple scattering) and shampoo at 240 ml (23–26 %) since stop 47,
+so that all five materials of bench_multiple are fitted on Mitsuba's photographs too: corrected σs
++1.9 / −0.6 / +0.5 % and +0.0 / +1.2 / −0.2 %, 12 of 12 channel-runs within the targets (two
+correction seeds each), the single-scattering fit −1.1…−4.6 % and −20…−24 % low in σs.
+
 Run: ``python benchmarks/bench_mitsuba_fit.py [WORKDIR]`` (needs ``pip install mitsuba``).
 """
 
@@ -237,9 +242,9 @@ photographs: the correction's Monte Carlo noise alone).
 
 Channel-runs within 3 % in σs and σt and 0.02 in g: {"; ".join(counts)}.
 
-Times: {times}. Mitsuba renders 7–11 s a seed here ({SEEDS} seeds a case, and {SEEDS} of the
-clear water, the same scene and seeds for every case, rendered for the first).
-{f"{chr(10)}Not re-run this time (`DILUMEN_BENCH_MITSUBA_CASES`): {', '.join(left_out)}; its last rows are in this "
+Times: {times} (Mitsuba: {SEEDS} seeds a case; the first case's time holds the {SEEDS} of the clear
+water too, the same scene and seeds for every case).
+{f"{chr(10)}Not re-run this time (`DILUMEN_BENCH_MITSUBA_CASES`): {', '.join(left_out)}; their last rows are in this "
   f"file's git history.{chr(10)}" if left_out else ""}"""
 
 
