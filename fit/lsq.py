@@ -63,7 +63,6 @@ POLISH_TOL = 0.05  # standard deviations: Gauss–Newton stops when no parameter
 EXCESS_CHI2 = 1.5  # reduced χ² with the stated variances above which excess noise is estimated
 OUTLIER_Z = 30.0  # residuals beyond this many std of the neighbours' noise are weighed by their own (estimate_excess_noise)
 COLLAPSED_SIGMA_T = 100.0  # a first pass that divides a channel's σt by more than this left it on the σt → 0 plateau
-# (and one that multiplies it by more, on the plateau σt → ∞)
 MAX_OPTICAL_DEPTH = 50.0  # σt × the longest path: beyond it the bulb is dimmed by e^−50, no fit is measuring σt
 G_SCAN = np.array([-0.3, 0.0, 0.3, 0.5, 0.65, 0.75, 0.82, 0.87, 0.9, 0.92, 0.94, 0.96, 0.975])
 
@@ -523,9 +522,9 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
                 # longer depends on log σt and no later pass leaves it (lowfat milk at 0.3 ml,
                 # 96×96, channel G: σt 4e-9, χ² 11 above the optimum at 1.7e-4 that a start
                 # from there finds): such a channel starts the next pass from its start again.
-                # So does one it sent the other way, σt × 100 and up (a swapped pair, the clear
+                # So does one it sent past any measurable extinction (a swapped pair, the clear
                 # water as the measurement: σt 2e26 /mm, where the Jacobian is NaN).
-                lost = ((np.abs(u[:, 0] - u_start[:, 0]) > np.log(COLLAPSED_SIGMA_T))
+                lost = ((u[:, 0] < u_start[:, 0] - np.log(COLLAPSED_SIGMA_T))
                         | ~np.all(np.isfinite(u), axis=1) | (u[:, 0] > np.log(MAX_OPTICAL_DEPTH / path_max)))
                 u = np.where(lost[:, None], u_start, u)
             q = u_to_q(u)
