@@ -389,6 +389,12 @@ def _jacobian_physical(geom, q, m, w, r, path, log_l, prior_std):
     return jax.lax.map(lambda a: one(*a), (q, m, w, r, log_l, prior_std))
 
 
+def _unmeasurable(u: np.ndarray, path_max: float) -> np.ndarray:
+    """(C,) channels whose u (C, 5) is not finite or puts σt = e^{u₀} beyond any measurable
+    extinction, σt × ``path_max`` (mm) > MAX_OPTICAL_DEPTH: there the Jacobian is NaN."""
+    return ~np.all(np.isfinite(u), axis=1) | (u[:, 0] > np.log(MAX_OPTICAL_DEPTH / path_max))
+
+
 def _std_u(geom_sample, u, sample_args, w) -> np.ndarray:
     """(C, 5) approximate standard deviations of u from the Jacobian on the pixel sample
     (``sample_args``: the solve's arguments with the weights ``w`` zero off the sample),
@@ -400,9 +406,7 @@ def _std_u(geom_sample, u, sample_args, w) -> np.ndarray:
     st, ss = np.exp(u[:, 0]), np.exp(u[:, 1])
     dq = np.zeros((len(u), N_PARAMS, N_PARAMS))
     dq[:, 0, 0], dq[:, 0, 1], dq[:, 1, 1], dq[:, 2, 2], dq[:, 3, 3], dq[:, 4, 4] = st, -ss, ss, 1.0, 1.0, 1.0
-    # priors included: κ may be unconstrained (a NaN Jacobian, from a σt no photograph
-    # measures, gives a channel no scale rather than no SVD)
-    jac = np.nan_to_num(np.einsum("cpi,cij->cpj", np.asarray(jac_q), dq), nan=0.0, posinf=0.0, neginf=0.0)
+    jac = np.einsum("cpi,cij->cpj", np.asarray(jac_q), dq)  # priors included: κ may be unconstrained
     share = np.sum(np.asarray(w_sample) ** 2, axis=1) / np.maximum(np.sum(np.asarray(w) ** 2, axis=1), 1e-300)
     cov = np.linalg.pinv(np.einsum("cpi,cpj->cij", jac, jac)) * share[:, None, None]
     return np.sqrt(np.maximum(np.einsum("cii->ci", cov), 1e-300))
@@ -524,8 +528,7 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
                 # from there finds): such a channel starts the next pass from its start again.
                 # So does one it sent past any measurable extinction (a swapped pair, the clear
                 # water as the measurement: σt 2e26 /mm, where the Jacobian is NaN).
-                lost = ((u[:, 0] < u_start[:, 0] - np.log(COLLAPSED_SIGMA_T))
-                        | ~np.all(np.isfinite(u), axis=1) | (u[:, 0] > np.log(MAX_OPTICAL_DEPTH / path_max)))
+                lost = (u[:, 0] < u_start[:, 0] - np.log(COLLAPSED_SIGMA_T)) | _unmeasurable(u, path_max)
                 u = np.where(lost[:, None], u_start, u)
             q = u_to_q(u)
             model, t = _model_at(problem, q)
@@ -574,7 +577,7 @@ def fit_least_squares(problem: FitProblem, theta0: np.ndarray | None = None, rto
         # A channel the solvers carried past any measurable extinction (the bulb dimmed by
         # e^−MAX_OPTICAL_DEPTH, or a non-finite u: a swapped pair walked σt to 1e21 /mm, where
         # the Jacobian is NaN) keeps this pass's start and is reported not converged.
-        lost = ~np.all(np.isfinite(u_gn), axis=1) | (u_gn[:, 0] > np.log(MAX_OPTICAL_DEPTH / path_max))
+        lost = _unmeasurable(u_gn, path_max)
         if lost.any():
             u_gn = np.where(lost[:, None], u, u_gn)
             ok_gn = ok_gn & ~lost
