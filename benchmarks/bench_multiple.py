@@ -169,7 +169,9 @@ pixel per correction in 8 seeds, averaged over the tank's 8 mirror symmetries; t
 corrections within 4 std of the latest estimate pooled; κ, the glow's own extinction, held at
 0 since stop 35, "κ in the corrected fit"). Where `dilumen fit`'s quick look finds
 multiple scattering above 50 % of the glow ("dominant": the milks), the corrections are
-{DOMINANT_BATCHES.replace(",", ", ")} batches of {DOMINANT_SPP} paths instead, with the excess's slopes from the derivative tallies
+{DOMINANT_BATCHES.replace(",", ", ")} batches of {DOMINANT_SPP} paths instead until the iteration has converged, then one
+with the batches that complete the map's pool to the schedule's last two together (since stop 48,
+`fit.multiple.completing_pool`), with the excess's slopes from the derivative tallies
 (rendered in 4 batches of each correction, `fit.multiple.DOMINANT_TALLY_BATCHES`)
 and σa ≥ 0 (`fit.multiple.dominant_settings`). Default tank, {resolution[0]}×{resolution[1]} pixels, the published
 dilutions. Errors of σs / σt (relative) / g (absolute), ± the reported std (data and the

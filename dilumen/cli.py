@@ -364,6 +364,8 @@ def cmd_fit(args) -> int:
     _at_least("--ms-spp", args.ms_spp, 8)
     _at_least("--ms-dominant-spp", args.ms_dominant_spp, 1)
     dominant_batches = _batches("--ms-dominant-batches", args.ms_dominant_batches)
+    if args.ms_dominant_pool is not None:
+        _at_least("--ms-dominant-pool", args.ms_dominant_pool, 0)
     _at_least("--ms-size", args.ms_size, 8, " pixels")
     if args.mcmc and (args.walkers < 8 or args.steps < 1):  # before the fit, not after it
         raise UsageError(f"--walkers must be at least 8 and --steps at least 1 (got {args.walkers}, {args.steps})")
@@ -397,7 +399,8 @@ def cmd_fit(args) -> int:
             from data_synthetic.montecarlo import render_glow_orders
             from fit.multiple import correction_summary, fit_settings, fit_with_ms_correction
 
-            settings = fit_settings(args.ms_spp, args.ms_size, args.seed, args.ms_dominant_spp, dominant_batches)
+            settings = fit_settings(args.ms_spp, args.ms_size, args.seed, args.ms_dominant_spp, dominant_batches,
+                                    args.ms_dominant_pool)
             # With the derivative tallies (1.3-1.45x the Monte Carlo time): the fixed point's gain (fit.multiple)
             render = functools.partial(render_glow_orders, tallies=True)
             fitted = fit_with_ms_correction(problem, render, settings, single=lsq,
@@ -796,6 +799,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where multiple scattering dominates, the batches of each correction, the last repeated "
                    f"(default {DOMINANT_BATCHES}; 4,8,16,16,16 takes 0.6x the time, and left lowfat milk's "
                    "sigma_s up to 4.5 %% low)")
+    p.add_argument("--ms-dominant-pool", type=int,
+                   help="there, once converged, the next correction has the batches that complete its map's "
+                   "pool to this many, and the fit stops once it holds them (default: the schedule's last two "
+                   "corrections together, 96; 0: the whole schedule)")
     p.add_argument("--ms-size", type=int, default=64,
                    help="pixels across of the correction image, at most the photo's (default 64): a wider "
                    "photo gets a coarser correction, with less noise per pixel for the same paths")

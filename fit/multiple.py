@@ -337,7 +337,14 @@ schedule before (4, 8, 16, 16, 16) took 243-310 s (README). Two more photographs
 −1.7 and −0.7 % at 16 ml (mean −0.9 %): R, the channel of least share in the regime, is still
 low by about 1 %, ~0.6 std, with the late pool of 96 batches. Where the schedule is gone through
 needlessly: regular milk (197-304 %) took five corrections, 516 s, for what three gave in 206 s
-(σs within 0.5 % either way).
+(σs within 0.5 % either way). Since stop 48 the schedule's batches matter only until the iteration
+has converged: the next correction then has the batches that complete the map's pool to
+``dominant_pool_of`` (the schedule's last two together, 96), and the iteration stops once the
+pool holds them (``completing_pool``). Regular milk's bench photograph, converged at the 3rd
+correction, then renders 72 batches in a 4th and stops (100 batches in 4 corrections against
+124 in 5): σs −0.13 / +0.56 / −0.01 %, σt −0.21 / +0.62 / −0.11 % against −0.19 / +0.43 / −0.04
+% and −0.27 / +0.56 / −0.14 %, 356 s against 419 s for the whole schedule on the same machine
+the same hour.
 
 The linear response holds the fit's weights and takes one Gauss–Newton step; the fit does
 more (it re-weighs the pixels by the map's spread, and where multiple scattering dominates
@@ -414,7 +421,7 @@ __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_cor
            "similarity_start", "fixed_point_gain", "through_fixed_point", "widen_draws", "unphysical_channels",
            "borrowed_start", "borrowed_sigma_t", "dominant_settings", "dominant_correction", "jackknife_inflation",
            "jackknife_refits", "jackknife_bias", "map_noise_bias",
-           "fit_settings"]
+           "fit_settings", "completing_pool", "dominant_pool_of"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths, and, for
@@ -476,6 +483,11 @@ class MsSettings:
         ``dominant_batch_spp`` paths per pixel (None: ``spp`` over the first's batches, so the
         corrections grow from ``spp`` to 16×; `dilumen fit` sets 256, ``fit_settings``: 1024 → 16384), so that
         cheap early maps carry the estimate near the answer and the pooled late ones measure it
+    dominant_pool : there, once the iteration has converged, the next correction has the
+        batches that complete the pool of its map to this many (``completing_pool``), and the
+        iteration stops once the pool holds them (or after the schedule's last correction;
+        None: the schedule's last two corrections together, ``dominant_pool_of``; 0: the
+        schedule alone, to its end)
     tally_batches : batches of each correction rendered with the derivative tallies, which
         take 1.3-1.45× the time (stop 44; 1.1-1.2× at stop 43, 1.8-1.9× before; the slopes, ratios of ring sums, need
         fewer paths than the ratio's map); the rest without (None: all, and ``DOMINANT_TALLY_BATCHES`` in
@@ -505,6 +517,7 @@ class MsSettings:
     dominant_above: float | None = 0.5
     dominant_batches: tuple[int, ...] = DOMINANT_BATCHES
     dominant_batch_spp: int | None = None
+    dominant_pool: int | None = None
     tally_batches: int | None = None
 
 
@@ -525,14 +538,17 @@ def dominant_settings(settings: MsSettings) -> MsSettings:
 
 
 def fit_settings(spp: int, size: int, seed: int, dominant_batch_spp: int,
-                 dominant_batches: tuple[int, ...] = DOMINANT_BATCHES) -> MsSettings:
+                 dominant_batches: tuple[int, ...] = DOMINANT_BATCHES,
+                 dominant_pool: int | None = None) -> MsSettings:
     """The settings of `dilumen fit --multiple-scattering correct` (``--ms-spp``, ``--ms-size``,
-    ``--seed``, ``--ms-dominant-spp``, ``--ms-dominant-batches``; defaults in dilumen.cli), and
-    of the fit `dilumen plan` plans for: corrections of ``spp`` paths per pixel in 8 batches;
-    where multiple scattering dominates, ``dominant_batches`` (4, 8, 16, 32, 64, the last
-    repeated) batches of ``dominant_batch_spp`` (``dominant_correction``)."""
+    ``--seed``, ``--ms-dominant-spp``, ``--ms-dominant-batches``, ``--ms-dominant-pool``;
+    defaults in dilumen.cli), and of the fit `dilumen plan` plans for: corrections of ``spp``
+    paths per pixel in 8 batches; where multiple scattering dominates, ``dominant_batches``
+    (4, 8, 16, 32, 64, the last repeated) batches of ``dominant_batch_spp``
+    (``dominant_correction``), converged those that complete a pool of ``dominant_pool``
+    (``completing_pool``)."""
     return MsSettings(spp=spp, size=size, seed=seed, dominant_batch_spp=dominant_batch_spp,
-                      dominant_batches=tuple(dominant_batches))
+                      dominant_batches=tuple(dominant_batches), dominant_pool=dominant_pool)
 
 
 def dominant_correction(settings: MsSettings, it: int) -> MsSettings:
@@ -543,6 +559,31 @@ def dominant_correction(settings: MsSettings, it: int) -> MsSettings:
                  else max(settings.spp // settings.dominant_batches[0], 1))
     batches = settings.dominant_batches[min(it, len(settings.dominant_batches)) - 1]
     return dataclasses.replace(settings, batches=batches, spp=batches * per_batch)
+
+
+def dominant_pool_of(settings: MsSettings) -> int:
+    """The batches that the final map pools at least where multiple scattering dominates
+    (``MsSettings.dominant_pool``; 0: none asked). By default the schedule's last two
+    corrections together, 96 batches for ``DOMINANT_BATCHES``: the late pool of stop 41's
+    schedule, which took lowfat milk's R from 1.4-4.5 % low at 8.39 ml (a late pool of 32,
+    4, 8, 16, 16, 16) to within the targets (module docstring). Regular milk, converged at
+    the 3rd correction, had gone on to render 32 + 64 batches where 72 complete that pool."""
+    if settings.dominant_pool is not None:
+        return settings.dominant_pool
+    return int(sum(settings.dominant_batches[-2:]))
+
+
+def completing_pool(this: MsSettings, pooled: int, pool: int | None) -> MsSettings:
+    """The correction ``this`` (``dominant_correction``) resized to the batches that complete
+    a pool of ``pooled`` batches to ``pool``, fewer or more than the schedule's (unchanged
+    where the pool is complete already, or ``pool`` is None): once the iteration has
+    converged, the later maps only average the map's noise down, and the map's bias, ∝
+    1/batches, asks for the pool's batches, not for the schedule's steps (module docstring)."""
+    need = None if not pool else pool - pooled
+    if need is None or need <= 0:
+        return this
+    per_batch = this.spp // this.batches
+    return dataclasses.replace(this, batches=need, spp=need * per_batch)
 
 
 @dataclass
@@ -1101,6 +1142,20 @@ def move_threshold(n: int, level: float = 0.05) -> float:
     return float(ndtri(1.0 - 0.5 * (1.0 - (1.0 - level) ** (1.0 / n))))
 
 
+def _pooled_with(rendered: list, at: np.ndarray, cov: np.ndarray | None, within: float) -> list:
+    """The indices of the corrections in ``rendered`` ((estimate, correction) pairs) rendered
+    within ``within`` std (σs, σt, g; ``cov`` the latest fit's) of ``at``: those pooled with
+    the next one (none before the first fit, or with ``within`` 0)."""
+    if cov is None or within <= 0:
+        return []
+    return [i for i, (q_c, _) in enumerate(rendered) if moved_by(q_c, at, cov) <= within]
+
+
+def _batches_in(rendered: list, pool: list) -> int:
+    """The batches of the corrections ``pool`` (indices into ``rendered``) together."""
+    return sum(len(rendered[i][1].batch_ratio) for i in pool)
+
+
 def _move_noise_factor(rendered: list, pool: list, pool_prev: list) -> float:
     """Var(ē_new − ē_old) / Var(ē_new) of two pooled maps, each the mean of its corrections'
     batches (of equal paths): σ²(1/k_old + 1/k_new − 2m/(k_old k_new)) over σ²/k_new, with
@@ -1542,7 +1597,10 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # (with the same seeds every time it stayed, and the estimate wandered by 0.5-1.4
         # std). (A first correction of a quarter of the batches, to carry the estimate most
         # of the way cheaply, threw σt 20-35 % off on shampoo and espresso.)
+        near = _pooled_with(rendered, at, cov_total, settings.pool_within)
         this = dominant_correction(settings, it) if dominant else settings
+        if dominant and converged_at is not None:
+            this = completing_pool(this, _batches_in(rendered, near), dominant_pool_of(settings))
         new = render_correction(problem, at, render, this, seed=settings.seed + 1000 * it)
         if (not dominant and settings.dominant_above is not None and new.tally_slopes is not None
                 and np.any(np.nan_to_num(new.share) > settings.dominant_above)):
@@ -1556,9 +1614,6 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
             this = dominant_correction(settings, it)
             new = render_correction(problem, at, render, this, seed=settings.seed + 1000 * it + 500)
         rendered.append((at, new))
-        near = [i for i, (q_c, _) in enumerate(rendered[:-1])
-                if cov_total is not None and settings.pool_within > 0
-                and moved_by(q_c, at, cov_total) <= settings.pool_within]
         pool = near + [len(rendered) - 1]
         correction = pool_corrections([rendered[i][1] for i in pool])
         fixed, lsq, pull = corrected_fit(correction, at)
@@ -1599,11 +1654,12 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # Converged, it goes on only to average the map's noise down, and stops once that is
         # less than MC_STOP_SHARE of the std of σs and of σt (with a pool of two, shampoo's σs
         # had come out 4 % off, ± 2.3 %, the map's noise 0.8 of it); where multiple scattering
-        # dominates, not before the schedule's largest correction (the early, cheap maps only
-        # carry the estimate near the answer).
+        # dominates, not before the pool holds ``dominant_pool`` batches or the schedule's last
+        # correction is rendered (the early, cheap maps only carry the estimate near the answer).
         share_mc = physical_std(cov_mc, lsq.q)[:, :2] / physical_std(cov_total, lsq.q)[:, :2]
-        if (converged_at is not None and (not dominant or it >= len(settings.dominant_batches))
-                and np.all(share_mc <= MC_STOP_SHARE)):
+        pooled_enough = (not dominant or it >= len(settings.dominant_batches)
+                         or 0 < dominant_pool_of(settings) <= _batches_in(rendered, pool))
+        if converged_at is not None and pooled_enough and np.all(share_mc <= MC_STOP_SHARE):
             stopped_by = "moves_within_monte_carlo_noise"
             break
         pool_prev = pool

@@ -342,6 +342,8 @@ def test_fit_multiple_scattering_correct_on_the_command_line(tmp_path, capsys):
     for schedule in ("4,8,x", "4,0,16", "", "1,2,3,4,5,6"):
         rc, err = run_cli(capsys, "fit", *base, "--ms-dominant-batches", schedule, "--out", str(tmp_path / "bad"))
         assert rc == 2 and "--ms-dominant-batches" in err and len(err.splitlines()) == 1, (schedule, err)
+    rc, err = run_cli(capsys, "fit", *base, "--ms-dominant-pool", "-1", "--out", str(tmp_path / "bad"))
+    assert rc == 2 and "--ms-dominant-pool" in err and len(err.splitlines()) == 1
     rc, err = run_cli(capsys, "fit", *base, "--multiple-scattering", "correct", "--ms-size", "4", "--out",
                       str(tmp_path / "bad"))
     assert rc == 2 and "--ms-size" in err and len(err.splitlines()) == 1
@@ -1095,6 +1097,57 @@ def test_where_multiple_scattering_dominates_the_fit_takes_the_tallies_slopes():
     assert np.all(np.abs(np.tanh(fitted.lsq.q[:, 2]) - g) < 0.01)
     assert np.all(np.abs(fitted.single.q[:, 1] / sigma_s - 1) > 0.3)
     assert correction_summary(fitted, problem.channels)["R"]["dominant_multiple_scattering"] is True
+
+
+def test_converged_where_multiple_scattering_dominates_the_corrections_complete_the_pool(monkeypatch):
+    # Once the iteration has converged, a later map only averages the map's noise down, and
+    # the map's bias (∝ 1/batches) wants the pool's batches, not the schedule's steps: the
+    # next correction has the batches that complete the pool to dominant_pool, and the
+    # iteration stops once the pool holds them. The stand-in above, started at the truth so
+    # that it converges within a few corrections; its batches are counted from the seeds (the
+    # k-th correction's are 1000·k + b; the quick look's 999). The map's noise is most of this
+    # stand-in's std, which would keep the iteration going (MC_STOP_SHARE): the test lifts
+    # that gate to see the pool's alone.
+    import fit.multiple
+    from fit.multiple import completing_pool, dominant_pool_of
+
+    monkeypatch.setattr(fit.multiple, "MC_STOP_SHARE", 10.0)
+    problem, medium = _ms_photos(resolution=32)
+    seeds = []
+
+    def render(scene, medium, radiance, spp, seed, tallies=True):
+        seeds.append(seed)
+        single = _single_glow(scene, medium, radiance)
+        extra = _multiple(single, medium.sigma_s)
+        extra = extra * (1 + 0.05 * np.random.default_rng(seed).standard_normal(extra.shape))
+        tallies = np.stack([2.0 * extra, 150.0 * extra, -0.5 * extra, 150.0 * single, -0.5 * single], axis=-1)
+        return single + extra, single, tallies
+
+    single = fit_least_squares(problem)
+    truth = np.stack([np.asarray(medium.sigma_a), np.asarray(medium.sigma_s), np.arctanh(np.asarray(medium.g)),
+                      problem.log_source, np.zeros(problem.n_channels)], axis=-1)
+    schedule = (2, 2, 2, 2, 2, 2)
+    settings = MsSettings(size=32, dominant_batches=schedule, dominant_batch_spp=8, dominant_above=0.1,
+                          dominant_pool=12, max_iterations=len(schedule))
+    fitted = fit_with_ms_correction(problem, render, settings, single=dataclasses.replace(single, q=truth))
+    batches = list(np.bincount([s // 1000 for s in seeds])[1:])
+    k = fitted.converged_at  # measured: 4
+    assert fitted.dominant and k is not None and k < len(schedule) - 1
+    assert batches[:k] == list(schedule[:k])  # the schedule up to where it converged ...
+    # ... then one correction that completes the pool to 12 (more than the schedule's 2), and the stop
+    assert fitted.iterations == k + 1 and fitted.stopped_by == "moves_within_monte_carlo_noise"
+    assert len(batches) == k + 1 and batches[k] > schedule[k]
+    assert len(fitted.correction.batch_ratio) == 12
+    assert np.all(np.abs(fitted.lsq.q[:, 1] / np.asarray(medium.sigma_s) - 1) < 0.02)
+    # the resizing: fewer or more batches than the schedule's, none where the pool is complete
+    this = MsSettings(batches=32, spp=32 * 256)
+    assert (completing_pool(this, 80, 96).batches, completing_pool(this, 80, 96).spp) == (16, 16 * 256)
+    assert (completing_pool(this, 24, 96).batches, completing_pool(this, 24, 96).spp) == (72, 72 * 256)
+    assert completing_pool(this, 96, 96) == this and completing_pool(this, 120, 96) == this
+    assert completing_pool(this, 24, 0) == this and completing_pool(this, 24, None) == this
+    # the default pool: the schedule's last two corrections (96 for 4, 8, 16, 32, 64); 0 none
+    assert dominant_pool_of(MsSettings()) == 96 and dominant_pool_of(MsSettings(dominant_batches=(4, 8, 16))) == 24
+    assert dominant_pool_of(MsSettings(dominant_pool=0)) == 0
 
 
 def test_the_first_correction_can_switch_to_the_dominant_regime():
