@@ -576,7 +576,7 @@ def dominant_pool_of(settings: MsSettings) -> int:
 def completing_pool(this: MsSettings, pooled: int, pool: int | None) -> MsSettings:
     """The correction ``this`` (``dominant_correction``) resized to the batches that complete
     a pool of ``pooled`` batches to ``pool``, fewer or more than the schedule's (unchanged
-    where the pool is complete already, or ``pool`` is None): once the iteration has
+    where the pool is complete already, or ``pool`` is None or 0): once the iteration has
     converged, the later maps only average the map's noise down, and the map's bias, ∝
     1/batches, asks for the pool's batches, not for the schedule's steps (module docstring)."""
     need = None if not pool else pool - pooled
