@@ -579,11 +579,10 @@ def completing_pool(this: MsSettings, pooled: int, pool: int | None) -> MsSettin
     where the pool is complete already, or ``pool`` is None or 0): once the iteration has
     converged, the later maps only average the map's noise down, and the map's bias, ∝
     1/batches, asks for the pool's batches, not for the schedule's steps (module docstring)."""
-    need = None if not pool else pool - pooled
-    if need is None or need <= 0:
+    if not pool or pooled >= pool:
         return this
     per_batch = this.spp // this.batches
-    return dataclasses.replace(this, batches=need, spp=need * per_batch)
+    return dataclasses.replace(this, batches=pool - pooled, spp=(pool - pooled) * per_batch)
 
 
 @dataclass
@@ -1160,9 +1159,8 @@ def _move_noise_factor(rendered: list, pool: list, pool_prev: list) -> float:
     """Var(ē_new − ē_old) / Var(ē_new) of two pooled maps, each the mean of its corrections'
     batches (of equal paths): σ²(1/k_old + 1/k_new − 2m/(k_old k_new)) over σ²/k_new, with
     k batches in each and m in both; for pools that nest (m = k_old), k_new/k_old − 1."""
-    batches = [len(c.batch_ratio) for _, c in rendered]
-    k_new, k_old = sum(batches[i] for i in pool), sum(batches[i] for i in pool_prev)
-    shared = sum(batches[i] for i in set(pool) & set(pool_prev))
+    k_new, k_old = _batches_in(rendered, pool), _batches_in(rendered, pool_prev)
+    shared = _batches_in(rendered, set(pool) & set(pool_prev))
     return k_new / k_old + 1.0 - 2.0 * shared / k_old
 
 
