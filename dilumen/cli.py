@@ -556,6 +556,8 @@ def cmd_plan(args) -> int:
     _at_least("--ms-spp", args.ms_spp, 8)
     _at_least("--fit-ms-spp", args.fit_ms_spp, 8)
     dominant_batches = _batches("--fit-ms-dominant-batches", args.fit_ms_dominant_batches)
+    if args.fit_ms_dominant_pool is not None:
+        _at_least("--fit-ms-dominant-pool", args.fit_ms_dominant_pool, 0)
     _at_least("--refine-spp", args.refine_spp, 8)
     _at_least("--refine", args.refine, 0)
     _at_least("--ms-size", args.ms_size, 8, " pixels")
@@ -579,7 +581,8 @@ def cmd_plan(args) -> int:
 
     # the corrections the plan renders at every amount, and the fit it plans for (`dilumen fit`'s)
     render = functools.partial(render_glow_orders, tallies=True)
-    settings = fit_settings(args.fit_ms_spp, args.ms_size, args.seed, DOMINANT_SPP, dominant_batches)
+    settings = fit_settings(args.fit_ms_spp, args.ms_size, args.seed, DOMINANT_SPP, dominant_batches,
+                            args.fit_ms_dominant_pool)
     with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), transient=True) as bar:
         task = bar.add_task("planning", total=None)
         plan = plan_dilution(scene, natural, share, total_ml=args.total_ml, electrons=args.electrons, fit=args.fit,
@@ -886,6 +889,9 @@ def build_parser() -> argparse.ArgumentParser:
                    f"fit planned for (dilumen fit --ms-spp; default {FIT_SPP})")
     p.add_argument("--fit-ms-dominant-batches",
                    help=f"dilumen fit --ms-dominant-batches of the fit planned for (default {DOMINANT_BATCHES})")
+    p.add_argument("--fit-ms-dominant-pool", type=int,
+                   help="dilumen fit --ms-dominant-pool of the fit planned for, the batches its final map pools "
+                   "(default: the schedule's last two corrections together, 96)")
     p.add_argument("--ms-size", type=int, default=64, help="pixels across of the correction image (dilumen fit "
                    "--ms-size; default 64)")
     p.add_argument("--refine", type=int, default=3, help="planned again as finalists, with --refine-spp paths: "

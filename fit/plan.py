@@ -88,8 +88,8 @@ from model.bundle import Bundle
 
 from .lsq import _jacobian_physical, _model_at, fit_least_squares, physical_std, stated_variance
 from .multiple import (MsSettings, RenderAllOrders, _render_batches, _ring_means, _start, corrected_problem,
-                       dominant_correction, dominant_settings, fixed_point_gain, mc_covariance, render_correction,
-                       through_fixed_point)
+                       dominant_correction, dominant_pool_of, dominant_settings, fixed_point_gain, mc_covariance,
+                       render_correction, through_fixed_point)
 from .problem import _flat, build_problem
 
 __all__ = ["PlanRow", "Plan", "CorrectedExpectation", "expected_std", "expected_std_corrected", "plan_dilution",
@@ -241,7 +241,7 @@ class CorrectedExpectation:
     multiple_scattering: np.ndarray  # (C,) the share multiple scattering adds to the glow
     dominant: bool  # whether the fit would take the regime of dominant multiple scattering
     dynamic_range: float
-    fit_spp: int  # paths per pixel of the fit's last correction that the Monte Carlo std assumes
+    fit_spp: int  # paths per pixel of the fit's final map that the Monte Carlo std assumes
 
 
 def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders,
@@ -256,8 +256,9 @@ def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders
     orders), noisy as the module docstring says; the corrected problem is fitted from the
     truth (noiseless: it stays there) in the regime the fit would choose (its share above
     ``settings.dominant_above``: ``dominant_settings``). Its Laplace covariance is the
-    photo's part; ``mc_covariance`` scaled from ``spp`` to the paths of the fit's last
-    correction (``settings.spp``, in the dominant regime the last of ``dominant_batches``) the
+    photo's part; ``mc_covariance`` scaled from ``spp`` to the paths of the fit's final map
+    (``settings.spp``; in the dominant regime the pool of ``fit.multiple.dominant_pool_of``
+    batches, 96 by default, or the schedule's last correction if that is more) the
     correction's; both through the fixed point (``through_fixed_point``), as the fit reports
     them. The fit's regime is the one its corrections would choose at the truth (a
     correction's own share above ``dominant_above`` switches it, fit.multiple). Lowfat milk at
@@ -278,7 +279,10 @@ def expected_std_corrected(scene: Scene, medium: Medium, render: RenderAllOrders
             raise ValueError("the plan where multiple scattering dominates needs a renderer that returns the "
                              "derivative tallies (data_synthetic.montecarlo.render_glow_orders with tallies=True)")
         correction = dataclasses.replace(correction, slopes=correction.tally_slopes)
-        fit_spp = dominant_correction(settings, len(settings.dominant_batches)).spp
+        # the final map pools at least ``dominant_pool_of`` batches (a converged fit's next
+        # correction completes it, fit.multiple.completing_pool), or the last correction's
+        last = dominant_correction(settings, len(settings.dominant_batches))
+        fit_spp = last.spp // last.batches * max(last.batches, dominant_pool_of(settings))
     scale = spp / fit_spp  # the fit's map has this much less Monte Carlo variance
     fixed = corrected_problem(problem, correction, this.weigh_noise, this.kappa_std, this.absorption_floor)
     if fixed.var_model is not None:

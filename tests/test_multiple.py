@@ -424,17 +424,21 @@ def test_expected_std_of_the_corrected_fit_in_its_limits():
     assert not few.dominant and np.all((few.multiple_scattering > 0.1) & (few.multiple_scattering < 0.3))
     mc_var = [e.std["sigma_s"] ** 2 - e.data_std["sigma_s"] ** 2 for e in (few, many)]
     assert np.all(mc_var[0] > 0) and np.all(np.abs(mc_var[0] / mc_var[1] / 4 - 1) < 0.15), mc_var
-    # Above the dominant threshold the fit's regime is planned for: its last correction's
-    # paths (the schedule's last batches, 64 by default, of a quarter of --ms-spp), and it
-    # needs the tallies' slopes.
+    # Above the dominant threshold the fit's regime is planned for: its final map's paths
+    # (the pool of the schedule's last two corrections, 32 + 64 batches by default, of a
+    # quarter of --ms-spp each; the last correction alone with a pool of 0), and it needs
+    # the tallies' slopes.
     dom = expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3),
                                  MsSettings(size=32, spp=256, dominant_above=0.1), spp=16)
-    assert dom.dominant and dom.fit_spp == 64 * 64
+    assert dom.dominant and dom.fit_spp == 96 * 64
     short = expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3),
                                    MsSettings(size=32, spp=256, dominant_above=0.1, dominant_batches=(4, 8, 16)),
                                    spp=16)
-    assert short.dominant and short.fit_spp == 16 * 64
-    # the Monte Carlo part of the variance falls as 1 / (the last correction's paths)
+    assert short.dominant and short.fit_spp == 24 * 64
+    last = expected_std_corrected(scene, medium, stand_in(MS_AMPLITUDE, 0.3),
+                                  MsSettings(size=32, spp=256, dominant_above=0.1, dominant_pool=0), spp=16)
+    assert last.dominant and last.fit_spp == 64 * 64
+    # the Monte Carlo part of the variance falls as 1 / (the final map's paths)
     dom_var, short_var = (e.std["sigma_s"] ** 2 - e.data_std["sigma_s"] ** 2 for e in (dom, short))
     assert np.all(np.abs(short_var / dom_var / 4 - 1) < 0.15), (short_var, dom_var)
     # Synthetic photographs of few paths per pixel (photo_spp) carry their render's noise,
@@ -555,6 +559,7 @@ def test_plan_for_either_fit_and_bad_requests(tmp_path, capsys):
                        (["--material", "Lowfat Milk", "--fit-ms-spp", "0"], "--fit-ms-spp"),
                        (["--material", "Lowfat Milk", "--fit-ms-dominant-batches", "4,-8"],
                         "--fit-ms-dominant-batches"),
+                       (["--material", "Lowfat Milk", "--fit-ms-dominant-pool", "-1"], "--fit-ms-dominant-pool"),
                        (["--material", "Lowfat Milk", "--refine", "-1"], "--refine"),
                        (["--material", "Lowfat Milk", "--refine-spp", "4"], "--refine-spp"),
                        (["--material", "Lowfat Milk", "--ms-size", "4"], "--ms-size"),
