@@ -61,6 +61,12 @@ step into one fused loop run element by element. The structure of arrays (stop 4
 lowfat milk at 64×64, 128 paths per pixel, in 2.1-3.3 s against 4.1-5.4 s (3.1-4.6 against
 4.2-7.4 s with the tallies; runs alternating), the isotropic medium of bench_montecarlo
 1.8-2.8× faster, to the same image within float32 rounding (2e-5 of its largest pixel).
+The values that many parts of the step read (the random numbers, the segment's end, the
+vertex, the sampled directions) are computed once and kept (``_stored``, stop 49): XLA's
+CPU fusion had computed them again in every loop that read them, 3.6 times the step's own
+operations. A 256-path batch at 64×64 now takes 0.49-0.53× the CPU time (regular milk,
+with and without the tallies; espresso 0.51×), the image the same within 3e-9 of its
+largest pixel.
 """
 
 from __future__ import annotations
@@ -180,6 +186,22 @@ class Vec(NamedTuple):
 def _where(mask, a, b):
     """``jnp.where`` over arrays or ``Vec``s alike."""
     return jax.tree_util.tree_map(lambda u, v: jnp.where(mask, u, v), a, b)
+
+
+def _stored(keep, values):
+    """``values`` (arrays, ``Vec``s, tuples of them) computed once and kept in memory.
+
+    XLA's CPU fusion copies a cheap elementwise producer into every fused loop that
+    consumes it, so a value read in many places is computed again in each: the random
+    numbers' hashes in 51 loops of the path step, the cone samples' sines and cosines in
+    30, 9400 operations per slot and step where the step has 2600. ``jax.lax.optimization_barrier``
+    does not stop that on the CPU (it is removed before fusion); the result of a
+    conditional is always materialised. ``keep`` is a traced scalar that is always True
+    (the branch taken), so the values are those computed, not an approximation. At the
+    stores in ``_step`` and ``_start_paths``: 4500 operations per slot and step, and a
+    256-path batch of regular milk at 64×64 takes 0.53× the CPU time (1.7–2.2 s against
+    3.2–4.0 s, five runs alternating), the image equal within 2e-9 of its largest pixel."""
+    return jax.lax.cond(keep, lambda v: v, lambda v: jax.tree_util.tree_map(jnp.zeros_like, v), values)
 
 
 # ------------------------------------------------------------------------------ sampling
@@ -475,7 +497,7 @@ def _start_paths(st: _State, mask, rays, n_paths, n_channels, n_sources):
         u = _stratified_start(st.seed, source, sample // n_sources, dtype)
     else:
         u = uniforms(st.seed, index, jnp.zeros_like(index), 2, dtype)
-    o, d, w, pix = rays(source, u[:, 0], u[:, 1])
+    o, d, w, pix = _stored(st.next_path >= 0, rays(source, u[:, 0], u[:, 1]))
     zero = jnp.zeros_like(st.beta)
     fresh = dict(pos=o.astype(dtype), dir=d.astype(dtype), beta=w.astype(dtype),
                  beta0=jnp.maximum(w.astype(dtype), 1e-30), order=jnp.zeros_like(st.order),
@@ -623,7 +645,8 @@ def _direction_pdf(direction: Vec, phase_pdf, axis: Vec, guide: float):
 def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: float, tallies: bool = False,
           guide: float = 0.0):
     """One event for every live path."""
-    u = _uniform_columns(st.seed, st.path_id, st.event, 17, st.beta.dtype)
+    keep = st.next_path >= 0  # always: values ``_stored`` are computed once, not in each of their consumers
+    u = _stored(keep, _uniform_columns(st.seed, st.path_id, st.event, 17, st.beta.dtype))
     c = st.channel
     sigma_t = par.sigma_t[c]
     albedo = par.albedo[c]
@@ -644,6 +667,7 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     at_bulb = (t_bulb <= jnp.minimum(t_box, t_front)) & ~at_front
     can_scatter = st.order < max_order  # traced: ALL_ORDERS for no limit
     transmit = jnp.exp(-sigma_t * t_surf)
+    t_surf, at_front, at_bulb, transmit = _stored(keep, (t_surf, at_front, at_bulb, transmit))
 
     # The bulb reached along a sampled direction: MIS weight against the light-sampling
     # strategy that could have produced the same path (none from the camera, or after an
@@ -667,6 +691,7 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     scatters = alive & jnp.where(forced, one_minus_t > 0, can_scatter & (s_free < t_surf))
     s = jnp.where(forced, s_forced, s_free)
     beta = jnp.where(forced, st.beta * one_minus_t, jnp.where(can_scatter, st.beta, st.beta * transmit))
+    s, scatters, beta, one_minus_t = _stored(keep, (s, scatters, beta, one_minus_t))
 
     # Density of the collision vertex at distance t, and of the equi-angular vertex
     # (Kulla & Fajardo 2012): uniform in the angle seen from the bulb's centre, t = t0 +
@@ -689,7 +714,7 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
 
     x_eq = p + w * t_eq
     axis_e, omc_e, cone_e, d_e = _cone(x_eq, geo.bulb, geo.radius)
-    w_e, cos_e = sample_cone(u[14], u[15], axis_e, omc_e)
+    w_e, cos_e = _stored(keep, sample_cone(u[14], u[15], axis_e, omc_e))
     ell_e = d_e * cos_e - jnp.sqrt(jnp.maximum(geo.radius**2 - d_e * d_e * (1.0 - cos_e * cos_e), 0.0))
     p_e = _phase(w_e.dot(w), lobe_w, lobe_g)
     pe_eq, pe_col = pdf_equiangular(t_eq), pdf_collision(t_eq)
@@ -700,27 +725,27 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     nee_eq = jnp.where(alive & can_scatter & (one_minus_t > 0) & (albedo > 0), nee_eq, 0.0)
 
     # --- scattering vertex: three light-sampling strategies, each MIS-weighted against phase sampling.
-    x = p + w * s
+    x = _stored(keep, p + w * s)
     beta_s = beta * albedo
     order_s = st.order + 1
     rho_eq = pdf_equiangular(s) / jnp.maximum(pdf_collision(s), 1e-30)
     axis0, omc0, cone0, d0 = _cone(x, geo.bulb, geo.radius)
-    w0, cos0 = sample_cone(u[1], u[2], axis0, omc0)
+    w0, cos0 = _stored(keep, sample_cone(u[1], u[2], axis0, omc0))
     ell0 = d0 * cos0 - jnp.sqrt(jnp.maximum(geo.radius**2 - d0 * d0 * (1.0 - cos0 * cos0), 0.0))
     p0 = _phase(w0.dot(w), lobe_w, lobe_g)
     light0 = p0 * cone0 * jnp.exp(-sigma_t * ell0) / ((1.0 + rho_eq) + cone0 * _direction_pdf(w0, p0, axis0, guide))
     axis1, omc1, cone1, _ = _cone(x, geo.bulb.mirrored(), geo.radius)
-    w1, _ = sample_cone(u[7], u[8], axis1, omc1)
-    hit1, ell1, refl1 = _via_wall(x, w1, 1, geo)
+    w1, _ = _stored(keep, sample_cone(u[7], u[8], axis1, omc1))
+    hit1, ell1, refl1 = _stored(keep, _via_wall(x, w1, 1, geo))
     p1 = _phase(w1.dot(w), lobe_w, lobe_g)
     light1 = jnp.where(hit1, p1 * refl1 * cone1 * jnp.exp(-sigma_t * ell1)
                        / (1.0 + cone1 * _direction_pdf(w1, p1, axis0, guide) * refl1), 0.0)
-    axis2, path2 = _outer_face_axis(x, geo)
+    axis2, path2 = _stored(keep, _outer_face_axis(x, geo))
     sin2 = jnp.minimum((1.25 * geo.radius / path2) ** 2, 1.0)
     omc2 = sin2 / (1.0 + jnp.sqrt(1.0 - sin2))
     cone2 = jnp.where(geo.wall > 0, 2.0 * jnp.pi * omc2, 0.0)
-    w2, _ = sample_cone(u[9], u[10], axis2, omc2)
-    hit2, ell2, refl2 = _via_wall(x, w2, 2, geo)
+    w2, _ = _stored(keep, sample_cone(u[9], u[10], axis2, omc2))
+    hit2, ell2, refl2 = _stored(keep, _via_wall(x, w2, 2, geo))
     p2 = _phase(w2.dot(w), lobe_w, lobe_g)
     light2 = jnp.where(hit2 & (cone2 > 0),
                        p2 * refl2 * cone2 * jnp.exp(-sigma_t * ell2)
@@ -738,7 +763,8 @@ def _step(st: _State, geo: _Geometry, par: _Params, max_order, roulette_floor: f
     # (``guide`` is traced, so runs with and without guiding share the compiled loop; at 0 the
     # mixture is the phase function's own sampling.)
     guided = u[16] < guide
-    w_new = _where(guided, _around(axis0, cos_bounded(u[4] * GUIDE_ANGLE), u[5]), _around(w, mu_hg, u[5]))
+    w_new = _stored(keep, _where(guided, _around(axis0, cos_bounded(u[4] * GUIDE_ANGLE), u[5]),
+                                 _around(w, mu_hg, u[5])))
     mu_new = jnp.clip(w_new.dot(w), -1.0, 1.0)
     phase_new = _phase(mu_new, lobe_w, lobe_g)
     pdf_new = _direction_pdf(w_new, phase_new / cum[-1], axis0, guide)
