@@ -151,7 +151,7 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                                 f"where it dominates (the renderer's derivative tallies for its slopes, kappa 0, "
                                 f"sigma_a >= 0; on Monte Carlo photos of milk at 98-304% sigma_s and sigma_t came out "
                                 f"within 2% (six of lowfat milk), at 40-71% within 3.6% (six), and on Mitsuba 3's of "
-                                f"lowfat milk within 0.8% over two correction seeds, in 7-10 minutes per 64x64 image "
+                                f"lowfat milk within 0.8% over two correction seeds, in 2.5 minutes per 64x64 image "
                                 f"on 2 cores)")
             elif ms is not None and ms > MS_CORRECTABLE:
                 warnings.append(f"{ch}: multiple scattering adds {100 * ms:.0f}% to the single-scattered glow: "
