@@ -260,7 +260,8 @@ class MCSettings:
     slots : number of path slots processed together (memory ∝ slots)
     iterations_per_call : loop iterations per jitted call (the progress bar's granularity)
     roulette_floor : smallest survival probability of Russian roulette
-    tallies : also tally the derivatives of every contribution (``_TALLIES``; 1.3-1.45× the time since
+    tallies : also tally the derivatives of every contribution (``_TALLIES``; 0.9-1.2× the CPU time
+        since stop 49, lowfat milk at 64×64, four runs alternating beside another job; 1.3-1.45× at
         stop 44, whose structure of arrays made the rest faster; 1.1-1.2× at stop 43, 1.5-1.9× before)
     guide : share of the new directions drawn toward the bulb instead of from the phase
         function (``_direction_pdf``; 0: phase sampling alone)
