@@ -126,7 +126,9 @@ is most of the std (espresso, shampoo: 0.5-0.8 of it) that move cannot fall belo
 of a std in five corrections. Converged, the iteration goes on only to average the map's
 noise down, and stops once that noise is below ``MC_STOP_SHARE`` of the std of σs and σt
 (``stopped_by``: "moves_within_monte_carlo_noise"; where multiple scattering dominates,
-not before the schedule's largest correction), or at ``max_iterations``. (Lowfat milk at
+not before the pool holds ``dominant_pool_of`` batches, which one correction completes once
+the iteration has converged on at least a sixth of them, ``licenses_completion``), or at
+``max_iterations``. (Lowfat milk at
 16 ml, stop 30: on Mitsuba's photograph it converged at the third correction, and stopped
 there, at 165 s, R's σs came out −3.7 % ± 1.5 %, against −1.7 % after five; on our
 renderer's it did not converge in five, its moves at the fourth 1.7–3.0 times their noise
@@ -421,7 +423,7 @@ __all__ = ["MsSettings", "MsCorrection", "MsFit", "RenderAllOrders", "render_cor
            "similarity_start", "fixed_point_gain", "through_fixed_point", "widen_draws", "unphysical_channels",
            "borrowed_start", "borrowed_sigma_t", "dominant_settings", "dominant_correction", "jackknife_inflation",
            "jackknife_refits", "jackknife_bias", "map_noise_bias",
-           "fit_settings", "completing_pool", "dominant_pool_of"]
+           "fit_settings", "completing_pool", "dominant_pool_of", "licenses_completion"]
 
 # Renders (scene, medium, source radiance (C,), paths per pixel, seed) → (glow with all
 # orders, its single-scattering part), each (H, W, C) from the same paths, and, for
@@ -559,6 +561,22 @@ def dominant_correction(settings: MsSettings, it: int) -> MsSettings:
                  else max(settings.spp // settings.dominant_batches[0], 1))
     batches = settings.dominant_batches[min(it, len(settings.dominant_batches)) - 1]
     return dataclasses.replace(settings, batches=batches, spp=batches * per_batch)
+
+
+POOL_TO_COMPLETE = 6  # a convergence on 1/6 of the pool licenses its completion (``licenses_completion``)
+
+
+def licenses_completion(converged_on: int, settings: MsSettings) -> bool:
+    """Whether a convergence found on a pool of ``converged_on`` batches lets the next
+    correction complete the pool (``completing_pool``) where multiple scattering dominates:
+    only from a sixth of ``dominant_pool_of`` on (16 of 96 batches; the schedule's 3rd
+    correction alone). Below, the schedule goes on to its end. The maps of the first
+    corrections are so noisy that a move between them says little: lowfat milk at 16 ml,
+    seed 31, converged at the 2nd correction on 12 batches; the correction that completed the
+    pool moved 3.3 std (within the small pool's noise) and the fit stopped there, R's σs
+    −4.8 % ± 2.0 %; with the whole schedule −2.5 % ± 1.9 % (stop 49)."""
+    pool = dominant_pool_of(settings)
+    return pool > 0 and converged_on * POOL_TO_COMPLETE >= pool
 
 
 def dominant_pool_of(settings: MsSettings) -> int:
@@ -1584,6 +1602,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
 
     stopped_by = "max_iterations"
     converged_at = None  # the first correction whose move lay below tol or within its Monte Carlo noise
+    converged_on = 0  # the batches its pool held
     correction = fixed = lsq = first = None
     scale = cov_total = None
     pool_prev = []
@@ -1597,7 +1616,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
         # of the way cheaply, threw σt 20-35 % off on shampoo and espresso.)
         near = _pooled_with(rendered, at, cov_total, settings.pool_within)
         this = dominant_correction(settings, it) if dominant else settings
-        if dominant and converged_at is not None:
+        if dominant and converged_at is not None and licenses_completion(converged_on, settings):
             this = completing_pool(this, _batches_in(rendered, near), dominant_pool_of(settings))
         new = render_correction(problem, at, render, this, seed=settings.seed + 1000 * it)
         if (not dominant and settings.dominant_above is not None and new.tally_slopes is not None
@@ -1648,7 +1667,7 @@ def fit_with_ms_correction(problem: FitProblem, render: RenderAllOrders, setting
             noise = physical_std(cov_mc * _move_noise_factor(rendered, pool, pool_prev), lsq.q)
             step = np.abs(_physical(lsq.q) - _physical(history[-2]))
             if np.all(step <= move_threshold(step.size) * noise):
-                converged_at = it
+                converged_at, converged_on = it, _batches_in(rendered, pool)
         # Converged, it goes on only to average the map's noise down, and stops once that is
         # less than MC_STOP_SHARE of the std of σs and of σt (with a pool of two, shampoo's σs
         # had come out 4 % off, ± 2.3 %, the map's noise 0.8 of it); where multiple scattering

@@ -1153,6 +1153,13 @@ def test_converged_where_multiple_scattering_dominates_the_corrections_complete_
     # the default pool: the schedule's last two corrections (96 for 4, 8, 16, 32, 64); 0 none
     assert dominant_pool_of(MsSettings()) == 96 and dominant_pool_of(MsSettings(dominant_batches=(4, 8, 16))) == 24
     assert dominant_pool_of(MsSettings(dominant_pool=0)) == 0
+    # a convergence on the first corrections' noisy maps licenses no completion: from 16 of
+    # 96 batches on (the schedule's 3rd correction alone), 2 of 12 here, never with a pool of 0
+    from fit.multiple import licenses_completion
+
+    assert not licenses_completion(12, MsSettings()) and licenses_completion(16, MsSettings())
+    assert licenses_completion(2, settings) and not licenses_completion(1, settings)
+    assert not licenses_completion(1000, MsSettings(dominant_pool=0))
 
 
 def test_the_first_correction_can_switch_to_the_dominant_regime():
