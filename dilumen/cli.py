@@ -803,8 +803,8 @@ def build_parser() -> argparse.ArgumentParser:
                    f"(default {DOMINANT_BATCHES}; 4,8,16,16,16 takes 0.6x the time, and left lowfat milk's "
                    "sigma_s up to 4.5 %% low)")
     p.add_argument("--ms-dominant-pool", type=int,
-                   help="there, once converged, the next correction has the batches that complete its map's "
-                   "pool to this many, and the fit stops once it holds them (default: the schedule's last two "
+                   help="there, once converged on at least a sixth of this many batches, the next correction "
+                   "has the batches that complete its map's pool to this many, and the fit stops once it holds them (default: the schedule's last two "
                    "corrections together, 96; 0: the whole schedule)")
     p.add_argument("--ms-size", type=int, default=64,
                    help="pixels across of the correction image, at most the photo's (default 64): a wider "

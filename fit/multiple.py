@@ -485,8 +485,9 @@ class MsSettings:
         ``dominant_batch_spp`` paths per pixel (None: ``spp`` over the first's batches, so the
         corrections grow from ``spp`` to 16×; `dilumen fit` sets 256, ``fit_settings``: 1024 → 16384), so that
         cheap early maps carry the estimate near the answer and the pooled late ones measure it
-    dominant_pool : there, once the iteration has converged, the next correction has the
-        batches that complete the pool of its map to this many (``completing_pool``), and the
+    dominant_pool : there, once the iteration has converged on at least a sixth of this many
+        batches (``licenses_completion``), the next correction has the batches that complete
+        the pool of its map to this many (``completing_pool``), and the
         iteration stops once the pool holds them (or after the schedule's last correction;
         None: the schedule's last two corrections together, ``dominant_pool_of``; 0: the
         schedule alone, to its end)
