@@ -1,12 +1,16 @@
 """`dilumen plan`'s recommendation, rendered and fitted, against the published dilution (issue 7).
 
-For lowfat milk and espresso in the default tank (bench_multiple's resolution): `dilumen
+For lowfat milk, espresso and lowfat soy milk in the default tank (bench_multiple's resolution): `dilumen
 plan --photo-spp N`, planned for the corrected fit and for this benchmark's photographs —
 Monte Carlo renders of N paths per pixel, whose render noise `dilumen plan` adds to the
 camera's (fit.plan.render_noise) — picks an amount; photographs at that amount and at the
 published one (all orders, the camera simulator, `dilumen measure`), each in 6
 independent renders, are fitted by `dilumen fit`, single scattering and corrected (at the
 published amount the first replicate's photographs are bench_multiple's case, reused when there).
+Where the published amount is near the plan's best (lowfat milk, espresso: the plan expects
+a measure within 30 % of the best's), a handful of photographs cannot tell the two apart and a tie
+is what the plan predicts; lowfat soy milk's published 16 ml is far from it in this tank (σt's
+expected std 3.0 % against 0.7 % at the recommended 82 ml), which photographs can tell.
 The recommendation should be at least as accurate as the published dilution: the rms of
 its errors over channels and replicates, and the std its fits report, no larger; the ratio
 of the two mean square errors is given with its 90 % interval (``_ms_ratio``). Plans and
@@ -45,9 +49,16 @@ from dilumen.cli import main as dilumen  # noqa: E402
 # folder prefix, the plans' JSON for this benchmark's photographs and for a camera, photographs
 # of each amount: espresso's recommendation was not the published amount, and with five each
 # g's rms errors, of 15 values, 0.0015 and 0.0011, differed by about their own sampling error;
-# 7 until stop 35, 6 since, and lowfat milk's 3, then 4, 6 since stop 41: with 4 a tie)
+# 7 until stop 35, 6 since, and lowfat milk's 3, then 4, 6 since stop 41: with 4 a tie).
+# Lowfat soy milk (stop 50): of the four materials scanned by the plan's grid alone (soy milk,
+# shampoo, white grapefruit juice, Head & Shoulders), the one whose published amount the plan
+# finds farthest from its best in this tank (the plan's measure 3.2 % against 0.69 %; shampoo
+# 3.5 % against 1.1 % but at 4.4 l in 23); at 16 ml its glow attenuates little
+# (σt·depth 0.35–0.69), so σt is weakly measured. Lowfat milk's and espresso's published
+# amounts are near their best here, where a tie is the expected outcome.
 CASES = [("Lowfat Milk", "lowfat milk", 25, "planned milk", "plan_photos.json", "plan.json", 6),
-         ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json", 6)]
+         ("Espresso", "espresso", 221, "planned espresso", "plan_espresso_photos.json", "plan_espresso.json", 6),
+         ("Lowfat Soy Milk", "lowfat soy milk", 301, "planned soy milk", "plan_soy_photos.json", "plan_soy.json", 6)]
 PLANNED_SEED = 41
 # The fit planned for and run: `dilumen fit`'s default paths per correction (stop 34 and
 # before, this benchmark used 1024)
@@ -123,7 +134,9 @@ def _material(work: Path, setup: Path, material: str, label: str, seed: int, pre
               camera_plan: str, replicates: int, reuse: bool) -> dict:
     from model.materials import find_material
 
-    published_ml, spp = next((ml, n) for lab, mat, ml, n in bench_multiple.CASES if mat == material)
+    # the published amount from the table; the photographs' paths as bench_multiple's
+    published_ml = float(find_material(material).volume_ml)
+    spp = next((n for lab, mat, ml, n in bench_multiple.CASES if mat == material), bench_multiple.CASES[0][3])
     plan = _plan(work, setup, material, photos_plan, reuse, spp)
     camera = _plan(work, setup, material, camera_plan, reuse, None, ("--refine", "0"))  # the grid alone, for time
     volume = round(plan["recommended"]["volume_ml"], 3)
