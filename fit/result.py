@@ -48,6 +48,11 @@ def physical_draws(samples: dict) -> dict:
     return {ch: np.stack([np.maximum(q[:, 0], 0.0), q[:, 1], np.tanh(q[:, 2])], axis=-1) for ch, q in samples.items()}
 
 
+def _relative_std(summary: dict) -> float:
+    """An estimate's std over its value (inf where the value is not positive)."""
+    return summary["std"] / summary["value"] if summary["value"] > 0 else float("inf")
+
+
 def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, method: str = "laplace",
                 ms_fraction: dict | None = None, concentration: dict | None = None, seed: int = 0,
                 mcmc=None, correction: dict | None = None) -> tuple[dict, list]:
@@ -186,6 +191,15 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
             warnings.append(f"{ch}: multiple scattering adds {100 * ms:.1f}% to the single-scattered glow at the "
                             f"fitted parameters (above {100 * MS_WARN:.0f}%): the single-scattering estimates are "
                             f"biased; dilute further or correct for it")
+        elif ms is not None and ms > _relative_std(est["sigma_s"]):
+            # Below MS_WARN the bias can still exceed the error bar: it is about the share
+            # itself (σs low, with g), so it counts once the share passes σs's relative std.
+            warnings.append(f"{ch}: multiple scattering adds {100 * ms:.1f}% to the single-scattered glow, more "
+                            f"than sigma_s's relative std ({100 * _relative_std(est['sigma_s']):.1f}%): the "
+                            f"single-scattering estimates are biased by about that much (on Monte Carlo photos at "
+                            f"0.8-1.6%, 128x128, sigma_s came out up to 2% low and g up to 0.004 low, beyond their "
+                            f"stds; with single scattering alone rendered, within 0.4%); --multiple-scattering "
+                            f"correct removes the bias, its Monte Carlo noise joining the std")
     if mcmc is not None:
         for ch, diag in mcmc.diagnostics.items():
             diagnostics[ch]["mcmc"] = diag

@@ -191,3 +191,28 @@ def test_a_sigma_t_at_zero_is_said_not_measured(small):
     _, warnings = fit_summary(problem, dataclasses.replace(lsq, q=q))
     said = [w for w in warnings if "sigma_t cannot be told apart from 0" in w]
     assert [w.split(":")[0] for w in said] == list(scene.channels), warnings
+
+
+def test_multiple_scattering_beyond_the_error_bar_is_said_below_five_percent(small):
+    # A single-scattering fit is biased by about the share multiple scattering adds (σs
+    # and g low: bench_accuracy, 0.8-1.6 %, σs up to 2 % low); below MS_WARN that bias
+    # still counts once it passes σs's relative std, and is said per channel.
+    from fit.result import MS_WARN
+
+    scene, geom = small
+    ref, meas = _pair(scene, geom, np.random.default_rng(7))
+    problem = build_problem(scene, meas, ref, model_error=0.0, geom=geom)
+    lsq = fit_least_squares(problem)
+    result, _ = fit_summary(problem, lsq)
+    rel = {ch: result["estimates"][ch]["sigma_s"]["std"] / result["estimates"][ch]["sigma_s"]["value"]
+           for ch in scene.channels}
+    assert all(r < 0.3 * MS_WARN for r in rel.values()), rel  # room for shares between the two
+    first, *others = scene.channels
+    shares = {first: 2.0 * rel[first], **{ch: 0.5 * rel[ch] for ch in others}}
+    _, warnings = fit_summary(problem, lsq, ms_fraction=shares)
+    said = [w for w in warnings if "more than sigma_s's relative std" in w]
+    assert [w.split(":")[0] for w in said] == [first], warnings
+    # above MS_WARN the stronger warning alone
+    _, warnings = fit_summary(problem, lsq, ms_fraction={ch: 2 * MS_WARN for ch in scene.channels})
+    assert not [w for w in warnings if "more than sigma_s's relative std" in w]
+    assert len([w for w in warnings if f"above {100 * MS_WARN:.0f}%" in w]) == len(scene.channels)
