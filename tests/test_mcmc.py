@@ -174,16 +174,22 @@ def test_chains_written_in_blocks_are_emcees_and_resume_either_way(tmp_path, mon
     np.testing.assert_array_equal(resumed.accepted, plain.accepted)
 
 
-def test_a_sigma_t_at_zero_is_said_not_measured(small):
+@pytest.fixture(scope="module")
+def small_fit(small):
+    """A least-squares fit of one noisy model pair of the small tank: (scene, problem, lsq)."""
+    scene, geom = small
+    ref, meas = _pair(scene, geom, np.random.default_rng(7))
+    problem = build_problem(scene, meas, ref, model_error=0.0, geom=geom)
+    return scene, problem, fit_least_squares(problem)
+
+
+def test_a_sigma_t_at_zero_is_said_not_measured(small_fit):
     # Where the bulb's attenuation and the glow on its image cancel, the optimum can sit at
     # σa ≈ −σs (lowfat milk at 0.86 ml, 64×64: σt 0 against 4.9e-4); its Laplace interval
     # then holds nothing. The fit's own estimate moved there must say so; the real one not.
     import dataclasses
 
-    scene, geom = small
-    ref, meas = _pair(scene, geom, np.random.default_rng(7))
-    problem = build_problem(scene, meas, ref, model_error=0.0, geom=geom)
-    lsq = fit_least_squares(problem)
+    scene, problem, lsq = small_fit
     _, warnings = fit_summary(problem, lsq)
     assert not [w for w in warnings if "sigma_t cannot be told apart from 0" in w]
     q = lsq.q.copy()
@@ -193,16 +199,13 @@ def test_a_sigma_t_at_zero_is_said_not_measured(small):
     assert [w.split(":")[0] for w in said] == list(scene.channels), warnings
 
 
-def test_multiple_scattering_beyond_the_error_bar_is_said_below_five_percent(small):
+def test_multiple_scattering_beyond_the_error_bar_is_said_below_five_percent(small_fit):
     # A single-scattering fit is biased by about the share multiple scattering adds (σs
     # and g low: bench_accuracy, 0.8-1.6 %, σs up to 2 % low); below MS_WARN that bias
     # still counts once it passes σs's relative std, and is said per channel.
     from fit.result import MS_WARN
 
-    scene, geom = small
-    ref, meas = _pair(scene, geom, np.random.default_rng(7))
-    problem = build_problem(scene, meas, ref, model_error=0.0, geom=geom)
-    lsq = fit_least_squares(problem)
+    scene, problem, lsq = small_fit
     result, _ = fit_summary(problem, lsq)
     rel = {ch: result["estimates"][ch]["sigma_s"]["std"] / result["estimates"][ch]["sigma_s"]["value"]
            for ch in scene.channels}
