@@ -138,6 +138,7 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
                             f"(+/- {np.exp(kappa) * kappa_std:.2f}): {cause}; sigma_t is measured from the bulb's "
                             f"attenuation")
         ms = diag["multiple_scattering_fraction"]
+        rel_sigma_s = _relative_std(est["sigma_s"])
         if correction is not None:
             corr = correction[ch]
             diag["multiple_scattering_correction"] = corr
@@ -191,11 +192,11 @@ def fit_summary(problem: FitProblem, lsq: LsqResult, draws: dict | None = None, 
             warnings.append(f"{ch}: multiple scattering adds {100 * ms:.1f}% to the single-scattered glow at the "
                             f"fitted parameters (above {100 * MS_WARN:.0f}%): the single-scattering estimates are "
                             f"biased; dilute further or correct for it")
-        elif ms is not None and ms > _relative_std(est["sigma_s"]):
+        elif ms is not None and ms > rel_sigma_s:
             # Below MS_WARN the bias can still exceed the error bar: it is about the share
             # itself (σs low, with g), so it counts once the share passes σs's relative std.
             warnings.append(f"{ch}: multiple scattering adds {100 * ms:.1f}% to the single-scattered glow, more "
-                            f"than sigma_s's relative std ({100 * _relative_std(est['sigma_s']):.1f}%): the "
+                            f"than sigma_s's relative std ({100 * rel_sigma_s:.1f}%): the "
                             f"single-scattering estimates are biased by about that much (on Monte Carlo photos at "
                             f"0.8-1.6%, 128x128, sigma_s came out up to 2% low and g up to 0.004 low, beyond their "
                             f"stds; with single scattering alone rendered, within 0.4%); --multiple-scattering "
